@@ -1,0 +1,1 @@
+"""The companion-computer program: MAVLink link, EKF, depth, actor inference, offboard setpoints, logs."""

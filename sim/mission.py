@@ -1,0 +1,353 @@
+"""Mission files: the pydantic model of a scene and its route, and the loader with clear errors.
+
+A mission is named by a bundled name (`train`, `ts1`, ...) or by a path to a YAML file. All
+coordinates are in the mission frame (metres, z up; see `sim.frames` and docs/frames.md).
+The format is documented field by field in docs/missions.md.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Annotated, Literal
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+from sim.errors import UserInputError
+from sim.frames import PX4_SITL_HOME, GeodeticPoint
+
+PositiveLength = Annotated[float, Field(gt=0.0, allow_inf_nan=False)]
+NonNegativeLength = Annotated[float, Field(ge=0.0, allow_inf_nan=False)]
+Finite = Annotated[float, Field(allow_inf_nan=False)]
+Point2 = tuple[Finite, Finite]
+Point3 = tuple[Finite, Finite, Finite]
+
+# The goal must be reachable by a vehicle whose position is only known to GPS accuracy.
+MIN_GOAL_RADIUS_M = 0.2
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class Container(_Strict):
+    """The closed box the vehicle flies in; its walls, floor and ceiling are obstacles."""
+
+    length_m: PositiveLength
+    width_m: PositiveLength
+    height_m: PositiveLength
+
+
+class Route(_Strict):
+    """The predefined route: the straight segment from `start` to `goal` (mission frame, metres)."""
+
+    start: Point3
+    goal: Point3
+    goal_radius_m: Annotated[float, Field(gt=0.0, allow_inf_nan=False)] = 1.0
+
+    @field_validator("goal_radius_m")
+    @classmethod
+    def _goal_radius_not_tiny(cls, v: float) -> float:
+        if v < MIN_GOAL_RADIUS_M:
+            raise ValueError(f"must be at least {MIN_GOAL_RADIUS_M} m so that arrival can be detected")
+        return v
+
+    @model_validator(mode="after")
+    def _start_is_not_goal(self) -> Route:
+        if math.dist(self.start, self.goal) <= self.goal_radius_m:
+            raise ValueError("start lies within goal_radius_m of goal; move the goal further away")
+        return self
+
+    @property
+    def length_m(self) -> float:
+        """Length of the route segment."""
+        return math.dist(self.start, self.goal)
+
+
+class HexPrism(_Strict):
+    """A regular hexagonal prism standing on the floor. `diameter_m` is across the corners."""
+
+    shape: Literal["hex_prism"]
+    center: Point2
+    diameter_m: PositiveLength
+    height_m: PositiveLength
+    yaw_deg: Finite = 0.0
+
+
+class Box(_Strict):
+    """A box centred at `center` (x, y, z) with edge lengths `size_m` (along its own x, y, z), yawed."""
+
+    shape: Literal["box"]
+    center: Point3
+    size_m: tuple[PositiveLength, PositiveLength, PositiveLength]
+    yaw_deg: Finite = 0.0
+
+
+class Cylinder(_Strict):
+    """A vertical cylinder standing on the floor at `center` (x, y)."""
+
+    shape: Literal["cylinder"]
+    center: Point2
+    radius_m: PositiveLength
+    height_m: PositiveLength
+
+
+class Sphere(_Strict):
+    """A sphere centred at `center` (x, y, z)."""
+
+    shape: Literal["sphere"]
+    center: Point3
+    radius_m: PositiveLength
+
+
+class DoorOpening(_Strict):
+    """The rectangular hole in a door panel.
+
+    `bottom_m` is the height of its sill above the floor, `offset_m` shifts its centre along the panel
+    (positive towards the panel's +y side when yaw_deg is 0).
+    """
+
+    width_m: PositiveLength
+    height_m: PositiveLength
+    bottom_m: NonNegativeLength = 0.0
+    offset_m: Finite = 0.0
+
+
+class Door(_Strict):
+    """A wall panel standing on the floor at `center` (x, y) with a rectangular opening.
+
+    At yaw 0 the panel spans y (its `width_m`) and is `thickness_m` thick along x.
+    """
+
+    shape: Literal["door"]
+    center: Point2
+    width_m: PositiveLength
+    height_m: PositiveLength
+    thickness_m: PositiveLength
+    yaw_deg: Finite = 0.0
+    opening: DoorOpening
+
+    @model_validator(mode="after")
+    def _opening_fits(self) -> Door:
+        o = self.opening
+        if abs(o.offset_m) + o.width_m / 2 > self.width_m / 2:
+            raise ValueError(
+                f"opening (width {o.width_m} m, offset {o.offset_m} m) does not fit in the panel of width "
+                f"{self.width_m} m; make |offset_m| + width_m/2 at most width_m/2 of the panel"
+            )
+        if o.bottom_m + o.height_m > self.height_m:
+            raise ValueError(
+                f"opening top (bottom_m + height_m = {o.bottom_m + o.height_m} m) is above the panel height "
+                f"{self.height_m} m; lower the opening or raise the panel"
+            )
+        return self
+
+
+Obstacle = Annotated[HexPrism | Box | Cylinder | Sphere | Door, Field(discriminator="shape")]
+SHAPES = ("hex_prism", "box", "cylinder", "sphere", "door")
+
+
+class Trials(_Strict):
+    """How evaluation draws trials: count, start jitter (uniform, +-metres per mission axis), time limit."""
+
+    count: Annotated[int, Field(gt=0)] = 100
+    start_jitter_m: tuple[NonNegativeLength, NonNegativeLength, NonNegativeLength] = (0.0, 0.0, 0.0)
+    time_limit_s: PositiveLength = 90.0
+
+
+class Home(_Strict):
+    """Geodetic position of the mission origin (for GPS and GLOBAL_POSITION_INT)."""
+
+    lat_deg: Annotated[float, Field(ge=-90.0, le=90.0)] = PX4_SITL_HOME.lat_deg
+    lon_deg: Annotated[float, Field(ge=-180.0, le=180.0)] = PX4_SITL_HOME.lon_deg
+    alt_m: Finite = PX4_SITL_HOME.alt_m
+
+    def geodetic(self) -> GeodeticPoint:
+        """This home as a `GeodeticPoint`."""
+        return GeodeticPoint(self.lat_deg, self.lon_deg, self.alt_m)
+
+
+class Mission(_Strict):
+    """A scene (container and obstacles), the route through it, and how trials are run."""
+
+    name: Annotated[str, Field(min_length=1)]
+    description: str = ""
+    container: Container
+    route: Route
+    obstacles: list[Obstacle] = Field(default_factory=list)
+    trials: Trials = Field(default_factory=Trials)
+    home: Home = Field(default_factory=Home)
+
+
+class MissionError(UserInputError):
+    """A mission file or name that cannot be used; the message names file, field, value and fix."""
+
+
+BUNDLED_DIR = Path(__file__).resolve().parent.parent / "missions"
+
+
+def bundled_names() -> list[str]:
+    """Names of the missions shipped with snakefly."""
+    return sorted(p.stem for p in BUNDLED_DIR.glob("*.yaml"))
+
+
+def resolve_mission_path(name_or_path: str | Path) -> Path:
+    """Path of a bundled mission name, or the given path if it names a file."""
+    text = str(name_or_path)
+    if text in bundled_names():
+        return BUNDLED_DIR / f"{text}.yaml"
+    path = Path(text)
+    if path.suffix.lower() in (".yaml", ".yml") or path.exists() or "/" in text:
+        if not path.is_file():
+            raise MissionError(f"{path}: no such mission file. Give a path to a YAML file, or one of the "
+                               f"bundled names: {', '.join(bundled_names())}")
+        return path
+    raise MissionError(f"unknown mission {text!r}: give a path to a YAML file, or one of the bundled names: "
+                       f"{', '.join(bundled_names())}")
+
+
+def load_mission(name_or_path: str | Path) -> Mission:
+    """Load and validate a mission by bundled name or file path; raise `MissionError` if it is unusable."""
+    path = resolve_mission_path(name_or_path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as exc:
+        raise MissionError(f"{path}: cannot read the file ({exc})") from None
+    return parse_mission(text, source=str(path))
+
+
+def parse_mission(text: str, source: str = "<string>") -> Mission:
+    """Validate mission YAML text; `source` names it in error messages."""
+    try:
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        where = f"{mark.line + 1}:{mark.column + 1}:" if mark is not None else ""
+        problem = getattr(exc, "problem", None) or str(exc)
+        context, context_mark = getattr(exc, "context", None), getattr(exc, "context_mark", None)
+        if context and context_mark is not None:
+            problem += f" ({context} that starts at line {context_mark.line + 1})"
+        raise MissionError(f"{source}:{where} YAML syntax error: {problem}; fix the YAML at that place") \
+            from None
+    if not isinstance(data, dict):
+        raise MissionError(f"{source}: a mission file must be a YAML mapping with keys name, container, "
+                           f"route, obstacles; found {type(data).__name__}")
+    try:
+        mission = Mission.model_validate(data)
+    except ValidationError as exc:
+        raise MissionError(_format_validation_error(source, text, data, exc)) from None
+    problems = _placement_problems(mission)
+    if problems:
+        lines_of = _yaml_lines(text)
+        raise MissionError("\n".join(f"{source}:{lines_of.get(field, 1)}: {field_path} {message}"
+                                     for field, field_path, message in problems))
+    return mission
+
+
+_FIXES = {
+    "greater_than": "give a positive value",
+    "greater_than_equal": "give a value that is not negative",
+    "less_than_equal": "give a smaller value",
+    "finite_number": "give a finite number",
+    "float_parsing": "give a number",
+    "float_type": "give a number",
+    "int_parsing": "give a whole number",
+    "int_from_float": "give a whole number",
+    "string_type": "give a text value",
+    "tuple_type": "give a list like [x, y] or [x, y, z]",
+    "list_type": "give a list (YAML '- item' lines or [a, b])",
+    "model_type": "give a mapping of fields (key: value)",
+    "too_long": "remove the extra values",
+    "literal_error": "use one of the allowed values",
+}
+
+
+def _format_validation_error(source: str, text: str, data: dict, exc: ValidationError) -> str:
+    lines_of = _yaml_lines(text)
+    out = [f"{source}: {exc.error_count()} problem(s) in the mission:"]
+    for err in exc.errors():
+        loc = tuple(k for k in err["loc"] if not (isinstance(k, str) and k in SHAPES))
+        path = _field_path(loc)
+        line = lines_of.get(loc) or lines_of.get(loc[:-1])
+        where = f"{source}:{line}: " if line else "  "
+        kind = err["type"]
+        value = err.get("input")
+        if kind == "extra_forbidden":
+            out.append(f"{where}{path}: unknown key; remove it or check its spelling (docs/missions.md lists "
+                       f"the fields)")
+        elif kind == "missing" and loc and isinstance(loc[-1], int):
+            parent = _field_path(loc[:-1])
+            out.append(f"{where}{parent}: too few values; give all coordinates (x, y for prisms, "
+                       f"cylinders and doors; x, y, z for points, boxes and spheres)")
+        elif kind == "missing":
+            out.append(f"{where}{path}: required field is missing; add it (see docs/missions.md)")
+        elif kind in ("union_tag_invalid", "union_tag_not_found"):
+            shape = value.get("shape") if isinstance(value, dict) else value
+            out.append(f"{where}{path}.shape: unknown shape {shape!r}; use one of {', '.join(SHAPES)}")
+        else:
+            msg = err["msg"].removeprefix("Value error, ")
+            fix = _FIXES.get(kind)
+            shown = "" if isinstance(value, dict) else f" = {value!r}"
+            out.append(f"{where}{path}{shown}: {msg}" + (f"; {fix}" if fix else ""))
+    return "\n".join(out)
+
+
+def _field_path(loc: tuple) -> str:
+    parts: list[str] = []
+    for key in loc:
+        if isinstance(key, int):
+            parts.append(f"[{key}]")
+        else:
+            parts.append(f".{key}" if parts else str(key))
+    return "".join(parts) or "(top level)"
+
+
+def _yaml_lines(text: str) -> dict[tuple, int]:
+    """1-based line of every node of the YAML document, keyed by its field path."""
+    try:
+        root = yaml.compose(text)
+    except yaml.YAMLError:
+        return {}
+    lines: dict[tuple, int] = {}
+
+    def walk(node: yaml.Node, path: tuple) -> None:
+        lines[path] = node.start_mark.line + 1
+        if isinstance(node, yaml.MappingNode):
+            for key_node, value_node in node.value:
+                lines[(*path, key_node.value)] = key_node.start_mark.line + 1
+                walk(value_node, (*path, key_node.value))
+                lines[(*path, key_node.value)] = key_node.start_mark.line + 1
+        elif isinstance(node, yaml.SequenceNode):
+            for i, item in enumerate(node.value):
+                walk(item, (*path, i))
+
+    if root is not None:
+        walk(root, ())
+    return lines
+
+
+def _placement_problems(mission: Mission) -> list[tuple[tuple, str, str]]:
+    """Start and goal must lie inside the container and outside every obstacle.
+
+    Returns (field location, field path, message) for each problem.
+    """
+    # Late import: geometry is built from the validated model, so it imports this module.
+    from sim.geometry import Scene
+
+    scene = Scene.from_mission(mission)
+    c = mission.container
+    problems = []
+    for key, point in (("start", mission.route.start), ("goal", mission.route.goal)):
+        field = ("route", key)
+        shown = f"= {list(point)}"
+        x, y, z = point
+        if not (0.0 < x < c.length_m and -c.width_m / 2 < y < c.width_m / 2 and 0.0 < z < c.height_m):
+            problems.append((field, f"route.{key}", f"{shown} is outside the container (x in 0..{c.length_m}, "
+                             f"y in {-c.width_m / 2}..{c.width_m / 2}, z in 0..{c.height_m}); move it inside"))
+            continue
+        d, index = scene.distance_and_obstacle(point)
+        if d <= 0.0 and index >= 0:
+            problems.append((field, f"route.{key}", f"{shown} is inside obstacles[{index}] "
+                             f"({mission.obstacles[index].shape}); move it out of the obstacle"))
+    return problems

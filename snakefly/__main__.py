@@ -1,0 +1,5 @@
+import sys
+
+from snakefly.cli import main
+
+sys.exit(main())
