@@ -100,6 +100,9 @@ def _cmd_render(args: argparse.Namespace) -> int:
         raise UserInputError(f"camera option: {exc}") from None
     if not args.truncate > 0.0:
         raise UserInputError(f"--truncate {args.truncate}: must be a positive distance in metres")
-    write_depth_png(mission, args.at, args.yaw, args.out, camera=camera, truncate_m=args.truncate)
+    try:
+        write_depth_png(mission, args.at, args.yaw, args.out, camera=camera, truncate_m=args.truncate)
+    except ValueError as exc:
+        raise UserInputError(str(exc)) from None
     print(f"wrote {args.out}")
     return 0
