@@ -1,0 +1,297 @@
+"""Simulated sensors: IMU (accelerometer, gyro), magnetometer, barometer, GPS, battery monitor.
+
+Each sensor reads the vehicle's ground truth and adds its own errors: white noise, a bias that walks
+(IMU), a slowly drifting first-order Gauss-Markov error (GPS position, barometer). All noise levels are
+in `SensorNoise` (units in the names); `SensorNoise.none()` gives perfect sensors for tests.
+
+Randomness: one `numpy.random.SeedSequence(seed)` per `SensorSuite`, split into one Generator per
+sensor, so a seed makes every run bit-identical, and a sensor's noise does not depend on how often the
+others are sampled. The IMU draws its normals in blocks of one second (one numpy call instead of 250).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, fields
+
+import numpy as np
+from numpy.typing import NDArray
+
+from sim.frames import GeodeticPoint, ned_to_geodetic
+from sim.vehicle import QuadrotorVehicle
+
+
+@dataclass(frozen=True)
+class SensorNoise:
+    """Noise levels of every simulated sensor; all standard deviations (1 sigma).
+
+    White noise is per sample at the sensor's rate; a random walk grows by `*_per_rts` per square
+    root of a second; a drift is a first-order Gauss-Markov error with the given stationary standard
+    deviation and correlation time. Defaults: a good consumer MEMS IMU (ICM-20602-class noise at 250 Hz)
+    and a GNSS about as clean as PX4 SITL's simulated one (a few cm), far cleaner than a real
+    single-band receiver (1-2 m wander); see docs/vehicle.md.
+    """
+
+    accel_white_std_mps2: float = 0.03
+    accel_bias_walk_mps2_per_rts: float = 0.0005
+    gyro_white_std_radps: float = 0.002
+    gyro_bias_walk_radps_per_rts: float = 0.00005
+    mag_white_std_gauss: float = 0.003
+    baro_white_std_m: float = 0.05
+    baro_drift_std_m: float = 0.1
+    baro_drift_time_s: float = 100.0
+    gps_position_white_std_h_m: float = 0.05
+    gps_position_white_std_v_m: float = 0.08
+    gps_position_drift_std_h_m: float = 0.05
+    gps_position_drift_std_v_m: float = 0.08
+    gps_drift_time_s: float = 60.0
+    gps_velocity_white_std_mps: float = 0.05
+    attitude_error_std_rad: float = 0.004
+    """Roll/pitch error of the estimator's attitude (about 0.23 deg), see sim/estimator.py."""
+    heading_error_std_rad: float = 0.01
+    """Yaw error of the estimator's attitude (about 0.6 deg)."""
+    attitude_error_time_s: float = 5.0
+    """Correlation time of the attitude estimation errors."""
+
+    def __post_init__(self) -> None:
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0.0):
+                raise ValueError(f"SensorNoise.{f.name} = {value!r}: must be a finite number >= 0")
+        for name in ("baro_drift_time_s", "gps_drift_time_s", "attitude_error_time_s"):
+            if getattr(self, name) <= 0.0:
+                raise ValueError(f"SensorNoise.{name} = {getattr(self, name)!r}: must be > 0 seconds")
+
+    @classmethod
+    def none(cls) -> SensorNoise:
+        """Perfect sensors: every noise, bias and drift is zero."""
+        zero = {f.name: 0.0 for f in fields(cls) if not f.name.endswith("_time_s")}
+        return cls(**zero)
+
+
+@dataclass(frozen=True)
+class SensorConfig:
+    """Rates and fixed facts of the sensors (not noise)."""
+
+    mag_rate_hz: float = 50.0
+    baro_rate_hz: float = 50.0
+    gps_rate_hz: float = 10.0
+    gps_first_fix_s: float = 0.5
+    """Time after boot of the first GPS fix (PX4 SITL gets one almost at once)."""
+    gps_satellites: int = 12
+    earth_field_ned_gauss: tuple[float, float, float] = (0.2127, 0.0108, 0.4290)
+    """Earth's field at PX4's SITL home (Zurich, WMM: 0.479 G, inclination 63.6 deg, declination 2.9 deg);
+    a fixed field rotated into the body, enough for a heading reference."""
+    sea_level_pressure_hpa: float = 1013.25
+    temperature_degc: float = 25.0
+    battery_cells: int = 3
+    battery_capacity_ah: float = 5.0
+    hover_current_a: float = 9.0
+    """About 100 W at 11.1 V to hover 1 kg."""
+    idle_current_a: float = 0.3
+
+
+@dataclass(frozen=True)
+class ImuSample:
+    """The newest IMU-side readings (HIGHRES_IMU): accel, gyro at every step; mag, baro at their rates."""
+
+    time_s: float
+    accel_frd_mps2: NDArray[np.float64]
+    """Specific force (what an accelerometer measures): -9.81 on z when level at rest."""
+    gyro_frd_radps: NDArray[np.float64]
+    mag_frd_gauss: NDArray[np.float64]
+    pressure_hpa: float
+    temperature_degc: float
+    pressure_altitude_m: float
+
+
+@dataclass(frozen=True)
+class GpsSample:
+    """One GPS fix (GPS_RAW_INT): WGS84 position, NED velocity, accuracy and fix quality."""
+
+    time_s: float
+    lat_deg: float
+    lon_deg: float
+    alt_m: float
+    velocity_ned_mps: NDArray[np.float64]
+    eph_m: float
+    epv_m: float
+    fix_type: int
+    """GPS_FIX_TYPE: 3 = 3D fix."""
+    satellites_visible: int
+    position_ned_m: NDArray[np.float64]
+    """The same fix in local NED (what the estimator fuses; PX4 projects lat/lon the same way)."""
+
+
+@dataclass(frozen=True)
+class BatteryState:
+    """BATTERY_STATUS / SYS_STATUS battery fields."""
+
+    voltage_v: float
+    current_a: float
+    remaining_frac: float
+
+
+def pressure_hpa_at(altitude_m: float, sea_level_hpa: float) -> float:
+    """ISA pressure at a geometric altitude (troposphere)."""
+    return sea_level_hpa * (1.0 - 2.25577e-5 * altitude_m) ** 5.25588
+
+
+def _gauss_markov(value: float, std: float, time_s: float, dt_s: float, normal: float) -> float:
+    """One exact step of a first-order Gauss-Markov process with stationary `std`."""
+    phi = math.exp(-dt_s / time_s)
+    return value * phi + std * math.sqrt(1.0 - phi * phi) * normal
+
+
+class SensorSuite:
+    """All sensors of one vehicle; call `update()` once per physics step after the vehicle moved."""
+
+    _IMU_BLOCK = 250
+
+    def __init__(self, vehicle: QuadrotorVehicle, home: GeodeticPoint, seed: int,
+                 noise: SensorNoise | None = None, config: SensorConfig | None = None) -> None:
+        self.vehicle = vehicle
+        self.home = home
+        self.noise = noise if noise is not None else SensorNoise()
+        self.config = config or SensorConfig()
+        children = np.random.SeedSequence(seed).spawn(5)
+        self._rng_imu, self._rng_mag, self._rng_baro, self._rng_gps, self._rng_est = (
+            np.random.Generator(np.random.PCG64(c)) for c in children)
+        self._dt = vehicle.dt_s
+        self._imu_normals: list[list[float]] = []
+        self._imu_index = self._IMU_BLOCK
+        self.accel_bias = [0.0, 0.0, 0.0]
+        self.gyro_bias = [0.0, 0.0, 0.0]
+        self._baro_drift = self.noise.baro_drift_std_m * float(self._rng_baro.standard_normal())
+        n = self.noise
+        d = self._rng_gps.standard_normal(3)
+        self._gps_drift = [n.gps_position_drift_std_h_m * d[0], n.gps_position_drift_std_h_m * d[1],
+                           n.gps_position_drift_std_v_m * d[2]]
+        self._mag_period = max(1, round(1.0 / (self.config.mag_rate_hz * self._dt)))
+        self._baro_period = max(1, round(1.0 / (self.config.baro_rate_hz * self._dt)))
+        self._gps_period = max(1, round(1.0 / (self.config.gps_rate_hz * self._dt)))
+        self._step = 0
+        self.gps: GpsSample | None = None
+        self.gps_updated = False
+        """True right after a step that produced a new GPS fix."""
+        self._consumed_ah = 0.0
+        self.battery_current_a = 0.0
+        self.time_s = vehicle.time_s
+        self.accel = [0.0, 0.0, 0.0]
+        self.gyro = [0.0, 0.0, 0.0]
+        self.mag = [0.0, 0.0, 0.0]
+        self.pressure_hpa = 0.0
+        self.pressure_altitude_m = 0.0
+        self._sample_imu()
+        self._sample_mag()
+        self._sample_baro()
+
+    @property
+    def estimator_rng(self) -> np.random.Generator:
+        """The generator reserved for the estimator's own error model (same seed family)."""
+        return self._rng_est
+
+    # ------------------------------------------------------------------------------------------------
+    def update(self, armed: bool) -> None:
+        """Sample the sensors that are due at the vehicle's current time; `armed` drives the battery."""
+        self._step += 1
+        self.time_s = self.vehicle.time_s
+        self._sample_imu()
+        if self._step % self._mag_period == 0:
+            self._sample_mag()
+        if self._step % self._baro_period == 0:
+            self._sample_baro()
+        self.gps_updated = False
+        if self.time_s >= self.config.gps_first_fix_s and self._step % self._gps_period == 0:
+            self._sample_gps()
+            self.gps_updated = True
+        self._update_battery(armed)
+
+    def _sample_imu(self) -> None:
+        if self._imu_index >= self._IMU_BLOCK:
+            self._imu_normals = self._rng_imu.standard_normal((self._IMU_BLOCK, 12)).tolist()
+            self._imu_index = 0
+        z = self._imu_normals[self._imu_index]
+        self._imu_index += 1
+        n = self.noise
+        v = self.vehicle
+        walk_a = n.accel_bias_walk_mps2_per_rts * math.sqrt(self._dt)
+        walk_g = n.gyro_bias_walk_radps_per_rts * math.sqrt(self._dt)
+        ba, bg = self.accel_bias, self.gyro_bias
+        for i in range(3):
+            ba[i] += walk_a * z[6 + i]
+            bg[i] += walk_g * z[9 + i]
+        wa, wg = n.accel_white_std_mps2, n.gyro_white_std_radps
+        self.accel = [v.fx_mps2 + ba[0] + wa * z[0], v.fy_mps2 + ba[1] + wa * z[1], v.fz_mps2 + ba[2] + wa * z[2]]
+        self.gyro = [v.p_radps + bg[0] + wg * z[3], v.q_radps + bg[1] + wg * z[4], v.r_radps + bg[2] + wg * z[5]]
+
+    def _sample_mag(self) -> None:
+        w, x, y, z = self.vehicle.quaternion_wxyz()
+        bn, be, bd = self.config.earth_field_ned_gauss
+        # Body components = R^T * field_ned.
+        mx = (1 - 2 * (y * y + z * z)) * bn + 2 * (x * y + w * z) * be + 2 * (x * z - w * y) * bd
+        my = 2 * (x * y - w * z) * bn + (1 - 2 * (x * x + z * z)) * be + 2 * (y * z + w * x) * bd
+        mz = 2 * (x * z + w * y) * bn + 2 * (y * z - w * x) * be + (1 - 2 * (x * x + y * y)) * bd
+        s = self.noise.mag_white_std_gauss
+        e = self._rng_mag.standard_normal(3) if s > 0.0 else (0.0, 0.0, 0.0)
+        self.mag = [mx + s * e[0], my + s * e[1], mz + s * e[2]]
+
+    def _sample_baro(self) -> None:
+        n = self.noise
+        dt = self._baro_period * self._dt
+        z = self._rng_baro.standard_normal(2)
+        self._baro_drift = _gauss_markov(self._baro_drift, n.baro_drift_std_m, n.baro_drift_time_s, dt, z[0])
+        alt = self.home.alt_m - self.vehicle.pz_m + self._baro_drift + n.baro_white_std_m * z[1]
+        self.pressure_altitude_m = alt
+        self.pressure_hpa = pressure_hpa_at(alt, self.config.sea_level_pressure_hpa)
+
+    def _sample_gps(self) -> None:
+        n = self.noise
+        v = self.vehicle
+        dt = self._gps_period * self._dt
+        z = self._rng_gps.standard_normal(9)
+        drift_std = (n.gps_position_drift_std_h_m, n.gps_position_drift_std_h_m, n.gps_position_drift_std_v_m)
+        white_std = (n.gps_position_white_std_h_m, n.gps_position_white_std_h_m, n.gps_position_white_std_v_m)
+        for i in range(3):
+            self._gps_drift[i] = _gauss_markov(self._gps_drift[i], drift_std[i], n.gps_drift_time_s, dt, z[i])
+        truth = (v.px_m, v.py_m, v.pz_m)
+        pos = np.array([truth[i] + self._gps_drift[i] + white_std[i] * z[3 + i] for i in range(3)])
+        sv = n.gps_velocity_white_std_mps
+        vel = np.array([v.vx_mps + sv * z[6], v.vy_mps + sv * z[7], v.vz_mps + sv * z[8]])
+        geo = ned_to_geodetic(pos, self.home)
+        # Reported accuracy: the 1-sigma of the error model, floored as real receivers do.
+        eph = max(0.05, math.hypot(white_std[0], drift_std[0]))
+        epv = max(0.05, math.hypot(white_std[2], drift_std[2]))
+        self.gps = GpsSample(time_s=self.time_s, lat_deg=geo.lat_deg, lon_deg=geo.lon_deg, alt_m=geo.alt_m,
+                             velocity_ned_mps=vel, eph_m=eph, epv_m=epv, fix_type=3,
+                             satellites_visible=self.config.gps_satellites, position_ned_m=pos)
+
+    def _update_battery(self, armed: bool) -> None:
+        cfg = self.config
+        if armed:
+            u = self.vehicle.rotor_commands
+            hover = self.vehicle.config.hover_thrust_fraction
+            load = (sum(u) / (4.0 * hover)) if hover > 0 else 0.0
+            current = cfg.idle_current_a + cfg.hover_current_a * load ** 1.5
+        else:
+            current = cfg.idle_current_a
+        self.battery_current_a = current
+        self._consumed_ah += current * self._dt / 3600.0
+
+    # ------------------------------------------------------------------------------------------------
+    @property
+    def imu(self) -> ImuSample:
+        """The newest IMU-side readings as a sample object."""
+        return ImuSample(time_s=self.time_s, accel_frd_mps2=np.array(self.accel),
+                         gyro_frd_radps=np.array(self.gyro), mag_frd_gauss=np.array(self.mag),
+                         pressure_hpa=self.pressure_hpa, temperature_degc=self.config.temperature_degc,
+                         pressure_altitude_m=self.pressure_altitude_m)
+
+    @property
+    def battery(self) -> BatteryState:
+        """Battery voltage (linear in charge, minus a 0.02 ohm/cell sag), current and remaining charge."""
+        cfg = self.config
+        remaining = max(0.0, 1.0 - self._consumed_ah / cfg.battery_capacity_ah)
+        cell_v = 3.5 + 0.7 * remaining - 0.02 * self.battery_current_a
+        return BatteryState(voltage_v=cfg.battery_cells * cell_v, current_a=self.battery_current_a,
+                            remaining_frac=remaining)
