@@ -1,0 +1,163 @@
+"""The bridge's constants, one frozen dataclass per concern; units in every name.
+
+Where a number copies PX4 or MAVSDK behaviour the source is named next to it, so that the next engineer
+can check it against the upstream code. docs/bridge-ekf.md explains the EKF's numbers.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from types import MappingProxyType
+
+from pymavlink.dialects.v20 import common as mavlink2
+
+# The messages the bridge needs and the rates it asks for with SET_MESSAGE_INTERVAL. The EKF predicts
+# with every HIGHRES_IMU and needs an attitude at about the same rate; the position sources are updates.
+_DEFAULT_MESSAGE_RATES_HZ: Mapping[int, float] = MappingProxyType({
+    mavlink2.MAVLINK_MSG_ID_HEARTBEAT: 1.0,
+    mavlink2.MAVLINK_MSG_ID_HIGHRES_IMU: 50.0,
+    mavlink2.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: 50.0,
+    mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED: 30.0,
+    mavlink2.MAVLINK_MSG_ID_GPS_RAW_INT: 10.0,
+    mavlink2.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: 10.0,
+    mavlink2.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: 5.0,
+})
+
+
+@dataclass(frozen=True)
+class LinkConfig:
+    """How the bridge talks MAVLink: identity, heartbeat, health limits, command retries, rates.
+
+    Identity: PX4 counts a HEARTBEAT of type ONBOARD_CONTROLLER as its companion computer only when it
+    comes from the vehicle's own system id (MavlinkReceiver::handle_message_heartbeat checks
+    `msg->sysid == mavlink_system.sysid`), and the MAVLink microservice convention gives all components
+    of one vehicle the same system id. So the bridge is system 1 (PX4's default MAV_SYS_ID), component
+    MAV_COMP_ID_ONBOARD_COMPUTER (191). Set `system_id` to the vehicle's MAV_SYS_ID if it is not 1.
+    """
+
+    system_id: int = 1
+    component_id: int = mavlink2.MAV_COMP_ID_ONBOARD_COMPUTER
+    heartbeat_period_s: float = 1.0
+    link_lost_timeout_s: float = 3.0
+    """No vehicle HEARTBEAT for this long -> link lost (MAVSDK's heartbeat timeout is 3 s)."""
+    command_timeout_s: float = 0.5
+    """Wait this long for a COMMAND_ACK before re-sending (MAVSDK's default command timeout)."""
+    command_retries: int = 3
+    """Re-sends after the first try (MAVSDK's MavlinkCommandSender retries 3 times)."""
+    command_in_progress_timeout_s: float = 3.0
+    """After a COMMAND_ACK IN_PROGRESS, wait this long for the final answer (MAVSDK waits 3 s)."""
+    timesync_period_s: float = 1.0
+    """How often a TIMESYNC request is sent (PX4's mavlink module sends one per second)."""
+    timesync_max_rtt_s: float = 0.010
+    """Round trips longer than this are not used for the offset (PX4 and MAVSDK: 10 ms)."""
+    timesync_alpha_initial: float = 0.05
+    timesync_alpha_final: float = 0.003
+    timesync_convergence_samples: int = 500
+    """PX4's Timesync filter: the gain falls from alpha_initial to alpha_final over this many samples."""
+    timesync_max_deviation_s: float = 0.1
+    timesync_max_consecutive_deviations: int = 5
+    """This many samples in a row further than max_deviation_s from the estimate -> reset (PX4)."""
+    time_jump_back_tolerance_s: float = 0.05
+    """A vehicle timestamp of one message type going back by more than this means the vehicle rebooted."""
+    message_rates_hz: Mapping[int, float] = field(default_factory=lambda: _DEFAULT_MESSAGE_RATES_HZ)
+    """Message id -> rate requested with SET_MESSAGE_INTERVAL after discovery and after every restart."""
+    max_read_bytes: int = 65535
+    """Bytes asked of the transport per read (one UDP datagram, or a chunk of a TCP/serial stream)."""
+    max_reads_per_poll: int = 512
+    """Reads per `poll()` at most, so a flood cannot hold the caller forever."""
+
+    def __post_init__(self) -> None:
+        for name in ("system_id", "component_id"):
+            value = getattr(self, name)
+            if not (isinstance(value, int) and 1 <= value <= 255):
+                raise ValueError(f"LinkConfig.{name} = {value!r}: must be a MAVLink id in 1..255")
+        for name in ("heartbeat_period_s", "link_lost_timeout_s", "command_timeout_s",
+                     "command_in_progress_timeout_s", "timesync_period_s", "timesync_max_rtt_s",
+                     "timesync_max_deviation_s", "time_jump_back_tolerance_s"):
+            value = getattr(self, name)
+            if not (isinstance(value, int | float) and value > 0.0):
+                raise ValueError(f"LinkConfig.{name} = {value!r}: must be a positive number of seconds")
+        if not (isinstance(self.command_retries, int) and self.command_retries >= 0):
+            raise ValueError(f"LinkConfig.command_retries = {self.command_retries!r}: must be a whole number >= 0")
+        for msg_id, rate in self.message_rates_hz.items():
+            if not (isinstance(rate, int | float) and rate > 0.0):
+                raise ValueError(f"LinkConfig.message_rates_hz[{msg_id}] = {rate!r}: must be a positive rate in Hz")
+
+
+EKF_SOURCES = ("local_position", "gps", "global_position")
+
+
+@dataclass(frozen=True)
+class EkfConfig:
+    """Noise, gates and health limits of the bridge's position/velocity EKF (docs/bridge-ekf.md).
+
+    Noise defaults follow PX4 EKF2's parameter defaults where EKF2 has the same quantity
+    (EKF2_ACC_NOISE, EKF2_ACC_B_NOISE, EKF2_GPS_P_NOISE, EKF2_GPS_V_NOISE, EKF2_*_GATE).
+    """
+
+    accel_noise_mps2_per_rthz: float = 0.35
+    """White acceleration noise density driving velocity (EKF2_ACC_NOISE 0.35); also covers attitude error."""
+    accel_bias_noise_mps3_per_rthz: float = 3.0e-3
+    """Random walk of the accelerometer bias (EKF2_ACC_B_NOISE 3e-3)."""
+    initial_accel_bias_sigma_mps2: float = 0.2
+    """Prior standard deviation of each accelerometer bias (EKF2_ABIAS_INIT 0.2)."""
+    initial_velocity_sigma_mps: float = 0.5
+    """Velocity prior when the filter is initialised from a position-only measurement."""
+    local_position_sigma_m: float = 0.1
+    """LOCAL_POSITION_NED carries no covariance; this is the standard deviation assumed for its position."""
+    local_velocity_sigma_mps: float = 0.1
+    gps_position_sigma_min_m: float = 0.5
+    """Lower bound on GPS position noise; a receiver's h_acc below it is raised to it (EKF2_GPS_P_NOISE)."""
+    gps_vertical_sigma_min_m: float = 0.8
+    gps_velocity_sigma_min_mps: float = 0.3
+    """Lower bound on GPS velocity noise (EKF2_GPS_V_NOISE)."""
+    global_position_sigma_m: float = 0.5
+    """GLOBAL_POSITION_INT (the vehicle's own fused estimate) carries no covariance; assumed sigma."""
+    global_velocity_sigma_mps: float = 0.2
+    gate_sigma: float = 5.0
+    """Innovation gate in standard deviations (EKF2_GPS_P_GATE = EKF2_GPS_V_GATE = 5)."""
+    max_measurement_age_s: float = 0.5
+    """A measurement older than the filter's time by more than this is stale and dropped."""
+    max_accel_hold_s: float = 0.1
+    """An IMU sample stands for at most this long around its time; beyond it the prediction assumes zero
+    acceleration (constant velocity), so a lost IMU stream cannot integrate a stale acceleration."""
+    max_time_without_position_s: float = 1.0
+    """Health: an accepted position update is needed at least this often."""
+    max_position_variance_m2: float = 4.0
+    """Health: every position variance below this (2 m standard deviation)."""
+    diverged_position_variance_m2: float = 100.0
+    """Divergence: a position variance above this (10 m standard deviation) latches `diverged`."""
+    diverged_consecutive_rejections: int = 20
+    """Divergence: this many rejected position updates in a row (about 0.5 s of LOCAL_POSITION_NED at 30 Hz
+    plus GPS at 10 Hz) latches `diverged`."""
+    sources: tuple[str, ...] = ("local_position", "gps")
+    """Measurements `TelemetryFusion` fuses: "local_position" (LOCAL_POSITION_NED), "gps" (GPS_RAW_INT),
+    "global_position" (GLOBAL_POSITION_INT). LOCAL_POSITION_NED and GLOBAL_POSITION_INT are the same
+    vehicle estimate in two frames, so fusing both would count it twice; the default takes the local one."""
+    max_innovation_records: int = 4096
+    """Innovation records kept for the logger between two `pop_innovations()` calls (oldest dropped)."""
+
+    def __post_init__(self) -> None:
+        for name in ("accel_noise_mps2_per_rthz", "accel_bias_noise_mps3_per_rthz", "initial_accel_bias_sigma_mps2",
+                     "initial_velocity_sigma_mps", "local_position_sigma_m", "local_velocity_sigma_mps",
+                     "gps_position_sigma_min_m", "gps_vertical_sigma_min_m", "gps_velocity_sigma_min_mps",
+                     "global_position_sigma_m", "global_velocity_sigma_mps", "gate_sigma", "max_measurement_age_s",
+                     "max_accel_hold_s", "max_time_without_position_s", "max_position_variance_m2",
+                     "diverged_position_variance_m2"):
+            value = getattr(self, name)
+            if not (isinstance(value, int | float) and value > 0.0):
+                raise ValueError(f"EkfConfig.{name} = {value!r}: must be a positive number")
+        if self.diverged_position_variance_m2 <= self.max_position_variance_m2:
+            raise ValueError(f"EkfConfig: diverged_position_variance_m2 ({self.diverged_position_variance_m2}) must "
+                             f"exceed max_position_variance_m2 ({self.max_position_variance_m2})")
+        unknown = [name for name in self.sources if name not in EKF_SOURCES]
+        if unknown or not self.sources:
+            raise ValueError(f"EkfConfig.sources = {self.sources!r}: use one or more of {', '.join(EKF_SOURCES)}")
+        if not (isinstance(self.diverged_consecutive_rejections, int) and self.diverged_consecutive_rejections >= 1):
+            raise ValueError(f"EkfConfig.diverged_consecutive_rejections = {self.diverged_consecutive_rejections!r}: "
+                             f"must be a whole number >= 1")
+
+
+DEFAULT_LINK_CONFIG = LinkConfig()
+DEFAULT_EKF_CONFIG = EkfConfig()

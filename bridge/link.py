@@ -1,0 +1,975 @@
+"""The bridge's MAVLink 2 link to a PX4 vehicle (the SITL, PX4 SITL or a real drone).
+
+`MavlinkLink` opens the transport with pymavlink's `mavutil.mavlink_connection` (UDP, TCP, serial) and
+does all MAVLink itself with its own common-dialect MAVLink 2 encoder and parser, so that no pymavlink
+process-wide dialect or protocol-version state is involved. It
+
+* sends the bridge's HEARTBEAT at 1 Hz as an onboard controller (type ONBOARD_CONTROLLER, autopilot
+  INVALID, system 1, component ONBOARD_COMPUTER 191: see `LinkConfig` for why);
+* discovers the autopilot (first HEARTBEAT whose autopilot is not INVALID) and records its ids;
+* asks for the message rates the bridge needs with SET_MESSAGE_INTERVAL, again after a vehicle restart;
+* runs TIMESYNC as PX4 does (offset between the vehicle's boot clock and the local monotonic clock) and
+  answers the vehicle's TIMESYNC requests;
+* watches link health (time since the last vehicle HEARTBEAT; lost after 3 s as MAVSDK);
+* detects a vehicle restart (its boot-time stamps jump back), resets the time sync, re-requests the rates
+  and reports it as a `LinkEvent`;
+* sends commands with COMMAND_ACK tracking and retries as MAVSDK does, and offboard setpoints;
+* hands every packet, both ways, to an optional tlog hook (Unix time in microseconds, raw frame).
+
+Nothing blocks except the explicit `command_long(..., wait_ack=True)` and `wait_for_autopilot()`; both
+keep the messages they receive meanwhile for the next `poll()`.
+
+Connection strings: pymavlink's forms and MAVSDK's URLs, parsed by `parse_connection_string`; the table
+is in docs/conventions.md.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import re
+import select
+import time
+from collections import deque
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from enum import Enum
+from typing import Any
+
+from pymavlink import mavutil
+from pymavlink.dialects.v20 import common as mavlink2
+
+from bridge.config import DEFAULT_LINK_CONFIG, LinkConfig
+from sim.frames import GeodeticPoint
+
+log = logging.getLogger(__name__)
+
+M = mavlink2
+MAVMessage = mavlink2.MAVLink_message
+TlogHook = Callable[[int, bytes], None]
+"""Called with (Unix time in microseconds, one raw MAVLink frame) for every packet sent and received."""
+
+# ---------------------------------------------------------------------------------------------------
+# Connection strings
+# ---------------------------------------------------------------------------------------------------
+
+
+class ConnectionStringError(ValueError):
+    """A connection string that cannot be used; the message names it and shows the accepted forms."""
+
+
+CONNECTION_FORMS = ("udpin:0.0.0.0:14540", "udpout:127.0.0.1:14580", "tcp:127.0.0.1:5760",
+                    "/dev/ttyACM0,57600", "/dev/ttyACM0:57600", "udpin://0.0.0.0:14540", "udp://:14540",
+                    "udpout://127.0.0.1:14580", "tcpout://127.0.0.1:5760", "serial:///dev/ttyACM0:57600")
+
+_KINDS = ("udpin", "udpout", "tcp", "serial")
+_MAX_BAUD = 10_000_000
+_HOST_RE = re.compile(r"^[A-Za-z0-9._-]+$")
+
+
+@dataclass(frozen=True)
+class ConnectionSpec:
+    """A parsed connection: UDP listen (`udpin`), UDP send (`udpout`), TCP client (`tcp`) or `serial`.
+
+    host/port for the network kinds; device/baud for serial.
+    """
+
+    kind: str
+    host: str | None = None
+    port: int | None = None
+    device: str | None = None
+    baud: int | None = None
+
+    @property
+    def pymavlink_device(self) -> str:
+        """The device string `mavutil.mavlink_connection` takes for this connection."""
+        if self.kind == "serial":
+            return str(self.device)
+        return f"{self.kind}:{self.host}:{self.port}"
+
+    def __str__(self) -> str:
+        if self.kind == "serial":
+            return f"serial {self.device} at {self.baud} baud"
+        return self.pymavlink_device
+
+
+def _bad(text: str, why: str) -> ConnectionStringError:
+    return ConnectionStringError(f"connection string {text!r}: {why}. Use one of: {', '.join(CONNECTION_FORMS)}")
+
+
+def _port(text: str, value: str) -> int:
+    if not value.isdigit():
+        raise _bad(text, f"port {value!r} is not a number")
+    port = int(value)
+    if not 1 <= port <= 65535:
+        raise _bad(text, f"port {port} is outside 1..65535")
+    return port
+
+
+def _host_port(text: str, rest: str, *, default_host: str | None) -> tuple[str, int]:
+    host, sep, port = rest.rpartition(":")
+    if not sep:
+        raise _bad(text, "expected HOST:PORT after the scheme")
+    if not host:
+        if default_host is None:
+            raise _bad(text, "the host is missing (only a listening UDP link may leave it out)")
+        host = default_host
+    if not _HOST_RE.match(host):
+        raise _bad(text, f"host {host!r} is not a host name or IPv4 address")
+    return host, _port(text, port)
+
+
+def _baud(text: str, value: str) -> int:
+    if not value.isdigit() or not 1 <= int(value) <= _MAX_BAUD:
+        raise _bad(text, f"baud rate {value!r} is not a whole number in 1..{_MAX_BAUD}")
+    return int(value)
+
+
+def _serial(text: str, body: str) -> ConnectionSpec:
+    # A device path contains no ':' or ',' on Linux/macOS; the baud follows the last one.
+    device, sep, baud = max(body.rpartition(","), body.rpartition(":"), key=lambda parts: len(parts[0]))
+    if not sep or not device:
+        raise _bad(text, "a serial port needs its baud rate, e.g. /dev/ttyACM0:57600")
+    return ConnectionSpec("serial", device=device, baud=_baud(text, baud))
+
+
+def parse_connection_string(text: str) -> ConnectionSpec:
+    """Parse a pymavlink connection string or a MAVSDK URL into a `ConnectionSpec`.
+
+    Accepted (docs/conventions.md): `udpin:HOST:PORT`, `udpout:HOST:PORT`, `udp:HOST:PORT` (listen, as
+    pymavlink), `tcp:HOST:PORT`, a serial device with baud `/dev/ttyACM0,57600` or `/dev/ttyACM0:57600`
+    (also `COM3,57600`); MAVSDK URLs `udpin://HOST:PORT`, `udp://HOST:PORT` (an empty host listens on all
+    interfaces: `udp://:14540`), `udpout://HOST:PORT`, `tcpout://HOST:PORT` (also `tcp://`),
+    `serial://DEVICE:BAUD` (`serial:///dev/ttyACM0:57600`). Raises `ConnectionStringError` otherwise.
+    """
+    if not isinstance(text, str):
+        raise ConnectionStringError(f"connection string {text!r}: must be text, e.g. udpin://0.0.0.0:14540")
+    s = text.strip()
+    if not s:
+        raise _bad(text, "it is empty")
+    if "://" in s:
+        scheme, _, rest = s.partition("://")
+        scheme = scheme.lower()
+        if scheme in ("udpin", "udp"):
+            return ConnectionSpec("udpin", *_host_port(text, rest, default_host="0.0.0.0"))
+        if scheme == "udpout":
+            return ConnectionSpec("udpout", *_host_port(text, rest, default_host=None))
+        if scheme in ("tcpout", "tcp"):
+            return ConnectionSpec("tcp", *_host_port(text, rest, default_host=None))
+        if scheme == "tcpin":
+            raise _bad(text, "the bridge connects as a TCP client; listening for TCP (tcpin) is not supported")
+        if scheme == "serial":
+            return _serial(text, rest)
+        raise _bad(text, f"unknown scheme {scheme!r}")
+    if s.startswith("/") or re.match(r"^COM\d+[,:]", s, re.IGNORECASE):
+        return _serial(text, s)
+    scheme, sep, rest = s.partition(":")
+    scheme = scheme.lower()
+    if not sep:
+        raise _bad(text, "no scheme (udpin:, udpout:, tcp:) and not a serial device path")
+    if scheme in ("udpin", "udp"):
+        return ConnectionSpec("udpin", *_host_port(text, rest, default_host=None))
+    if scheme == "udpout":
+        return ConnectionSpec("udpout", *_host_port(text, rest, default_host=None))
+    if scheme == "tcp":
+        return ConnectionSpec("tcp", *_host_port(text, rest, default_host=None))
+    if scheme == "serial":
+        return _serial(text, rest)
+    raise _bad(text, f"unknown scheme {scheme!r}")
+
+
+# ---------------------------------------------------------------------------------------------------
+# PX4 modes
+# ---------------------------------------------------------------------------------------------------
+
+# src/modules/commander/px4_custom_mode.h
+PX4_MAIN_MODES: dict[int, str] = {1: "MANUAL", 2: "ALTCTL", 3: "POSCTL", 4: "AUTO", 5: "ACRO", 6: "OFFBOARD",
+                                  7: "STABILIZED", 8: "RATTITUDE", 10: "TERMINATION"}
+PX4_AUTO_SUB_MODES: dict[int, str] = {1: "READY", 2: "TAKEOFF", 3: "LOITER", 4: "MISSION", 5: "RTL", 6: "LAND",
+                                      8: "FOLLOW_TARGET", 9: "PRECLAND", 10: "VTOL_TAKEOFF"}
+PX4_POSCTL_SUB_MODES: dict[int, str] = {0: "POSCTL", 1: "ORBIT", 2: "SLOW"}
+PX4_MAIN_AUTO = 4
+PX4_MAIN_POSCTL = 3
+PX4_MAIN_OFFBOARD = 6
+PX4_SUB_AUTO_TAKEOFF = 2
+PX4_SUB_AUTO_LOITER = 3
+PX4_SUB_AUTO_LAND = 6
+
+
+def px4_custom_mode(main_mode: int, sub_mode: int = 0) -> int:
+    """HEARTBEAT.custom_mode of a PX4 main/sub mode (main in bits 16-23, sub in bits 24-31)."""
+    return ((int(main_mode) & 0xFF) << 16) | ((int(sub_mode) & 0xFF) << 24)
+
+
+def px4_mode_parts(custom_mode: int) -> tuple[int, int]:
+    """(main, sub) of a PX4 HEARTBEAT.custom_mode."""
+    return (int(custom_mode) >> 16) & 0xFF, (int(custom_mode) >> 24) & 0xFF
+
+
+def px4_mode_name(custom_mode: int) -> str:
+    """Readable PX4 mode: "OFFBOARD", "AUTO.LOITER", "POSCTL", or "UNKNOWN(main=.., sub=..)"."""
+    main, sub = px4_mode_parts(custom_mode)
+    name = PX4_MAIN_MODES.get(main)
+    if name is None:
+        return f"UNKNOWN(main={main}, sub={sub})"
+    if main == PX4_MAIN_AUTO:
+        return f"AUTO.{PX4_AUTO_SUB_MODES.get(sub, f'UNKNOWN({sub})')}"
+    if main == PX4_MAIN_POSCTL and sub != 0:
+        return f"POSCTL.{PX4_POSCTL_SUB_MODES.get(sub, f'UNKNOWN({sub})')}"
+    return name
+
+
+# ---------------------------------------------------------------------------------------------------
+# Time
+# ---------------------------------------------------------------------------------------------------
+
+# Messages that carry the vehicle's boot time, and the field and its unit.
+_TIME_FIELDS: dict[int, tuple[str, float]] = {
+    M.MAVLINK_MSG_ID_HIGHRES_IMU: ("time_usec", 1e-6),
+    M.MAVLINK_MSG_ID_GPS_RAW_INT: ("time_usec", 1e-6),
+    M.MAVLINK_MSG_ID_ATTITUDE: ("time_boot_ms", 1e-3),
+    M.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: ("time_boot_ms", 1e-3),
+    M.MAVLINK_MSG_ID_LOCAL_POSITION_NED: ("time_boot_ms", 1e-3),
+    M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: ("time_boot_ms", 1e-3),
+    M.MAVLINK_MSG_ID_SYSTEM_TIME: ("time_boot_ms", 1e-3),
+}
+# A time_usec above this is Unix time, not boot time (MAVLink allows both): 2001-09-09 in microseconds.
+_UNIX_TIME_USEC_MIN = 1_000_000_000_000_000
+
+
+def message_vehicle_time_s(msg: MAVMessage) -> float | None:
+    """The vehicle's boot time (seconds) a message is stamped with, or None if it carries none."""
+    spec = _TIME_FIELDS.get(msg.get_msgId())
+    if spec is None:
+        return None
+    name, scale = spec
+    raw = int(getattr(msg, name))
+    if scale == 1e-6 and raw >= _UNIX_TIME_USEC_MIN:
+        return None
+    return raw * scale
+
+
+class TimeSync:
+    """PX4's TIMESYNC offset estimator (src/modules/mavlink/mavlink_timesync / lib/timesync).
+
+    offset_s = vehicle boot time - local monotonic time, from request/answer round trips: a request
+    leaves at local t0 (its ts1), the vehicle stamps tc1 on receipt, the answer arrives at local t3;
+    sample = tc1 - (t0 + t3) / 2, used only if the round trip t3 - t0 is short. The first sample sets
+    the estimate; later ones go through an exponential filter whose gain falls from alpha_initial to
+    alpha_final; a run of samples far from the estimate resets it (the vehicle's clock jumped).
+
+    In the SITL's fast or lockstep mode the vehicle's clock is simulated time, which does not run at
+    the local clock's rate: there the offset is not constant and the message stamps are the clock to use.
+    """
+
+    def __init__(self, config: LinkConfig = DEFAULT_LINK_CONFIG) -> None:
+        self.config = config
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the estimate (after a vehicle restart)."""
+        self.offset_s: float | None = None
+        self.last_rtt_s: float | None = None
+        self.samples = 0
+        self.rejected_rtt = 0
+        self._high_deviation_count = 0
+
+    @property
+    def synced(self) -> bool:
+        """Whether an offset estimate exists."""
+        return self.offset_s is not None
+
+    def add_round_trip(self, sent_local_s: float, vehicle_s: float, received_local_s: float) -> bool:
+        """Add one TIMESYNC round trip; returns True when the sample was used."""
+        rtt = received_local_s - sent_local_s
+        self.last_rtt_s = rtt
+        cfg = self.config
+        if not (0.0 <= rtt < cfg.timesync_max_rtt_s):
+            self.rejected_rtt += 1
+            return False
+        sample = vehicle_s - 0.5 * (sent_local_s + received_local_s)
+        if self.offset_s is None:
+            self.offset_s = sample
+            self.samples = 1
+            return True
+        if abs(sample - self.offset_s) > cfg.timesync_max_deviation_s:
+            self._high_deviation_count += 1
+            if self._high_deviation_count > cfg.timesync_max_consecutive_deviations:
+                log.warning("TIMESYNC: %d samples in a row off by more than %.3f s: resetting the estimate",
+                            self._high_deviation_count, cfg.timesync_max_deviation_s)
+                self.reset()
+                self.offset_s = sample
+                self.samples = 1
+                return True
+            return False
+        progress = min(1.0, self.samples / cfg.timesync_convergence_samples)
+        p = 1.0 if progress >= 1.0 else 1.0 - math.exp(0.5 * (1.0 - 1.0 / (1.0 - progress)))
+        alpha = p * cfg.timesync_alpha_final + (1.0 - p) * cfg.timesync_alpha_initial
+        self.offset_s = alpha * sample + (1.0 - alpha) * self.offset_s
+        self.samples += 1
+        self._high_deviation_count = 0
+        return True
+
+    def vehicle_time_s(self, local_s: float) -> float | None:
+        """The vehicle's boot time at a local monotonic time, or None before the first sample."""
+        return None if self.offset_s is None else local_s + self.offset_s
+
+
+class RestartDetector:
+    """Detects a vehicle restart from its boot-time stamps going back, per message type.
+
+    Different message types are stamped at slightly different moments, so each type is compared only
+    with itself; a step back larger than the tolerance means the vehicle's clock restarted.
+    """
+
+    def __init__(self, tolerance_s: float) -> None:
+        self.tolerance_s = tolerance_s
+        self._last_s: dict[int, float] = {}
+
+    def reset(self) -> None:
+        """Forget all stamps."""
+        self._last_s.clear()
+
+    def observe(self, msg_id: int, vehicle_time_s: float) -> bool:
+        """Record a stamp; True when it went back by more than the tolerance (a restart)."""
+        last = self._last_s.get(msg_id)
+        if last is not None and vehicle_time_s < last - self.tolerance_s:
+            self._last_s = {msg_id: vehicle_time_s}
+            return True
+        if last is None or vehicle_time_s > last:
+            self._last_s[msg_id] = vehicle_time_s
+        return False
+
+
+# ---------------------------------------------------------------------------------------------------
+# Commands
+# ---------------------------------------------------------------------------------------------------
+
+
+@dataclass
+class PendingCommand:
+    """A COMMAND_LONG in flight or finished; `done` once acknowledged or out of retries.
+
+    result: the MAV_RESULT of the final COMMAND_ACK, None if none came (`timed_out`).
+    """
+
+    command: int
+    params: tuple[float, float, float, float, float, float, float]
+    target_system: int
+    target_component: int
+    attempts: int = 0
+    sent_local_s: float = -math.inf
+    deadline_local_s: float = math.inf
+    result: int | None = None
+    progress: int | None = None
+    done: bool = False
+    timed_out: bool = False
+    on_done: Callable[[PendingCommand], None] | None = None
+
+    @property
+    def accepted(self) -> bool:
+        """Whether the vehicle answered MAV_RESULT_ACCEPTED."""
+        return self.result == M.MAV_RESULT_ACCEPTED
+
+    @property
+    def result_name(self) -> str:
+        """MAV_RESULT's name, or "TIMEOUT" / "PENDING"."""
+        if self.result is not None:
+            entry = M.enums["MAV_RESULT"].get(self.result)
+            return entry.name if entry is not None else str(self.result)
+        return "TIMEOUT" if self.timed_out else "PENDING"
+
+    def __str__(self) -> str:
+        entry = M.enums["MAV_CMD"].get(self.command)
+        name = entry.name if entry is not None else str(self.command)
+        return f"{name}: {self.result_name} after {self.attempts} attempt(s)"
+
+
+class CommandError(RuntimeError):
+    """A command that cannot be sent (no autopilot yet) or invalid arguments for a setpoint."""
+
+
+# SET_POSITION_TARGET_LOCAL_NED type_mask bits (POSITION_TARGET_TYPEMASK).
+_IGNORE_POSITION = 0b111
+_IGNORE_VELOCITY = 0b111 << 3
+_IGNORE_ACCELERATION = 0b111 << 6
+_IGNORE_YAW = 1 << 10
+_IGNORE_YAW_RATE = 1 << 11
+VELOCITY_YAW_TYPE_MASK = _IGNORE_POSITION | _IGNORE_ACCELERATION | _IGNORE_YAW_RATE  # 2503
+VELOCITY_YAW_RATE_TYPE_MASK = _IGNORE_POSITION | _IGNORE_ACCELERATION | _IGNORE_YAW  # 1479
+POSITION_YAW_TYPE_MASK = _IGNORE_VELOCITY | _IGNORE_ACCELERATION | _IGNORE_YAW_RATE  # 2552
+POSITION_YAW_RATE_TYPE_MASK = _IGNORE_VELOCITY | _IGNORE_ACCELERATION | _IGNORE_YAW  # 1528
+
+_NAN7 = (math.nan,) * 7
+
+
+# ---------------------------------------------------------------------------------------------------
+# The link
+# ---------------------------------------------------------------------------------------------------
+
+
+class LinkEventKind(Enum):
+    """What `MavlinkLink.pop_events()` reports."""
+
+    AUTOPILOT_DISCOVERED = "autopilot_discovered"
+    LINK_LOST = "link_lost"
+    LINK_REGAINED = "link_regained"
+    VEHICLE_RESTARTED = "vehicle_restarted"
+
+
+@dataclass(frozen=True)
+class LinkEvent:
+    """A change of the link's state, at a local monotonic time, with a readable detail."""
+
+    kind: LinkEventKind
+    local_time_s: float
+    detail: str
+
+
+@dataclass(frozen=True)
+class AutopilotInfo:
+    """The discovered autopilot: its MAVLink ids and what its HEARTBEAT says it is."""
+
+    system_id: int
+    component_id: int
+    mav_type: int
+    autopilot: int
+
+
+@dataclass
+class LinkCounters:
+    """What the link received and sent."""
+
+    rx_messages: int = 0
+    rx_bad_data: int = 0
+    rx_unknown: int = 0
+    tx_messages: int = 0
+    tx_errors: int = 0
+    heartbeats_sent: int = 0
+    timesync_requests_sent: int = 0
+    restarts: int = 0
+
+
+@dataclass
+class VehicleStatus:
+    """The vehicle's status as its messages last said (None until the message arrives)."""
+
+    base_mode: int | None = None
+    custom_mode: int | None = None
+    system_status: int | None = None
+    landed_state: int | None = None
+    home: GeodeticPoint | None = None
+    latest_vehicle_time_s: float | None = None
+    """The newest boot-time stamp of any vehicle message."""
+
+    @property
+    def armed(self) -> bool:
+        """Whether the last HEARTBEAT had the safety-armed flag."""
+        return self.base_mode is not None and bool(self.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED)
+
+    @property
+    def mode_name(self) -> str:
+        """PX4 mode of the last HEARTBEAT ("UNKNOWN" before one arrived)."""
+        return "UNKNOWN" if self.custom_mode is None else px4_mode_name(self.custom_mode)
+
+
+class MavlinkLink:
+    """A MAVLink 2 link to a PX4 vehicle; see the module docstring.
+
+    connection: a connection string (`parse_connection_string`) or a `ConnectionSpec`.
+    tlog: called with (Unix time in microseconds, raw frame) for every packet both ways.
+    clock: the local monotonic clock (seconds); injectable for tests.
+    Call `poll()` often (it also sends the heartbeat, TIMESYNC and command retries); `close()` at the end.
+    Not thread-safe: one thread owns the link (the bridge's loop is single-threaded).
+    """
+
+    def __init__(self, connection: str | ConnectionSpec, config: LinkConfig = DEFAULT_LINK_CONFIG, *,
+                 tlog: TlogHook | None = None, clock: Callable[[], float] = time.monotonic) -> None:
+        self.spec = connection if isinstance(connection, ConnectionSpec) else parse_connection_string(connection)
+        self.config = config
+        self._tlog = tlog
+        self._clock = clock
+        self._conn = self._open(self.spec)
+        # Our own encoder and parser: MAVLink 2, common dialect, independent of mavutil's global dialect.
+        self._mav = mavlink2.MAVLink(self._conn, config.system_id, config.component_id)
+        self._parser = mavlink2.MAVLink(None, 0, 0)
+        self._parser.robust_parsing = True
+        self.counters = LinkCounters()
+        self.status = VehicleStatus()
+        self.timesync = TimeSync(config)
+        self._restart = RestartDetector(config.time_jump_back_tolerance_s)
+        self.autopilot: AutopilotInfo | None = None
+        self.rate_requests: dict[int, PendingCommand] = {}
+        self._commands: list[PendingCommand] = []
+        self._backlog: deque[MAVMessage] = deque()
+        self._events: list[LinkEvent] = []
+        self._timesync_sent: deque[int] = deque(maxlen=16)  # ts1 (local ns) of our recent requests
+        self._last_heartbeat_sent_s = -math.inf
+        self._last_timesync_sent_s = -math.inf
+        self._last_vehicle_heartbeat_s: float | None = None
+        self._lost = False
+        self._closed = False
+
+    # -- transport -----------------------------------------------------------------------------------
+
+    def _open(self, spec: ConnectionSpec) -> Any:
+        cfg = self.config
+        try:
+            if spec.kind == "serial":
+                return mavutil.mavlink_connection(spec.pymavlink_device, baud=spec.baud,
+                                                  source_system=cfg.system_id, source_component=cfg.component_id,
+                                                  autoreconnect=True)
+            return mavutil.mavlink_connection(spec.pymavlink_device, source_system=cfg.system_id,
+                                              source_component=cfg.component_id,
+                                              autoreconnect=spec.kind == "tcp", reconnect_delay=0.2)
+        except OSError as exc:
+            raise OSError(exc.errno, f"cannot open MAVLink connection {spec}: {exc.strerror or exc}. "
+                                     f"Check that the port is free (udpin) or the peer is up (tcp/udpout) and "
+                                     f"the device exists (serial)") from None
+
+    def _fileno(self) -> int | None:
+        port = getattr(self._conn, "port", None)
+        try:
+            return port.fileno() if port is not None else self._conn.fd
+        except (OSError, ValueError, AttributeError):
+            return None
+
+    def close(self) -> None:
+        """Close the transport."""
+        if not self._closed:
+            self._closed = True
+            self._conn.close()
+
+    def __enter__(self) -> MavlinkLink:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    @property
+    def local_port(self) -> int | None:
+        """The local UDP/TCP port the transport uses (None for serial)."""
+        port = getattr(self._conn, "port", None)
+        try:
+            return int(port.getsockname()[1])
+        except (OSError, AttributeError, TypeError, IndexError):
+            return None
+
+    # -- sending -------------------------------------------------------------------------------------
+
+    def send(self, msg: MAVMessage) -> None:
+        """Send one message built with `encoder` (e.g. `link.encoder.ping_encode(...)`)."""
+        buf = msg.pack(self._mav)
+        self._mav.seq = (self._mav.seq + 1) % 256
+        try:
+            self._conn.write(buf)
+        except OSError as exc:  # pymavlink's UDP transport swallows its own errors; TCP and serial raise
+            self.counters.tx_errors += 1
+            log.warning("MAVLink send of %s on %s failed: %s", msg.get_type(), self.spec, exc)
+            return
+        self.counters.tx_messages += 1
+        if self._tlog is not None:
+            self._tlog(time.time_ns() // 1000, bytes(buf))
+
+    @property
+    def encoder(self) -> mavlink2.MAVLink:
+        """The pymavlink object that builds this link's messages."""
+        return self._mav
+
+    def _send_heartbeat(self) -> None:
+        self.send(self._mav.heartbeat_encode(M.MAV_TYPE_ONBOARD_CONTROLLER, M.MAV_AUTOPILOT_INVALID, 0, 0,
+                                             M.MAV_STATE_ACTIVE))
+        self.counters.heartbeats_sent += 1
+
+    def _send_timesync_request(self, now_s: float) -> None:
+        ts1 = round(now_s * 1e9)
+        self._timesync_sent.append(ts1)
+        self.send(self._mav.timesync_encode(0, ts1))
+        self.counters.timesync_requests_sent += 1
+
+    # -- receiving -----------------------------------------------------------------------------------
+
+    def poll(self, timeout_s: float = 0.0) -> list[MAVMessage]:
+        """Messages received within `timeout_s` (returns as soon as some arrive; 0 = do not wait).
+
+        Also sends the heartbeat and TIMESYNC when due, re-sends unacknowledged commands and updates
+        link health. Every message is returned, the vehicle's and any other system's.
+        """
+        if self._closed:
+            raise RuntimeError("poll() on a closed MavlinkLink")
+        out = list(self._backlog)
+        self._backlog.clear()
+        self._service(self._clock())
+        wait_s = 0.0 if out else max(0.0, float(timeout_s))
+        out.extend(self._read(wait_s))
+        self._service(self._clock())
+        return out
+
+    def _read(self, wait_s: float) -> list[MAVMessage]:
+        out: list[MAVMessage] = []
+        deadline = self._clock() + wait_s
+        reads = 0
+        while reads < self.config.max_reads_per_poll:
+            fd = self._fileno()
+            remaining = max(0.0, deadline - self._clock()) if not out else 0.0
+            if fd is not None:
+                # Wake for the next heartbeat too, so a long wait does not starve it.
+                remaining = min(remaining, max(0.0, self._next_service_s() - self._clock()))
+                try:
+                    readable, _, _ = select.select([fd], [], [], remaining)
+                except (OSError, ValueError):
+                    readable = []
+                if not readable:
+                    if out or self._clock() >= deadline:
+                        break
+                    self._service(self._clock())
+                    continue
+            data = self._conn.recv(self.config.max_read_bytes)
+            reads += 1
+            if not data:
+                if fd is None and not out and self._clock() < deadline:
+                    time.sleep(min(0.001, wait_s))
+                    continue
+                break
+            out.extend(self._parse(bytes(data) if not isinstance(data, bytes) else data))
+        return out
+
+    def _parse(self, data: bytes) -> list[MAVMessage]:
+        msgs = self._parser.parse_buffer(data) or []
+        now = self._clock()
+        good = []
+        for msg in msgs:
+            if msg.get_msgId() == M.MAVLINK_MSG_ID_BAD_DATA:
+                self.counters.rx_bad_data += 1
+                continue
+            if isinstance(msg, mavlink2.MAVLink_unknown):
+                self.counters.rx_unknown += 1
+                continue
+            self.counters.rx_messages += 1
+            if self._tlog is not None:
+                self._tlog(time.time_ns() // 1000, bytes(msg.get_msgbuf()))
+            self._handle(msg, now)
+            good.append(msg)
+        return good
+
+    def _from_autopilot(self, msg: MAVMessage) -> bool:
+        ap = self.autopilot
+        return ap is not None and msg.get_srcSystem() == ap.system_id and msg.get_srcComponent() == ap.component_id
+
+    def _handle(self, msg: MAVMessage, now_s: float) -> None:
+        msg_id = msg.get_msgId()
+        if msg_id == M.MAVLINK_MSG_ID_HEARTBEAT:
+            self._on_heartbeat(msg, now_s)
+            return
+        if not self._from_autopilot(msg):
+            return
+        stamp = message_vehicle_time_s(msg)
+        if stamp is not None:
+            if self._restart.observe(msg_id, stamp):
+                previous = self.status.latest_vehicle_time_s
+                self._on_restart(now_s, f"{msg.get_type()} time went back from {previous:.3f} s to {stamp:.3f} s")
+            if self.status.latest_vehicle_time_s is None or stamp > self.status.latest_vehicle_time_s:
+                self.status.latest_vehicle_time_s = stamp
+        if msg_id == M.MAVLINK_MSG_ID_COMMAND_ACK:
+            self._on_command_ack(msg, now_s)
+        elif msg_id == M.MAVLINK_MSG_ID_TIMESYNC:
+            self._on_timesync(msg, now_s)
+        elif msg_id == M.MAVLINK_MSG_ID_EXTENDED_SYS_STATE:
+            self.status.landed_state = int(msg.landed_state)
+        elif msg_id == M.MAVLINK_MSG_ID_HOME_POSITION:
+            self.status.home = GeodeticPoint(msg.latitude * 1e-7, msg.longitude * 1e-7, msg.altitude * 1e-3)
+
+    def _on_heartbeat(self, msg: MAVMessage, now_s: float) -> None:
+        if self.autopilot is None:
+            if int(msg.autopilot) == M.MAV_AUTOPILOT_INVALID or int(msg.type) == M.MAV_TYPE_GCS:
+                return
+            self.autopilot = AutopilotInfo(msg.get_srcSystem(), msg.get_srcComponent(), int(msg.type),
+                                           int(msg.autopilot))
+            self._emit(LinkEventKind.AUTOPILOT_DISCOVERED, now_s,
+                       f"autopilot system {self.autopilot.system_id} component {self.autopilot.component_id} "
+                       f"(MAV_TYPE {self.autopilot.mav_type}, MAV_AUTOPILOT {self.autopilot.autopilot})")
+            self._request_streams()
+        elif not self._from_autopilot(msg):
+            return
+        self.status.base_mode = int(msg.base_mode)
+        self.status.custom_mode = int(msg.custom_mode)
+        self.status.system_status = int(msg.system_status)
+        self._last_vehicle_heartbeat_s = now_s
+        if self._lost:
+            self._lost = False
+            self._emit(LinkEventKind.LINK_REGAINED, now_s, "vehicle HEARTBEAT received again")
+            self._request_streams()
+
+    def _on_timesync(self, msg: MAVMessage, now_s: float) -> None:
+        tc1, ts1 = int(msg.tc1), int(msg.ts1)
+        if tc1 == 0:
+            # The vehicle asks for our clock (PX4 estimates its offset to us this way; the SITL's
+            # lockstep reads it as "the bridge has seen this time").
+            self.send(self._mav.timesync_encode(round(now_s * 1e9), ts1))
+        elif ts1 in self._timesync_sent:
+            self.timesync.add_round_trip(ts1 * 1e-9, tc1 * 1e-9, now_s)
+
+    def _on_restart(self, now_s: float, detail: str) -> None:
+        self.counters.restarts += 1
+        self.timesync.reset()
+        self._timesync_sent.clear()
+        self.status.latest_vehicle_time_s = None
+        self.status.home = None
+        self._emit(LinkEventKind.VEHICLE_RESTARTED, now_s, detail)
+        self._request_streams()
+
+    def _emit(self, kind: LinkEventKind, now_s: float, detail: str) -> None:
+        log.info("MAVLink link: %s: %s", kind.value, detail)
+        self._events.append(LinkEvent(kind, now_s, detail))
+
+    def pop_events(self) -> list[LinkEvent]:
+        """Link events since the last call (discovery, lost, regained, restarted), oldest first."""
+        events, self._events = self._events, []
+        return events
+
+    # -- periodic work -------------------------------------------------------------------------------
+
+    def _next_service_s(self) -> float:
+        t = self._last_heartbeat_sent_s + self.config.heartbeat_period_s
+        for cmd in self._commands:
+            t = min(t, cmd.deadline_local_s)
+        return t
+
+    def _service(self, now_s: float) -> None:
+        cfg = self.config
+        if now_s - self._last_heartbeat_sent_s >= cfg.heartbeat_period_s:
+            self._last_heartbeat_sent_s = now_s
+            self._send_heartbeat()
+        if self.autopilot is not None and now_s - self._last_timesync_sent_s >= cfg.timesync_period_s:
+            self._last_timesync_sent_s = now_s
+            self._send_timesync_request(now_s)
+        if self._last_vehicle_heartbeat_s is not None and not self._lost \
+                and now_s - self._last_vehicle_heartbeat_s > cfg.link_lost_timeout_s:
+            self._lost = True
+            self._emit(LinkEventKind.LINK_LOST, now_s,
+                       f"no vehicle HEARTBEAT for {now_s - self._last_vehicle_heartbeat_s:.1f} s")
+        self._service_commands(now_s)
+
+    # -- health --------------------------------------------------------------------------------------
+
+    def time_since_heartbeat_s(self) -> float:
+        """Seconds since the last HEARTBEAT of the autopilot (inf before the first)."""
+        if self._last_vehicle_heartbeat_s is None:
+            return math.inf
+        return self._clock() - self._last_vehicle_heartbeat_s
+
+    @property
+    def link_lost(self) -> bool:
+        """Whether the vehicle's HEARTBEAT has been missing for longer than `link_lost_timeout_s`.
+
+        True before the first vehicle HEARTBEAT too: no link is a lost link for flight code.
+        """
+        return self._lost or self.time_since_heartbeat_s() > self.config.link_lost_timeout_s
+
+    @property
+    def connected(self) -> bool:
+        """An autopilot was discovered and its heartbeat is current."""
+        return self.autopilot is not None and not self.link_lost
+
+    def vehicle_time_now_s(self) -> float | None:
+        """The vehicle's boot time now, from TIMESYNC (None before the first sample)."""
+        return self.timesync.vehicle_time_s(self._clock())
+
+    def wait_for_autopilot(self, timeout_s: float) -> AutopilotInfo:
+        """Poll until an autopilot is discovered; raises TimeoutError naming the connection otherwise."""
+        deadline = self._clock() + timeout_s
+        while self.autopilot is None:
+            remaining = deadline - self._clock()
+            if remaining <= 0.0:
+                raise TimeoutError(f"no autopilot HEARTBEAT on {self.spec} within {timeout_s:g} s: is the vehicle "
+                                   f"(SITL) running and sending to this address and port?")
+            self._backlog.extend(self.poll(min(remaining, 0.1)))
+        return self.autopilot
+
+    # -- commands ------------------------------------------------------------------------------------
+
+    def _target(self) -> tuple[int, int]:
+        if self.autopilot is None:
+            raise CommandError(f"no autopilot discovered on {self.spec} yet; call wait_for_autopilot() first")
+        return self.autopilot.system_id, self.autopilot.component_id
+
+    def _request_streams(self) -> None:
+        # A request not sent yet is superseded by the new one (a restart right after a regained link).
+        superseded = {M.MAV_CMD_SET_MESSAGE_INTERVAL, M.MAV_CMD_REQUEST_MESSAGE}
+        self._commands = [c for c in self._commands if c.attempts > 0 or c.command not in superseded]
+        for msg_id, rate_hz in self.config.message_rates_hz.items():
+            interval_us = round(1e6 / rate_hz)
+            self.rate_requests[msg_id] = self.command_long(M.MAV_CMD_SET_MESSAGE_INTERVAL,
+                                                           (msg_id, interval_us), wait_ack=False)
+        self.command_long(M.MAV_CMD_REQUEST_MESSAGE, (M.MAVLINK_MSG_ID_HOME_POSITION,), wait_ack=False)
+
+    def command_long(self, command: int, params: Sequence[float] = (), *, wait_ack: bool = True,
+                     timeout_s: float | None = None) -> PendingCommand:
+        """Send a COMMAND_LONG to the autopilot and track its COMMAND_ACK, re-sending as MAVSDK does.
+
+        params: up to seven parameters (missing ones are 0). With wait_ack the call polls until the ack
+        or the retries are used up (or `timeout_s` passes); otherwise it returns at once and the
+        `PendingCommand` completes during later `poll()` calls. One command per MAV_CMD id is in flight
+        at a time (an ack names only the command id); others of the same id wait their turn.
+        """
+        values = tuple(float(p) for p in params)
+        if len(values) > 7:
+            raise CommandError(f"COMMAND_LONG {command}: at most 7 parameters, got {len(values)}")
+        values = values + (0.0,) * (7 - len(values))
+        system, component = self._target()
+        cmd = PendingCommand(int(command), values, system, component)  # type: ignore[arg-type]
+        self._commands.append(cmd)
+        self._service_commands(self._clock())
+        if wait_ack:
+            limit = timeout_s if timeout_s is not None else \
+                (self.config.command_retries + 1) * self.config.command_timeout_s + \
+                self.config.command_in_progress_timeout_s
+            deadline = self._clock() + limit
+            while not cmd.done and self._clock() < deadline:
+                self._backlog.extend(self.poll(min(0.02, max(0.0, deadline - self._clock()))))
+            if not cmd.done:
+                cmd.done = cmd.timed_out = True
+                if cmd in self._commands:
+                    self._commands.remove(cmd)
+        return cmd
+
+    def _service_commands(self, now_s: float) -> None:
+        in_flight = {c.command for c in self._commands if c.attempts > 0}
+        for cmd in list(self._commands):
+            if cmd.attempts == 0:
+                if cmd.command in in_flight:
+                    continue
+                in_flight.add(cmd.command)
+                self._send_command(cmd, now_s)
+            elif now_s >= cmd.deadline_local_s:
+                if cmd.progress is None and cmd.attempts <= self.config.command_retries:
+                    self._send_command(cmd, now_s)
+                else:
+                    self._finish(cmd, timed_out=True)
+
+    def _send_command(self, cmd: PendingCommand, now_s: float) -> None:
+        # `confirmation` counts re-sends, so the vehicle can tell a retry from a new command.
+        self.send(self._mav.command_long_encode(cmd.target_system, cmd.target_component, cmd.command,
+                                                cmd.attempts & 0xFF, *cmd.params))
+        cmd.attempts += 1
+        cmd.sent_local_s = now_s
+        cmd.deadline_local_s = now_s + self.config.command_timeout_s
+
+    def _finish(self, cmd: PendingCommand, *, timed_out: bool = False) -> None:
+        cmd.done = True
+        cmd.timed_out = timed_out
+        if cmd in self._commands:
+            self._commands.remove(cmd)
+        if timed_out:
+            log.warning("MAVLink command %s", cmd)
+        if cmd.on_done is not None:
+            cmd.on_done(cmd)
+
+    def _on_command_ack(self, msg: MAVMessage, now_s: float) -> None:
+        target_system = int(getattr(msg, "target_system", 0))
+        target_component = int(getattr(msg, "target_component", 0))
+        if target_system not in (0, self.config.system_id) or target_component not in (0, self.config.component_id):
+            return  # an answer to another client's command
+        for cmd in self._commands:
+            if cmd.command == int(msg.command) and cmd.attempts > 0:
+                if int(msg.result) == M.MAV_RESULT_IN_PROGRESS:
+                    cmd.progress = int(msg.progress)
+                    cmd.deadline_local_s = now_s + self.config.command_in_progress_timeout_s
+                else:
+                    cmd.result = int(msg.result)
+                    self._finish(cmd)
+                    self._service_commands(now_s)  # the next command of this id goes out at once
+                return
+
+    def set_mode_px4(self, main_mode: int, sub_mode: int = 0, *, wait_ack: bool = True) -> PendingCommand:
+        """Switch PX4's mode with DO_SET_MODE (base mode: custom-mode flag; main, sub as px4_custom_mode.h)."""
+        return self.command_long(M.MAV_CMD_DO_SET_MODE, (M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, main_mode, sub_mode),
+                                 wait_ack=wait_ack)
+
+    def arm(self, *, wait_ack: bool = True) -> PendingCommand:
+        """Arm (COMPONENT_ARM_DISARM, param1 = 1)."""
+        return self.command_long(M.MAV_CMD_COMPONENT_ARM_DISARM, (1.0,), wait_ack=wait_ack)
+
+    def disarm(self, *, wait_ack: bool = True) -> PendingCommand:
+        """Disarm (COMPONENT_ARM_DISARM, param1 = 0); PX4 refuses it in flight."""
+        return self.command_long(M.MAV_CMD_COMPONENT_ARM_DISARM, (0.0,), wait_ack=wait_ack)
+
+    def takeoff(self, altitude_above_home_m: float | None = None, *, wait_ack: bool = True) -> PendingCommand:
+        """NAV_TAKEOFF. None climbs to PX4's MIS_TAKEOFF_ALT; otherwise the AMSL altitude home + this.
+
+        PX4 reads param7 as AMSL, so a given altitude needs the home from HOME_POSITION.
+        """
+        params = list(_NAN7)
+        if altitude_above_home_m is not None:
+            if not math.isfinite(altitude_above_home_m):
+                raise CommandError(f"takeoff altitude {altitude_above_home_m!r} must be a finite number of metres")
+            if self.status.home is None:
+                raise CommandError("takeoff to an altitude needs the vehicle's HOME_POSITION, which has not arrived; "
+                                   "wait for it or take off with altitude None (MIS_TAKEOFF_ALT)")
+            params[6] = self.status.home.alt_m + float(altitude_above_home_m)
+        return self.command_long(M.MAV_CMD_NAV_TAKEOFF, params, wait_ack=wait_ack)
+
+    def land(self, *, wait_ack: bool = True) -> PendingCommand:
+        """NAV_LAND where the vehicle is (position parameters NaN, as MAVSDK sends them)."""
+        return self.command_long(M.MAV_CMD_NAV_LAND, (0.0, 0.0, 0.0, *_NAN7[:4]), wait_ack=wait_ack)
+
+    def hold(self, *, wait_ack: bool = True) -> PendingCommand:
+        """Hold position: PX4's AUTO.LOITER via DO_SET_MODE (what MAVSDK's hold() sends)."""
+        return self.set_mode_px4(PX4_MAIN_AUTO, PX4_SUB_AUTO_LOITER, wait_ack=wait_ack)
+
+    def start_offboard(self, *, wait_ack: bool = True) -> PendingCommand:
+        """Enter OFFBOARD; PX4 needs a setpoint younger than COM_OF_LOSS_T first."""
+        return self.set_mode_px4(PX4_MAIN_OFFBOARD, 0, wait_ack=wait_ack)
+
+    # -- setpoints -----------------------------------------------------------------------------------
+
+    def _setpoint_time_ms(self, time_boot_ms: int | None) -> int:
+        if time_boot_ms is not None:
+            return int(time_boot_ms) & 0xFFFFFFFF
+        # Stamp with the vehicle's clock as last seen: PX4 ignores it, the SITL's lockstep reads it.
+        latest = self.status.latest_vehicle_time_s
+        return 0 if latest is None else round(latest * 1000.0) & 0xFFFFFFFF
+
+    def send_velocity_setpoint_ned(self, vx_mps: float, vy_mps: float, vz_mps: float, *,
+                                   yaw_rad: float | None = None, yaw_rate_radps: float | None = None,
+                                   time_boot_ms: int | None = None) -> None:
+        """SET_POSITION_TARGET_LOCAL_NED, frame LOCAL_NED: velocity (m/s) and either yaw or yaw rate.
+
+        Raises CommandError (and sends nothing) for a non-finite value or when not exactly one of yaw_rad
+        and yaw_rate_radps is given: flight code must never put NaN on the wire.
+        """
+        values = (vx_mps, vy_mps, vz_mps)
+        yaw, yaw_rate, mask = self._yaw_fields(yaw_rad, yaw_rate_radps, VELOCITY_YAW_TYPE_MASK,
+                                               VELOCITY_YAW_RATE_TYPE_MASK)
+        if not all(math.isfinite(v) for v in values):
+            raise CommandError(f"velocity setpoint {values} must be finite; nothing sent")
+        system, component = self._target()
+        self.send(self._mav.set_position_target_local_ned_encode(
+            self._setpoint_time_ms(time_boot_ms), system, component, M.MAV_FRAME_LOCAL_NED, mask,
+            0.0, 0.0, 0.0, float(vx_mps), float(vy_mps), float(vz_mps), 0.0, 0.0, 0.0, yaw, yaw_rate))
+
+    def send_position_setpoint_ned(self, north_m: float, east_m: float, down_m: float, *,
+                                   yaw_rad: float | None = None, yaw_rate_radps: float | None = None,
+                                   time_boot_ms: int | None = None) -> None:
+        """SET_POSITION_TARGET_LOCAL_NED, frame LOCAL_NED: position (m, NED) and either yaw or yaw rate."""
+        values = (north_m, east_m, down_m)
+        yaw, yaw_rate, mask = self._yaw_fields(yaw_rad, yaw_rate_radps, POSITION_YAW_TYPE_MASK,
+                                               POSITION_YAW_RATE_TYPE_MASK)
+        if not all(math.isfinite(v) for v in values):
+            raise CommandError(f"position setpoint {values} must be finite; nothing sent")
+        system, component = self._target()
+        self.send(self._mav.set_position_target_local_ned_encode(
+            self._setpoint_time_ms(time_boot_ms), system, component, M.MAV_FRAME_LOCAL_NED, mask,
+            float(north_m), float(east_m), float(down_m), 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, yaw, yaw_rate))
+
+    @staticmethod
+    def _yaw_fields(yaw_rad: float | None, yaw_rate_radps: float | None, yaw_mask: int,
+                    rate_mask: int) -> tuple[float, float, int]:
+        if (yaw_rad is None) == (yaw_rate_radps is None):
+            raise CommandError("give exactly one of yaw_rad and yaw_rate_radps")
+        value = yaw_rad if yaw_rad is not None else yaw_rate_radps
+        if not math.isfinite(float(value)):  # type: ignore[arg-type]
+            raise CommandError(f"yaw value {value!r} must be finite; nothing sent")
+        if yaw_rad is not None:
+            return float(yaw_rad), 0.0, yaw_mask
+        return 0.0, float(yaw_rate_radps), rate_mask  # type: ignore[arg-type]
