@@ -17,6 +17,7 @@ from sim.errors import UserInputError
 def build_parser() -> argparse.ArgumentParser:
     """The full argument parser with every layer's sub-commands."""
     from sim import cli as sim_cli
+    from sim import sitl
 
     parser = argparse.ArgumentParser(
         prog="snakefly",
@@ -25,6 +26,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"snakefly {_version()}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     sim_cli.register(sub)
+    sitl.register(sub)
     return parser
 
 

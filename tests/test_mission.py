@@ -136,4 +136,5 @@ def test_cli_reports_bad_file_with_exit_code_2_and_no_traceback() -> None:
                             capture_output=True, text=True)
     assert result.returncode == 2
     assert "Traceback" not in result.stderr
-    assert result.stderr.strip() == "snakefly: error: " + EXPECTED_ERRORS["unknown_shape.yaml"].replace("{path}", str(path))
+    expected = EXPECTED_ERRORS["unknown_shape.yaml"].replace("{path}", str(path))
+    assert result.stderr.strip() == "snakefly: error: " + expected

@@ -1,0 +1,147 @@
+"""Real-time factor of the SITL at `--speed max` while it streams PX4's default rates to a client.
+
+Run: `python benchmarks/sitl_link.py [--seconds 30]`. The vehicle hovers at MIS_TAKEOFF_ALT over the
+bundled `train` mission while both links stream their default rates (offboard link: PX4's onboard
+profile, ATTITUDE 100 Hz, HIGHRES_IMU 50, GLOBAL_POSITION_INT 50, ...; ground-station link: PX4's
+normal profile). A separate process receives and counts the offboard link's datagrams, so the figure
+includes real sends to a real socket. The same flight without the endpoint is timed for comparison.
+Target (issue 3): real-time factor >= 50 on the project's 2-core machine.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import platform
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from sim.sitl import SitlConfig, SitlRunner, build_autopilot  # after the path set-up
+
+WARMUP_S = 3.0
+"""Simulated seconds before arming: GPS fix and estimator start."""
+CLIMB_S = 4.0
+"""Simulated seconds for the take-off climb before the measured hover."""
+
+_RECEIVER = r"""
+import socket, sys
+s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 22)
+s.bind(("127.0.0.1", 0))
+print(s.getsockname()[1], flush=True)
+s.settimeout(30.0)
+n = 0
+try:
+    s.recv(65535)
+    n = 1
+    s.settimeout(1.5)
+    while True:
+        s.recv(65535)
+        n += 1
+except socket.timeout:
+    pass
+print(n, flush=True)
+"""
+
+
+def _free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _fly_to_hover(runner: SitlRunner) -> None:
+    """Boot, arm and climb through the Autopilot API (the benchmark is about the loop, not commands)."""
+    ap = runner.autopilot
+    ap.run_for(WARMUP_S)
+    for action in (ap.arm, ap.takeoff):
+        result = action()
+        if int(result) != 0:
+            raise RuntimeError(f"{action.__name__} was refused (MAV_RESULT {int(result)}); cannot benchmark")
+    ap.run_for(CLIMB_S)
+
+
+def realtime_factor(seconds: float = 30.0, mission: str = "train") -> dict[str, float]:
+    """Fly `seconds` of simulated hover at --speed max with both links streaming; return the figures."""
+    receiver = subprocess.Popen([sys.executable, "-c", _RECEIVER], stdout=subprocess.PIPE, text=True)
+    try:
+        assert receiver.stdout is not None
+        client_port = int(receiver.stdout.readline())
+        config = SitlConfig(mission=mission, speed=math.inf, duration_s=seconds,
+                            offboard_local_port=0, offboard_remote_port=client_port,
+                            gcs_local_port=0, gcs_remote_port=_free_udp_port())
+        runner = SitlRunner(config)
+        try:
+            _fly_to_hover(runner)
+            stats = runner.run()
+            counters = runner.endpoint.counters()
+            offboard_sent = runner.endpoint.link("offboard").counters.tx_messages
+        finally:
+            runner.close()
+        received = int(receiver.stdout.readline() or 0)
+    finally:
+        receiver.wait(10)
+
+    alone = build_autopilot(SitlConfig(mission=mission))
+    alone.run_for(WARMUP_S)
+    alone.arm()
+    alone.takeoff()
+    alone.run_for(CLIMB_S)
+    t0 = time.perf_counter()
+    alone.run_for(seconds)
+    alone_wall_s = time.perf_counter() - t0
+    return {
+        "sim_s": stats.sim_time_s,
+        "wall_s": stats.wall_time_s,
+        "realtime_factor": stats.realtime_factor,
+        "steps_per_wall_s": stats.steps / stats.wall_time_s,
+        "tx_messages": float(counters["tx_messages"]),
+        "tx_per_sim_s": counters["tx_messages"] / stats.sim_time_s,
+        "offboard_tx_per_sim_s": offboard_sent / stats.sim_time_s,
+        "offboard_received": float(received),
+        "offboard_sent": float(offboard_sent),
+        "tx_errors": float(counters["tx_errors"]),
+        "autopilot_alone_realtime_factor": seconds / alone_wall_s,
+    }
+
+
+def _machine() -> str:
+    model = platform.processor() or "unknown CPU"
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                model = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass  # not Linux: platform.processor() is the best we have
+    return (f"{model}, {os.cpu_count()} logical cores, Python {platform.python_version()}, "
+            f"{platform.system()} {platform.release()}")
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Print the real-time factor and the streaming figures."""
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seconds", type=float, default=30.0, help="simulated seconds to time (default 30)")
+    parser.add_argument("--mission", default="train", help="mission name or file (default train)")
+    args = parser.parse_args(argv)
+    r = realtime_factor(args.seconds, args.mission)
+    print(f"machine: {_machine()}")
+    print(f"SITL --speed max, hover, both links streaming PX4 default rates, {r['sim_s']:.1f} s simulated:")
+    print(f"  real-time factor        {r['realtime_factor']:.1f}x   (target >= 50x)")
+    print(f"  wall time               {r['wall_s']:.2f} s, {r['steps_per_wall_s']:.0f} physics steps/s")
+    print(f"  messages sent           {r['tx_messages']:.0f} ({r['tx_per_sim_s']:.0f} per simulated s; "
+          f"offboard link {r['offboard_tx_per_sim_s']:.0f}/s), send errors {r['tx_errors']:.0f}")
+    print(f"  offboard link delivered {r['offboard_received']:.0f} of {r['offboard_sent']:.0f} datagrams "
+          f"to the receiver process")
+    print(f"  autopilot alone (no MAVLink): {r['autopilot_alone_realtime_factor']:.1f}x")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

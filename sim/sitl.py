@@ -1,0 +1,657 @@
+"""The SITL runner: an `Autopilot` behind a `MavlinkEndpoint`, stepped in real time, N times faster,
+or as fast as the machine allows, optionally in lockstep with one client; and `snakefly sitl`.
+
+The loop wakes on incoming traffic (select on the link sockets) with a timeout until the next physics
+step is due, so a command is handled the moment it arrives, never a tick later. All timestamps on the
+wire are simulated time. In lockstep the SITL stops at every lockstep boundary until its offboard-link
+client has shown that it has seen that time (protocol in docs/sitl.md); with a seed, a lockstep flight
+is repeatable.
+
+Start it from Python with `SitlServer` (a thread in this process) or `SitlProcess` (the real command
+line in a child process), or from a shell with `snakefly sitl --mission NAME_OR_PATH` or
+`python -m sim.sitl --mission NAME_OR_PATH`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import logging
+import math
+import os
+import select
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field, fields, replace
+from pathlib import Path
+from typing import IO, Any
+
+from sim.errors import UserInputError
+from sim.mavlink_endpoint import (
+    MAVLINK_MSG_ID_TIMESYNC,
+    PX4_GCS_LOCAL_PORT,
+    PX4_GCS_REMOTE_PORT,
+    PX4_OFFBOARD_LOCAL_PORT,
+    PX4_OFFBOARD_REMOTE_PORT,
+    MavlinkEndpoint,
+    MavlinkLink,
+    px4_sitl_links,
+)
+
+log = logging.getLogger(__name__)
+
+# In --speed max the sockets are polled every this many physics steps (20 ms simulated at 250 Hz, well
+# under a millisecond of wall time): one select() per step would cost a tenth of the loop.
+FAST_MODE_POLL_EVERY_STEPS = 5
+
+READY_LINE = "snakefly sitl: ready"
+"""Printed (and flushed) once the sockets are bound; `SitlProcess` waits for it."""
+
+
+@dataclass(frozen=True)
+class LockstepConfig:
+    """Lockstep with the offboard-link client (docs/sitl.md, "Lockstep").
+
+    At every `period_s` of simulated time the SITL sends TIMESYNC(tc1=0, ts1=t) and holds the
+    simulation until the client has sent a TIMESYNC answer with ts1 >= t, or a SET_POSITION_TARGET_
+    LOCAL_NED / SET_ATTITUDE_TARGET with time_boot_ms >= t. A client silent for `timeout_s` of wall
+    time is dropped (the simulation runs on, so the offboard-loss failsafe fires) until it speaks again.
+    """
+
+    period_s: float = 0.04
+    """Simulated seconds; a whole number of physics steps (10 at 250 Hz)."""
+    timeout_s: float = 0.5
+    """Wall-clock seconds."""
+    resend_s: float = 0.25
+    """Wall-clock seconds between repeats of the boundary TIMESYNC while waiting."""
+
+    def __post_init__(self) -> None:
+        if not (self.period_s > 0.0 and math.isfinite(self.period_s)):
+            raise UserInputError(f"lockstep period {self.period_s!r} s must be a positive number of seconds "
+                                 f"(e.g. --lockstep-period 0.05)")
+        if not (self.timeout_s > 0.0 and math.isfinite(self.timeout_s)):
+            raise UserInputError(f"lockstep timeout {self.timeout_s!r} s must be a positive number of seconds "
+                                 f"(e.g. --lockstep-timeout 0.5)")
+
+
+@dataclass(frozen=True)
+class SitlConfig:
+    """Everything `snakefly sitl` takes; the defaults are PX4 SITL's."""
+
+    mission: str = "train"
+    """Bundled mission name or path to a mission YAML file."""
+    speed: float = 1.0
+    """Simulated seconds per wall second; math.inf = as fast as possible."""
+    seed: int = 0
+    noise_scale: float = 1.0
+    """Multiplies every sensor noise and bias level; 0 = perfect sensors."""
+    params: Mapping[str, float] = field(default_factory=dict)
+    """PX4 parameter overrides at boot (name -> value)."""
+    log_dir: Path | None = None
+    """Directory for the ground-truth log; None = no log."""
+    lockstep: LockstepConfig | None = None
+    offboard_local_port: int = PX4_OFFBOARD_LOCAL_PORT
+    offboard_remote_port: int = PX4_OFFBOARD_REMOTE_PORT
+    gcs_local_port: int | None = PX4_GCS_LOCAL_PORT
+    """None disables the ground-station link."""
+    gcs_remote_port: int = PX4_GCS_REMOTE_PORT
+    bind_host: str = "127.0.0.1"
+    remote_host: str = "127.0.0.1"
+    duration_s: float | None = None
+    """Stop after this much simulated time; None = run until stopped."""
+    max_lag_s: float = 0.25
+    """Real-time modes: when the simulation falls this far behind the wall clock it drops the lag
+    (counted in `RunStats.overruns`) instead of racing to catch up."""
+
+    def __post_init__(self) -> None:
+        if not (self.speed > 0.0) or math.isnan(self.speed):
+            raise UserInputError(f"--speed {self.speed!r}: give a positive factor (1 = real time) or 'max'")
+        if not (self.noise_scale >= 0.0 and math.isfinite(self.noise_scale)):
+            raise UserInputError(f"--noise {self.noise_scale!r}: give a scale >= 0 (1 = default noise) or 'none'")
+        for name, port in (("--offboard-port", self.offboard_local_port),
+                           ("--offboard-remote-port", self.offboard_remote_port),
+                           ("--gcs-port", self.gcs_local_port), ("--gcs-remote-port", self.gcs_remote_port)):
+            if port is not None and not 0 <= int(port) <= 65535:
+                raise UserInputError(f"{name} {port}: a UDP port is 0..65535 (0 = any free port)")
+
+
+@dataclass
+class RunStats:
+    """What a run did, for logs and the benchmark."""
+
+    steps: int = 0
+    sim_time_s: float = 0.0
+    wall_time_s: float = 0.0
+    overruns: int = 0
+    lockstep_waits: int = 0
+    lockstep_wait_s: float = 0.0
+    lockstep_timeouts: int = 0
+
+    @property
+    def realtime_factor(self) -> float:
+        """Simulated seconds per wall second."""
+        return self.sim_time_s / self.wall_time_s if self.wall_time_s > 0 else math.nan
+
+
+def build_autopilot(config: SitlConfig, truth_log: Any | None = None) -> Any:
+    """The Autopilot of a SITL config (mission, seed, noise, parameters), writing to `truth_log`."""
+    from sim.autopilot import Autopilot  # JSBSim and the controller load only when a SITL starts
+    from sim.mission import load_mission
+
+    mission = load_mission(config.mission)
+    kwargs: dict[str, Any] = {"seed": int(config.seed), "noise": _sensor_noise(config.noise_scale)}
+    if config.params:
+        kwargs["params"] = dict(config.params)
+    if truth_log is not None:
+        kwargs["truth_log"] = truth_log
+    try:
+        return Autopilot(mission, **kwargs)
+    except ValueError as exc:  # a bad --param: the store names the parameter, value and range
+        raise UserInputError(str(exc)) from None
+
+
+def truth_log_path(log_dir: Path, config: SitlConfig) -> Path:
+    """Where a flight's truth log goes: DIR/<mission>_seed<N>_<local time>.csv (flights never overwrite)."""
+    stem = Path(config.mission).stem
+    return Path(log_dir) / f"{stem}_seed{config.seed}_{time.strftime('%Y%m%d-%H%M%S')}.csv"
+
+
+def _open_truth_log(config: SitlConfig) -> tuple[Any, Path] | tuple[None, None]:
+    if config.log_dir is None:
+        return None, None
+    from sim.truth_log import TruthLogWriter
+
+    try:
+        Path(config.log_dir).mkdir(parents=True, exist_ok=True)
+        path = truth_log_path(config.log_dir, config)
+        return TruthLogWriter(path), path
+    except OSError as exc:
+        raise UserInputError(f"--log {config.log_dir}: cannot write the truth log there ({exc}); "
+                             f"give a writable directory") from None
+
+
+def _sensor_noise(scale: float) -> Any:
+    """The default SensorNoise with every level multiplied by `scale` (correlation times kept)."""
+    from sim.sensors import SensorNoise
+
+    base = SensorNoise()
+    return replace(base, **{f.name: getattr(base, f.name) * scale
+                            for f in fields(base) if not f.name.endswith("_time_s")})
+
+
+class SitlRunner:
+    """The simulation loop. Build it, then `run()` in the thread that should own it; `request_stop()`
+    from any thread (or a signal handler) ends it within one wake."""
+
+    def __init__(self, config: SitlConfig, autopilot: Any | None = None) -> None:
+        self.config = config
+        self.truth_log, self.truth_log_path = (None, None) if autopilot is not None else _open_truth_log(config)
+        try:
+            self.autopilot = autopilot if autopilot is not None else build_autopilot(config, self.truth_log)
+        except BaseException:
+            self._close_truth_log()
+            raise
+        dt_s = float(self.autopilot.dt_s)
+        self._lockstep_period_steps = 0
+        if config.lockstep is not None:
+            steps = round(config.lockstep.period_s / dt_s)
+            if steps < 1 or abs(steps * dt_s - config.lockstep.period_s) > 1e-9:
+                self._close_truth_log()
+                raise UserInputError(f"--lockstep-period {config.lockstep.period_s} s is not a whole multiple of "
+                                     f"the physics step {dt_s} s; use e.g. {max(1, steps) * dt_s:g}")
+            self._lockstep_period_steps = steps
+        links = px4_sitl_links(offboard_local_port=config.offboard_local_port,
+                               offboard_remote_port=config.offboard_remote_port,
+                               gcs_local_port=config.gcs_local_port, gcs_remote_port=config.gcs_remote_port,
+                               bind_host=config.bind_host, remote_host=config.remote_host)
+        try:
+            self.endpoint = MavlinkEndpoint(self.autopilot, links)
+        except OSError as exc:
+            self._close_truth_log()
+            raise UserInputError(str(exc.strerror or exc)) from None
+        self.stats = RunStats()
+        self._stop = threading.Event()
+        self._wake_r, self._wake_w = socket.socketpair()
+        self._wake_r.setblocking(False)
+        self._wake_w.setblocking(False)
+        self._fds: list[Any] = [*self.endpoint.links, self._wake_r]
+        self._lockstep_link: MavlinkLink = self.endpoint.link("offboard")
+        self._closed = False
+        if config.lockstep is not None:
+            # The boundary TIMESYNCs replace PX4's periodic 10 Hz TIMESYNC on the lockstep link, so that
+            # every TIMESYNC request the client sees is a boundary.
+            self._lockstep_link.scheduler.set_interval_us(MAVLINK_MSG_ID_TIMESYNC, -1, self.autopilot.time_s)
+
+    # -- where it listens ----------------------------------------------------------------------------
+
+    def describe(self) -> list[str]:
+        """Human-readable lines: each link's local port, remote and the client URLs that reach it."""
+        lines = []
+        for link in self.endpoint.links:
+            cfg = link.config
+            host, port = link.remote_address
+            if cfg.name == "offboard":
+                hint = (f"MAVSDK: udpin://0.0.0.0:{port}   pymavlink: udpin:0.0.0.0:{port}   "
+                        f"(or send to udpout:{cfg.bind_host}:{link.local_port})")
+            else:
+                hint = f"QGroundControl: UDP {port} (default)   MAVProxy: --master=udpin:0.0.0.0:{port}"
+            lines.append(f"  {cfg.name:8s} link: local udp {cfg.bind_host}:{link.local_port} -> {host}:{port}"
+                         f"   {hint}")
+        return lines
+
+    # -- control -------------------------------------------------------------------------------------
+
+    def request_stop(self) -> None:
+        """Ask the loop to end (thread- and signal-safe)."""
+        self._stop.set()
+        # A full or closed wake socket is fine: the loop sees the event at its next wake anyway.
+        with contextlib.suppress(OSError):
+            self._wake_w.send(b"x")
+
+    @property
+    def stopping(self) -> bool:
+        """True once a stop was requested."""
+        return self._stop.is_set()
+
+    def close(self) -> None:
+        """Close sockets and the truth log; idempotent."""
+        if self._closed:
+            return
+        self._closed = True
+        self.endpoint.close()
+        self._wake_r.close()
+        self._wake_w.close()
+        self._close_truth_log()
+
+    def _close_truth_log(self) -> None:
+        if self.truth_log is not None:
+            self.truth_log.close()
+            self.truth_log = None
+
+    # -- the loop ------------------------------------------------------------------------------------
+
+    def run(self) -> RunStats:
+        """Step and serve until stopped (or `duration_s` of simulated time); returns the statistics."""
+        ap = self.autopilot
+        speed = self.config.speed
+        dt_s = float(ap.dt_s)
+        real_time = math.isfinite(speed)
+        end_s = math.inf if self.config.duration_s is None else ap.time_s + self.config.duration_s
+        lock = _LockstepState(self.config.lockstep) if self.config.lockstep is not None else None
+        wall_start = time.monotonic()
+        wall_ref, sim_ref = wall_start, ap.time_s
+        step_count = 0
+        self.endpoint.publish()  # HEARTBEAT and friends at t = 0, before anything else
+        try:
+            while not self._stop.is_set() and ap.time_s + 0.5 * dt_s < end_s:
+                if lock is not None and step_count % self._lockstep_period_steps == 0 \
+                        and lock.boundary_step != step_count:
+                    lock.boundary_step = step_count
+                    if self._lockstep_boundary(lock):
+                        wall_ref, sim_ref = time.monotonic(), ap.time_s  # no catch-up burst after a wait
+                    continue
+                if real_time:
+                    due = wall_ref + (ap.time_s + dt_s - sim_ref) / speed
+                    now = time.monotonic()
+                    if now < due:
+                        self._serve(due - now)
+                        continue
+                    if now - due > self.config.max_lag_s:
+                        self.stats.overruns += 1
+                        wall_ref, sim_ref = now, ap.time_s
+                ap.step()
+                step_count += 1
+                self.endpoint.publish()
+                if real_time or step_count % FAST_MODE_POLL_EVERY_STEPS == 0:
+                    self._serve(0.0)
+        finally:
+            self.stats.steps += step_count
+            self.stats.sim_time_s += step_count * dt_s
+            self.stats.wall_time_s += time.monotonic() - wall_start
+        return self.stats
+
+    def _serve(self, timeout_s: float) -> None:
+        """Wait up to `timeout_s` for traffic and handle whatever arrived."""
+        try:
+            readable, _, _ = select.select(self._fds, [], [], max(0.0, timeout_s))
+        except InterruptedError:
+            return
+        for item in readable:
+            if item is self._wake_r:
+                with contextlib.suppress(OSError):  # nothing left to drain
+                    self._wake_r.recv(4096)
+                continue
+            self.endpoint.receive(item)
+
+    def _lockstep_boundary(self, lock: _LockstepState) -> bool:
+        """Hold at a lockstep boundary until the client releases it; True if the loop waited."""
+        ap = self.autopilot
+        link = self._lockstep_link
+        boundary_us = round(ap.time_s * 1e6)
+        needed_us = (boundary_us // 1000) * 1000  # time_boot_ms stamps have millisecond resolution
+        self.endpoint.send_timesync_request(link, ap.time_s)
+        if lock.client_lost:
+            if link.client_stamp_us > lock.stamp_at_loss_us:
+                lock.client_lost = False  # it spoke again: hold at the next boundary
+                log.info("lockstep: client is back at t = %.3f s", ap.time_s)
+            return False
+        if link.client_stamp_us >= needed_us:
+            lock.engaged = True
+            return False
+        wait_start = time.monotonic()
+        last_send = wait_start
+        self.stats.lockstep_waits += 1
+        while not self._stop.is_set() and link.client_stamp_us < needed_us:
+            now = time.monotonic()
+            if lock.engaged and now - wait_start > lock.config.timeout_s:
+                self.stats.lockstep_timeouts += 1
+                lock.client_lost = True
+                lock.stamp_at_loss_us = link.client_stamp_us
+                log.warning("lockstep: no answer for %.2f s at t = %.3f s; running on without the client",
+                            lock.config.timeout_s, ap.time_s)
+                break
+            if now - last_send > lock.config.resend_s:
+                # Repeat the marker: a client that connected late (or lost a datagram) still gets it.
+                self.endpoint.send_timesync_request(link, ap.time_s)
+                last_send = now
+            self._serve(min(lock.config.resend_s, 0.05))
+        else:
+            lock.engaged = lock.engaged or link.client_stamp_us >= needed_us
+        self.stats.lockstep_wait_s += time.monotonic() - wait_start
+        return True
+
+
+@dataclass
+class _LockstepState:
+    config: LockstepConfig
+    boundary_step: int = -1
+    engaged: bool = False
+    """The client has released a boundary; before that the SITL waits for it without a timeout."""
+    client_lost: bool = False
+    stamp_at_loss_us: int = -1
+
+
+# ---------------------------------------------------------------------------------------------------
+# Starting a SITL from Python
+# ---------------------------------------------------------------------------------------------------
+
+
+class SitlServer:
+    """A SITL in a thread of this process (tests, `snakefly fly`). Use as a context manager or call
+    `start()` / `stop()`. `runner.autopilot` and `runner.endpoint` are readable while it runs; only
+    read them (the loop thread owns them)."""
+
+    def __init__(self, config: SitlConfig, autopilot: Any | None = None) -> None:
+        self.runner = SitlRunner(config, autopilot)
+        self._thread: threading.Thread | None = None
+        self._error: BaseException | None = None
+
+    @property
+    def offboard_port(self) -> int:
+        """Local UDP port of the offboard link (send to it, or listen on its remote port)."""
+        return self.runner.endpoint.link("offboard").local_port
+
+    def start(self) -> SitlServer:
+        """Start the loop thread; the sockets are already bound, so clients may connect at once."""
+        self._thread = threading.Thread(target=self._run, name="sitl", daemon=True)
+        self._thread.start()
+        return self
+
+    def _run(self) -> None:
+        try:
+            self.runner.run()
+        except BaseException as exc:  # surfaced by stop(); a crashed SITL must fail the caller
+            self._error = exc
+            log.exception("SITL loop failed")
+
+    def stop(self, timeout_s: float = 10.0) -> RunStats:
+        """Stop the loop, close sockets and the truth log; re-raises an error of the loop thread."""
+        self.runner.request_stop()
+        if self._thread is not None:
+            self._thread.join(timeout_s)
+            if self._thread.is_alive():
+                raise RuntimeError(f"SITL thread did not stop within {timeout_s} s")
+        self.runner.close()
+        if self._error is not None:
+            raise RuntimeError("the SITL loop failed") from self._error
+        return self.runner.stats
+
+    def __enter__(self) -> SitlServer:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+
+class SitlProcess:
+    """`python -m sim.sitl ARGS` as a child process; `start()` returns once it prints READY_LINE."""
+
+    def __init__(self, args: Sequence[str], *, startup_timeout_s: float = 60.0,
+                 log_file: IO[str] | None = None) -> None:
+        self.args = [sys.executable, "-m", "sim.sitl", *args]
+        self.startup_timeout_s = startup_timeout_s
+        self.output: list[str] = []
+        self._log_file = log_file
+        self.proc: subprocess.Popen[str] | None = None
+        self._reader: threading.Thread | None = None
+        self._ready = threading.Event()
+
+    def start(self) -> SitlProcess:
+        """Launch and wait until the SITL listens; raises RuntimeError with its output if it does not."""
+        root = Path(__file__).resolve().parent.parent
+        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        env["PYTHONPATH"] = os.pathsep.join(p for p in (str(root), env.get("PYTHONPATH", "")) if p)
+        self.proc = subprocess.Popen(self.args, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                                     cwd=root, env=env)
+        self._reader = threading.Thread(target=self._read, name="sitl-output", daemon=True)
+        self._reader.start()
+        if not self._ready.wait(self.startup_timeout_s):
+            self.stop()
+            raise RuntimeError(f"SITL did not get ready within {self.startup_timeout_s} s:\n" + "".join(self.output))
+        if self.proc.poll() is not None:
+            raise RuntimeError(f"SITL exited with code {self.proc.returncode}:\n" + "".join(self.output))
+        return self
+
+    def _read(self) -> None:
+        assert self.proc is not None and self.proc.stdout is not None
+        for line in self.proc.stdout:
+            self.output.append(line)
+            if self._log_file is not None:
+                self._log_file.write(line)
+            if line.startswith(READY_LINE):
+                self._ready.set()
+        self._ready.set()  # process ended: wake start()
+
+    def stop(self, timeout_s: float = 15.0) -> int:
+        """SIGINT (as Ctrl-C), wait, and return the exit code; kills it if it does not stop."""
+        if self.proc is None:
+            return 0
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGINT)
+            try:
+                self.proc.wait(timeout_s)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+        if self._reader is not None:
+            self._reader.join(5.0)
+        return int(self.proc.returncode)
+
+    def __enter__(self) -> SitlProcess:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+
+# ---------------------------------------------------------------------------------------------------
+# Command line
+# ---------------------------------------------------------------------------------------------------
+
+
+def _speed(text: str) -> float:
+    if text.strip().lower() in ("max", "inf", "fast"):
+        return math.inf
+    try:
+        value = float(text)
+    except ValueError:
+        value = math.nan
+    if not (value > 0.0 and math.isfinite(value)):
+        raise argparse.ArgumentTypeError(f"expected a positive factor (1 = real time) or 'max', got {text!r}")
+    return value
+
+
+def _noise(text: str) -> float:
+    if text.strip().lower() in ("none", "off", "0"):
+        return 0.0
+    try:
+        value = float(text)
+    except ValueError:
+        value = math.nan
+    if not (value >= 0.0 and math.isfinite(value)):
+        raise argparse.ArgumentTypeError(f"expected a scale >= 0 (1 = default noise) or 'none', got {text!r}")
+    return value
+
+
+def _port(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        value = -1
+    if not 0 <= value <= 65535:
+        raise argparse.ArgumentTypeError(f"expected a UDP port 0..65535 (0 = any free port), got {text!r}")
+    return value
+
+
+def _param(text: str) -> tuple[str, float]:
+    name, sep, value = text.partition("=")
+    try:
+        number = float(value)
+    except ValueError:
+        number = math.nan
+    if not sep or not name or not math.isfinite(number):
+        raise argparse.ArgumentTypeError(f"expected NAME=VALUE with a PX4 parameter name and a number, "
+                                         f"e.g. COM_OF_LOSS_T=0.5; got {text!r}")
+    return name.strip().upper(), number
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    """The options of `snakefly sitl` (shared with `python -m sim.sitl`)."""
+    p.add_argument("--mission", default="train", metavar="NAME_OR_PATH",
+                   help="bundled mission name (train, ts1, ...) or mission YAML file (default train)")
+    p.add_argument("--speed", type=_speed, default=1.0, metavar="N|max",
+                   help="simulated seconds per wall second: 1 = real time (default), N = N times, "
+                        "max = as fast as possible")
+    p.add_argument("--seed", type=int, default=0, help="seed of the sensor noise (default 0)")
+    p.add_argument("--noise", type=_noise, default=1.0, metavar="SCALE|none",
+                   help="scale of sensor noise and biases, 1 = default, none = perfect sensors")
+    p.add_argument("--param", type=_param, action="append", default=[], metavar="NAME=VALUE",
+                   help="set a PX4 parameter at boot (repeatable), e.g. --param COM_OF_LOSS_T=0.5")
+    p.add_argument("--log", type=Path, default=None, metavar="DIR",
+                   help="write the ground-truth log of the flight into DIR")
+    p.add_argument("--lockstep", action="store_true",
+                   help="hold the simulation at every lockstep period until the offboard client answers "
+                        "(see docs/sitl.md); makes seeded flights repeatable")
+    p.add_argument("--lockstep-period", type=float, default=LockstepConfig.period_s, metavar="S",
+                   help=f"lockstep period in simulated seconds (default {LockstepConfig.period_s})")
+    p.add_argument("--lockstep-timeout", type=float, default=LockstepConfig.timeout_s, metavar="S",
+                   help="wall seconds without an answer after which the client counts as gone and "
+                        f"simulated time runs on (default {LockstepConfig.timeout_s})")
+    p.add_argument("--offboard-port", type=_port, default=PX4_OFFBOARD_LOCAL_PORT, metavar="PORT",
+                   help=f"local UDP port of the offboard-API link (default {PX4_OFFBOARD_LOCAL_PORT})")
+    p.add_argument("--offboard-remote-port", type=_port, default=PX4_OFFBOARD_REMOTE_PORT, metavar="PORT",
+                   help=f"where the offboard link sends until a client speaks (default {PX4_OFFBOARD_REMOTE_PORT})")
+    p.add_argument("--gcs-port", type=_port, default=PX4_GCS_LOCAL_PORT, metavar="PORT",
+                   help=f"local UDP port of the ground-station link (default {PX4_GCS_LOCAL_PORT})")
+    p.add_argument("--gcs-remote-port", type=_port, default=PX4_GCS_REMOTE_PORT, metavar="PORT",
+                   help=f"where the ground-station link sends until a client speaks (default {PX4_GCS_REMOTE_PORT})")
+    p.add_argument("--no-gcs", action="store_true", help="open the offboard link only")
+    p.add_argument("--bind", default="127.0.0.1", metavar="HOST",
+                   help="address to bind the links to (default 127.0.0.1; 0.0.0.0 for other machines)")
+    p.add_argument("--remote-host", default="127.0.0.1", metavar="HOST",
+                   help="host the links send to until a client speaks (default 127.0.0.1)")
+    p.add_argument("--duration", type=float, default=None, metavar="S",
+                   help="stop after this many simulated seconds (default: run until Ctrl-C)")
+
+
+def config_from_args(args: argparse.Namespace) -> SitlConfig:
+    """A SitlConfig of parsed `snakefly sitl` arguments."""
+    lockstep = LockstepConfig(args.lockstep_period, args.lockstep_timeout) if args.lockstep else None
+    if args.duration is not None and not (args.duration > 0 and math.isfinite(args.duration)):
+        raise UserInputError(f"--duration {args.duration}: give a positive number of simulated seconds")
+    return SitlConfig(
+        mission=args.mission, speed=args.speed, seed=args.seed, noise_scale=args.noise,
+        params=dict(args.param), log_dir=args.log, lockstep=lockstep,
+        offboard_local_port=args.offboard_port, offboard_remote_port=args.offboard_remote_port,
+        gcs_local_port=None if args.no_gcs else args.gcs_port, gcs_remote_port=args.gcs_remote_port,
+        bind_host=args.bind, remote_host=args.remote_host, duration_s=args.duration)
+
+
+CLI_DESCRIPTION = ("Run the JSBSim quadrotor with its PX4-like autopilot behind PX4 SITL's two MAVLink links "
+                   "(offboard API 14580 -> 14540, ground station 18570 -> 14550). Stop with Ctrl-C. "
+                   "See docs/sitl.md.")
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    """Add `sitl` to the `snakefly` command line."""
+    p = subparsers.add_parser("sitl", help="run the simulated PX4 quadrotor on PX4 SITL's MAVLink ports",
+                              description=CLI_DESCRIPTION)
+    add_arguments(p)
+    p.set_defaults(func=run_command)
+
+
+def run_command(args: argparse.Namespace) -> int:
+    """`snakefly sitl`: build, print where it listens, run until Ctrl-C / SIGTERM, close the truth log."""
+    config = config_from_args(args)
+    runner = SitlRunner(config)
+    previous = {}
+
+    def _on_signal(signum: int, frame: object) -> None:
+        runner.request_stop()
+
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        previous[sig] = signal.signal(sig, _on_signal)
+    try:
+        speed = "max" if math.isinf(config.speed) else f"{config.speed:g}x"
+        lock = (f", lockstep every {config.lockstep.period_s:g} s (timeout {config.lockstep.timeout_s:g} s)"
+                if config.lockstep else "")
+        print(f"snakefly sitl: mission {config.mission}, speed {speed}, seed {config.seed}, "
+              f"noise {config.noise_scale:g}{lock}")
+        for line in runner.describe():
+            print(line)
+        if runner.truth_log_path is not None:
+            print(f"  truth log: {runner.truth_log_path}")
+        print(READY_LINE, flush=True)
+        stats = runner.run()
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+        runner.close()
+    counters = runner.endpoint.counters()
+    print(f"snakefly sitl: stopped at t = {stats.sim_time_s:.2f} s simulated after {stats.wall_time_s:.2f} s "
+          f"({stats.realtime_factor:.1f}x), overruns {stats.overruns}, lockstep timeouts {stats.lockstep_timeouts}")
+    print("  link counters: " + ", ".join(f"{k} {v}" for k, v in counters.items() if v), flush=True)
+    log.info("SITL stopped: %s; counters %s", stats, counters)
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """`python -m sim.sitl`: the same options as `snakefly sitl`."""
+    parser = argparse.ArgumentParser(prog="python -m sim.sitl", description=CLI_DESCRIPTION)
+    add_arguments(parser)
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    try:
+        return run_command(args)
+    except UserInputError as exc:
+        print(f"snakefly sitl: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

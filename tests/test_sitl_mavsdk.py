@@ -1,0 +1,119 @@
+"""Stock MAVSDK-Python flies `python -m sim.sitl` (the `snakefly sitl` command line) over UDP.
+
+The MAVSDK generation is the gRPC one (PyPI `mavsdk` 3.17.x, pinned `mavsdk>=3.17,<4`): it ships
+`mavsdk_server`, the C++ MAVSDK core, and talks to it over gRPC, so this test runs the real MAVSDK
+C++ implementation that ground tools and companion computers use. (`mavsdk` 4.x binds the C++ library
+directly with another API and no `mavsdk_server`.) The SITL runs in real time: MAVSDK's timeouts are
+wall-clock timeouts.
+
+The flight: connect, wait for health (global position, home position, armable), check the parameter
+protocol (MIS_TAKEOFF_ALT, the INT32 COM_OBL_RC_ACT), arm, take off, start offboard, fly 1 m/s north,
+stop offboard (hold), land and see the vehicle disarm by itself.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import warnings
+from pathlib import Path
+from typing import Any
+
+import pytest
+from sitl_fixtures import free_tcp_port, free_udp_port, write_empty_mission
+
+from sim.sitl import SitlProcess
+from sim.truth_log import read_truth_log
+
+with warnings.catch_warnings():
+    # mavsdk 3.17.4 warns at import that the name now belongs to the 4.x binding; the pin is deliberate.
+    warnings.simplefilter("ignore", FutureWarning)
+    # A test requirement (pip install 'mavsdk>=3.17,<4'): missing, this test fails instead of skipping.
+    from mavsdk import System
+    from mavsdk.offboard import VelocityNedYaw
+    from mavsdk.telemetry import FlightMode
+
+FLIGHT_TIMEOUT_S = 90.0
+CRUISE_NORTH_MPS = 1.0
+CRUISE_S = 4.0
+
+
+async def _first(stream: Any, predicate: Any, timeout_s: float, what: str) -> Any:
+    """The first item of a MAVSDK telemetry stream that satisfies `predicate`, within `timeout_s`."""
+    async def scan() -> Any:
+        async for item in stream:
+            if predicate(item):
+                return item
+        raise AssertionError(f"stream ended before {what}")
+    try:
+        return await asyncio.wait_for(scan(), timeout_s)
+    except TimeoutError:
+        raise AssertionError(f"MAVSDK: timed out after {timeout_s} s waiting for {what}") from None
+
+
+async def _fly(drone: System, sitl_remote_port: int) -> dict[str, float]:
+    await drone.connect(system_address=f"udpin://127.0.0.1:{sitl_remote_port}")
+    await _first(drone.core.connection_state(), lambda s: s.is_connected, 20, "connection")
+    await _first(drone.telemetry.health(),
+                 lambda h: h.is_global_position_ok and h.is_home_position_ok and h.is_armable, 30, "health")
+
+    # Parameter protocol: a float read, write, read back; an INT32 read (bytewise encoding).
+    assert await drone.param.get_param_float("MIS_TAKEOFF_ALT") == pytest.approx(2.5)
+    await drone.param.set_param_float("MIS_TAKEOFF_ALT", 3.0)
+    assert await drone.param.get_param_float("MIS_TAKEOFF_ALT") == pytest.approx(3.0)
+    assert await drone.param.get_param_int("COM_OBL_RC_ACT") == 5
+
+    await drone.action.arm()
+    await drone.action.takeoff()
+    await _first(drone.telemetry.position(), lambda p: p.relative_altitude_m > 2.7, 20, "take-off altitude")
+    await _first(drone.telemetry.flight_mode(), lambda m: m == FlightMode.HOLD, 15, "HOLD after take-off")
+
+    await drone.offboard.set_velocity_ned(VelocityNedYaw(0.0, 0.0, 0.0, 0.0))
+    await drone.offboard.start()
+    await _first(drone.telemetry.flight_mode(), lambda m: m == FlightMode.OFFBOARD, 5, "OFFBOARD")
+    start = await _first(drone.telemetry.position_velocity_ned(), lambda _: True, 5, "position")
+    await drone.offboard.set_velocity_ned(VelocityNedYaw(CRUISE_NORTH_MPS, 0.0, 0.0, 0.0))
+    await asyncio.sleep(CRUISE_S)
+    cruise = await _first(drone.telemetry.position_velocity_ned(), lambda _: True, 5, "position")
+    await drone.offboard.set_velocity_ned(VelocityNedYaw(0.0, 0.0, 0.0, 0.0))
+    await asyncio.sleep(1.0)
+    await drone.offboard.stop()
+    await _first(drone.telemetry.flight_mode(), lambda m: m == FlightMode.HOLD, 5, "HOLD after offboard")
+
+    await drone.action.land()
+    await _first(drone.telemetry.in_air(), lambda in_air: not in_air, 30, "touchdown")
+    await _first(drone.telemetry.armed(), lambda armed: not armed, 15, "auto-disarm")
+    return {
+        "moved_north_m": cruise.position.north_m - start.position.north_m,
+        "moved_east_m": cruise.position.east_m - start.position.east_m,
+        "cruise_vn_mps": cruise.velocity.north_m_s,
+        "altitude_m": -cruise.position.down_m,
+    }
+
+
+def test_stock_mavsdk_flies_the_sitl_command_line(tmp_path: Path) -> None:
+    mission = write_empty_mission(tmp_path)
+    remote = free_udp_port()
+    log_dir = tmp_path / "truth"
+    args = ["--mission", str(mission), "--speed", "1", "--seed", "3", "--log", str(log_dir),
+            "--offboard-port", str(free_udp_port()), "--offboard-remote-port", str(remote),
+            "--gcs-port", str(free_udp_port()), "--gcs-remote-port", str(free_udp_port())]
+    drone = System(port=free_tcp_port())
+    with SitlProcess(args) as sitl:
+        try:
+            result = asyncio.run(asyncio.wait_for(_fly(drone, remote), FLIGHT_TIMEOUT_S))
+        finally:
+            drone._stop_mavsdk_server()  # MAVSDK 3.x has no public close; this is what its __del__ calls
+        code = sitl.stop()
+    out = "".join(sitl.output)
+    assert code == 0, out
+    assert "stopped at t =" in out, out
+    # 1 m/s for 4 s after a short acceleration: 3..4.5 m north, little sideways.
+    assert 2.8 < result["moved_north_m"] < 4.6, result
+    assert abs(result["moved_east_m"]) < 0.5, result
+    assert result["cruise_vn_mps"] == pytest.approx(CRUISE_NORTH_MPS, abs=0.25), result
+    assert result["altitude_m"] == pytest.approx(3.0, abs=0.5), result
+    # The command line closed a complete ground-truth log of the flight.
+    (log_path,) = log_dir.glob("*.csv")
+    truth = read_truth_log(log_path)
+    assert truth.armed.any() and not truth.armed[-1] and not truth.crashed.any()
+    assert -truth.position_ned_m[:, 2].min() == pytest.approx(3.0, abs=0.4)
