@@ -19,17 +19,16 @@ os.environ["NUMBA_NUM_THREADS"] = "1"
 
 import argparse
 import math
-import platform
 import sys
 import time
 from pathlib import Path
 
-import numba
 import numpy as np
 from scipy.spatial.transform import Rotation
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
+from benchmarks.machine import describe_machine
 from sim import _raycast as rk
 from sim.frames import mission_to_ned
 from sim.geometry import Scene
@@ -42,21 +41,6 @@ CLEARANCE_M = 0.3
 POSITION_JITTER_M = (0.0, 1.0, 0.3)
 HEADING_JITTER_DEG = 30.0
 TILT_JITTER_DEG = 10.0
-
-
-def machine() -> str:
-    cpu = "unknown CPU"
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    usable = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
-    return (f"{cpu}; {os.cpu_count()} logical cores ({usable} usable); {platform.system()} "
-            f"{platform.machine()}; Python {platform.python_version()}, numpy {np.__version__}, "
-            f"numba {numba.__version__}, NUMBA_NUM_THREADS={numba.config.NUMBA_NUM_THREADS}")
 
 
 def poses(scene: Scene, count: int, seed: int) -> list[tuple[np.ndarray, np.ndarray]]:
@@ -101,7 +85,7 @@ def main() -> int:
 
     camera = CameraConfig()
     rays = camera.width_px * camera.height_px
-    print(f"machine: {machine()}")
+    print(f"machine: {describe_machine()}")
     print(f"camera: {camera.width_px}x{camera.height_px}, hfov {camera.hfov_deg:g} deg, {camera.depth_kind} "
           f"depth, max range {camera.max_range_m:g} m; poses along the route with jitter "
           f"{POSITION_JITTER_M} m, heading +-{HEADING_JITTER_DEG:g} deg, roll/pitch +-{TILT_JITTER_DEG:g} deg")

@@ -14,8 +14,6 @@ added by importing this module; `main()` prints everything.
 from __future__ import annotations
 
 import math
-import os
-import platform
 import sys
 import time
 from dataclasses import dataclass
@@ -25,6 +23,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
+from benchmarks.machine import describe_machine
 from sim.autopilot import Autopilot, NavState
 from sim.mission import Mission, load_mission, parse_mission
 from sim.sensors import SensorNoise
@@ -38,19 +37,6 @@ container: {length_m: 60.0, width_m: 30.0, height_m: 15.0}
 route: {start: [5.0, 0.0, 2.0], goal: [55.0, 0.0, 2.0]}
 obstacles: []
 """
-
-
-def machine_description() -> str:
-    """CPU model, core count, Python and platform."""
-    cpu = platform.processor() or "unknown CPU"
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    return f"{cpu}, {os.cpu_count()} cores, Python {platform.python_version()}, {platform.system()}"
 
 
 def open_mission() -> Mission:
@@ -123,7 +109,7 @@ def autopilot_speed(sim_seconds: float = 20.0, mission_name: str = "train") -> t
 
 
 def main() -> None:
-    print(f"machine: {machine_description()}")
+    print(f"machine: {describe_machine()}")
     print("velocity step 0 -> 2 m/s (offboard, true velocity):")
     for label, noise in (("no noise", SensorNoise.none()), ("default noise", SensorNoise())):
         r = velocity_step(noise)
@@ -136,7 +122,13 @@ def main() -> None:
           f"horizontal RMS {np.mean(rh):.3f} m   [target: <= 0.2 m]")
     steps_per_s, rtf = autopilot_speed()
     print(f"Autopilot in process (train mission, hover, dt 1/250 s): {steps_per_s:,.0f} steps/s, "
-          f"real-time factor {rtf:.0f}x on one core   [target: >= 50x]")
+          f"real-time factor {rtf:.0f}x on one core")
+    # The issue's real-time-factor target is for the SITL as clients see it: streaming over MAVLink.
+    from benchmarks.sitl_link import realtime_factor
+
+    link = realtime_factor(seconds=30.0)
+    print(f"SITL --speed max with both MAVLink links streaming PX4's default rates: real-time factor "
+          f"{link['realtime_factor']:.1f}x   [target: >= 50x]")
 
 
 if __name__ == "__main__":

@@ -12,8 +12,6 @@ from __future__ import annotations
 
 import argparse
 import math
-import os
-import platform
 import socket
 import subprocess
 import sys
@@ -22,6 +20,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
+from benchmarks.machine import describe_machine
 from sim.sitl import SitlConfig, SitlRunner, build_autopilot  # after the path set-up
 
 WARMUP_S = 3.0
@@ -111,19 +110,6 @@ def realtime_factor(seconds: float = 30.0, mission: str = "train") -> dict[str, 
     }
 
 
-def _machine() -> str:
-    model = platform.processor() or "unknown CPU"
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                model = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass  # not Linux: platform.processor() is the best we have
-    return (f"{model}, {os.cpu_count()} logical cores, Python {platform.python_version()}, "
-            f"{platform.system()} {platform.release()}")
-
-
 def main(argv: list[str] | None = None) -> int:
     """Print the real-time factor and the streaming figures."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -131,7 +117,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--mission", default="train", help="mission name or file (default train)")
     args = parser.parse_args(argv)
     r = realtime_factor(args.seconds, args.mission)
-    print(f"machine: {_machine()}")
+    print(f"machine: {describe_machine()}")
     print(f"SITL --speed max, hover, both links streaming PX4 default rates, {r['sim_s']:.1f} s simulated:")
     print(f"  real-time factor        {r['realtime_factor']:.1f}x   (target >= 50x)")
     print(f"  wall time               {r['wall_s']:.2f} s, {r['steps_per_wall_s']:.0f} physics steps/s")
