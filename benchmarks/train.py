@@ -14,7 +14,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import resource
 import statistics
 import subprocess
@@ -26,6 +25,8 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from benchmarks.machine import describe_machine
 
 TRAINING_BUDGET_S = 2 * 3600.0
 ENV_STEP_MS_ESTIMATE = 2.0  # rendering + ~25 JSBSim steps per 10 Hz policy step: the upper end of 1-2 ms
@@ -46,19 +47,10 @@ CANDIDATES: dict[str, dict[str, object]] = {
 
 
 def machine_description() -> str:
-    """CPU model, logical cores, Python, torch and onnxruntime versions."""
+    """The shared machine line plus the torch version."""
     import torch
 
-    cpu = platform.processor() or "unknown CPU"
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    return (f"{cpu}, {os.cpu_count()} logical cores, {platform.system()} {platform.release()}, "
-            f"Python {platform.python_version()}, torch {torch.__version__}")
+    return f"{describe_machine()}; torch {torch.__version__}"
 
 
 def peak_rss_mb() -> float:
@@ -123,6 +115,25 @@ def act_ms(cfg, steps: int = 200) -> float:
     return (time.perf_counter() - t0) / steps * 1e3
 
 
+def bundle_act_ms(steps: int = 500) -> float:
+    """Mean wall time of one onnxruntime action from an exported bundle of the default config, ms."""
+    import tempfile
+
+    from policy.bundle import ActorBundle
+    from policy.ddpg import DDPGConfig
+    from policy.export import make_untrained_bundle, random_observation
+
+    with tempfile.TemporaryDirectory() as tmp:
+        bundle = ActorBundle.load(make_untrained_bundle(Path(tmp) / "actor.snakefly"))
+    obs = random_observation(DDPGConfig(), np.random.default_rng(0))
+    for _ in range(20):
+        bundle.act(obs)
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        bundle.act(obs)
+    return (time.perf_counter() - t0) / steps * 1e3
+
+
 def env_step_ms() -> float | None:
     """Wall time of one env step with rendering, ms; None until `policy/env.py` exists (added with it)."""
     return None
@@ -150,6 +161,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--candidates", default=",".join(CANDIDATES), help="comma-separated names")
     parser.add_argument("--updates", type=int, default=15, help="updates per round")
     parser.add_argument("--rounds", type=int, default=3, help="rounds per candidate")
+    parser.add_argument("--bundle", action="store_true", help="also time the exported default actor (onnxruntime)")
     parser.add_argument("--one", help=argparse.SUPPRESS)  # internal: measure one candidate, print JSON
     args = parser.parse_args(argv)
     if args.one:
@@ -183,6 +195,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{name:16} {r['update_ms_min']:9.1f} {r['update_ms_median']:9.1f} {r['updates_per_s']:9.1f} "
               f"{r['act_ms']:7.2f} {r['sample_ms']:9.2f} {r['peak_rss_mb']:8.0f} {r['replay_at_capacity_mb']:10.0f} "
               f"{TRAINING_BUDGET_S / per_step_1 * 1e3:18,.0f} {TRAINING_BUDGET_S / per_step_05 * 1e3:8,.0f}")
+    if args.bundle:
+        print(f"bundle act (onnxruntime, 1 thread, default config): {bundle_act_ms():.3f} ms")
     print(f"load average at end: {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
     return 0
 

@@ -1,0 +1,421 @@
+"""An exported actor on the companion computer: one bundle file run with onnxruntime alone.
+
+A bundle (suffix `.snakefly` by convention) is a zip archive of exactly two members:
+`actor.onnx`, the actor network, and `manifest.json`, what the actor expects (observation spec and
+scaling, camera, depth mode and truncation, stack size, target encoding, action scaling, policy rate,
+versions, training info and the SHA-256 of the ONNX bytes). Format version 1 is described by
+`build_manifest`.
+
+The actor is stateless across steps: each call runs the LSTM over the k-frame stack afresh (as in
+the paper), so no recurrent state goes in or out.
+
+This module imports only numpy, onnxruntime and the standard library (plus the project's error
+class): never torch or jsbsim, so the bridge can run where neither is installed.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import math
+import zipfile
+from collections.abc import Mapping
+from dataclasses import asdict, dataclass, fields
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import onnxruntime as ort
+
+from sim.errors import UserInputError
+
+BUNDLE_FORMAT = "snakefly-actor-bundle"
+BUNDLE_FORMAT_VERSION = 1
+BUNDLE_SUFFIX = ".snakefly"
+ONNX_MEMBER = "actor.onnx"
+MANIFEST_MEMBER = "manifest.json"
+INPUT_NAMES = ("depth", "velocity", "target")
+OUTPUT_NAME = "action"
+ACTION_DIM = 2
+
+# Tolerances of check_camera: values a mission file may round differently without changing the images.
+HFOV_TOLERANCE_DEG = 0.01
+MOUNT_OFFSET_TOLERANCE_M = 0.005
+MOUNT_ANGLE_TOLERANCE_DEG = 0.1
+RANGE_TOLERANCE_M = 1e-6
+
+
+class BundleError(UserInputError):
+    """A bundle that cannot be used: the message names the file, the field, the value and the fix."""
+
+
+@dataclass(frozen=True)
+class CameraSpec:
+    """The depth camera a bundle was trained with (the fields of `sim.render.CameraConfig`)."""
+
+    width_px: int
+    height_px: int
+    hfov_deg: float
+    max_range_m: float
+    depth_kind: str
+    mount_offset_frd_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    mount_rpy_deg: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+    @classmethod
+    def from_any(cls, camera: Any) -> CameraSpec:
+        """From a mapping or from any object with these attributes (such as a `CameraConfig`)."""
+        names = [f.name for f in fields(cls)]
+        if isinstance(camera, Mapping):
+            missing = [n for n in names[:5] if n not in camera]
+            get = camera.get
+        else:
+            missing = [n for n in names[:5] if not hasattr(camera, n)]
+
+            def get(name: str, default: Any = None) -> Any:
+                return getattr(camera, name, default)
+        if missing:
+            raise BundleError(f"camera {camera!r} lacks {', '.join(missing)}; give all of {', '.join(names[:5])}")
+        return cls(width_px=int(get("width_px")), height_px=int(get("height_px")),
+                   hfov_deg=float(get("hfov_deg")), max_range_m=float(get("max_range_m")),
+                   depth_kind=str(get("depth_kind")),
+                   mount_offset_frd_m=tuple(float(v) for v in get("mount_offset_frd_m", (0.0, 0.0, 0.0))),
+                   mount_rpy_deg=tuple(float(v) for v in get("mount_rpy_deg", (0.0, 0.0, 0.0))))
+
+
+@dataclass(frozen=True)
+class DeploymentSpec:
+    """What a bundle's manifest says about the world around the network (the `manifest_fields` of export)."""
+
+    camera: CameraSpec
+    """The camera the actor was trained with."""
+    depth_mode: str
+    """'shallow' (depth truncated at shallow_truncate_m) or 'deep'."""
+    shallow_truncate_m: float
+    """Truncation distance of shallow depth, metres (recorded for deep depth too, unused there)."""
+    depth_full_scale_m: float
+    """The depth that uint8 code 255 means (`RewardConfig.depth_full_scale_m`)."""
+    target_encoding: str
+    """'unit_vector' (route frame, 2) or 'distance' (metres, 1)."""
+    speed_limit_mps: float
+    """Action scaling: velocity setpoint = action * speed_limit_mps, per axis."""
+    policy_rate_hz: float
+    """How often the actor is asked for an action."""
+    action_frame: str = "route"
+    """Frame of the action and of the velocity and target inputs: the route frame (x along the route)."""
+
+
+def onnx_sha256(onnx_bytes: bytes) -> str:
+    """Hex SHA-256 of the ONNX bytes, as the manifest records it."""
+    return hashlib.sha256(onnx_bytes).hexdigest()
+
+
+def build_manifest(deployment: DeploymentSpec, *, stack_k: int, velocity_dim: int, target_dim: int,
+                   velocity_scale_mps: float, target_scale: float, onnx_bytes: bytes, onnx_opset: int,
+                   versions: Mapping[str, str], training: Mapping[str, Any]) -> dict[str, Any]:
+    """The manifest (format version 1) for an actor's ONNX bytes."""
+    cam = deployment.camera
+    return {
+        "format": BUNDLE_FORMAT,
+        "format_version": BUNDLE_FORMAT_VERSION,
+        "onnx": {"file": ONNX_MEMBER, "sha256": onnx_sha256(onnx_bytes), "opset": onnx_opset,
+                 "inputs": list(INPUT_NAMES), "output": OUTPUT_NAME,
+                 "batch_axis": "every input and the output have a leading batch axis; act() adds it"},
+        "inputs": {
+            "depth": {"shape": [stack_k, cam.height_px, cam.width_px], "dtype": "uint8",
+                      "order": "oldest frame first, newest last",
+                      "scaling": f"depth_m = code * {deployment.depth_full_scale_m} / 255; code 255 means "
+                                 f"{deployment.depth_full_scale_m} m or further; the network divides by 255"},
+            "velocity": {"shape": [velocity_dim], "dtype": "float32", "units": "m/s",
+                         "frame": deployment.action_frame,
+                         "scaling": f"the network divides by {velocity_scale_mps}"},
+            "target": {"shape": [target_dim], "dtype": "float32", "encoding": deployment.target_encoding,
+                       "frame": deployment.action_frame,
+                       "scaling": f"the network multiplies by {target_scale}"},
+        },
+        "output": {"name": OUTPUT_NAME, "shape": [ACTION_DIM], "dtype": "float32", "names": ["vx", "vy"],
+                   "range": [-1.0, 1.0]},
+        "camera": {**asdict(cam), "mount_offset_frd_m": list(cam.mount_offset_frd_m),
+                   "mount_rpy_deg": list(cam.mount_rpy_deg)},
+        "depth": {"mode": deployment.depth_mode, "truncate_m": deployment.shallow_truncate_m,
+                  "uint8_full_scale_m": deployment.depth_full_scale_m, "stack_k": stack_k},
+        "target": {"encoding": deployment.target_encoding, "dim": target_dim},
+        "action": {"speed_limit_mps": deployment.speed_limit_mps, "frame": deployment.action_frame,
+                   "scaling": "velocity setpoint (m/s) = action * speed_limit_mps, per axis"},
+        "policy_rate_hz": deployment.policy_rate_hz,
+        "recurrent_state": "none: the LSTM runs over the k-frame stack at every step",
+        "versions": dict(versions),
+        "training": dict(training),
+    }
+
+
+# (path in the manifest, accepted types) of every field this reader relies on.
+_REQUIRED: tuple[tuple[tuple[str, ...], tuple[type, ...]], ...] = (
+    (("onnx", "file"), (str,)),
+    (("onnx", "sha256"), (str,)),
+    (("onnx", "opset"), (int,)),
+    (("inputs", "depth", "shape"), (list,)),
+    (("inputs", "depth", "dtype"), (str,)),
+    (("inputs", "velocity", "shape"), (list,)),
+    (("inputs", "target", "shape"), (list,)),
+    (("camera", "width_px"), (int,)),
+    (("camera", "height_px"), (int,)),
+    (("camera", "hfov_deg"), (int, float)),
+    (("camera", "max_range_m"), (int, float)),
+    (("camera", "depth_kind"), (str,)),
+    (("camera", "mount_offset_frd_m"), (list,)),
+    (("camera", "mount_rpy_deg"), (list,)),
+    (("depth", "mode"), (str,)),
+    (("depth", "truncate_m"), (int, float)),
+    (("depth", "uint8_full_scale_m"), (int, float)),
+    (("depth", "stack_k"), (int,)),
+    (("target", "encoding"), (str,)),
+    (("target", "dim"), (int,)),
+    (("action", "speed_limit_mps"), (int, float)),
+    (("action", "frame"), (str,)),
+    (("policy_rate_hz",), (int, float)),
+    (("versions", "snakefly"), (str,)),
+    (("training",), (dict,)),
+)
+
+
+def _field(manifest: Mapping[str, Any], path: tuple[str, ...], source: str) -> Any:
+    node: Any = manifest
+    for i, key in enumerate(path):
+        if not isinstance(node, Mapping) or key not in node:
+            raise BundleError(f"{source}: manifest field '{'.'.join(path[: i + 1])}' is missing; re-export the "
+                              f"actor with `snakefly export`")
+        node = node[key]
+    return node
+
+
+def validate_manifest(manifest: Any, source: str) -> None:
+    """Raise BundleError naming `source`, the field and the value if the manifest cannot be used."""
+    if not isinstance(manifest, Mapping):
+        raise BundleError(f"{source}: {MANIFEST_MEMBER} must hold a JSON object, got {type(manifest).__name__}")
+    if manifest.get("format") != BUNDLE_FORMAT:
+        raise BundleError(f"{source}: manifest field 'format' = {manifest.get('format')!r}, expected "
+                          f"{BUNDLE_FORMAT!r}: this is not a snakefly actor bundle")
+    version = manifest.get("format_version")
+    if version != BUNDLE_FORMAT_VERSION:
+        raise BundleError(f"{source}: manifest field 'format_version' = {version!r} is not supported; this "
+                          f"snakefly reads version {BUNDLE_FORMAT_VERSION}: re-export the actor with this "
+                          f"snakefly or upgrade snakefly")
+    for path, types in _REQUIRED:
+        value = _field(manifest, path, source)
+        if isinstance(value, bool) or not isinstance(value, types):
+            raise BundleError(f"{source}: manifest field '{'.'.join(path)}' = {value!r} must be of type "
+                              f"{' or '.join(t.__name__ for t in types)}")
+    for path in (("camera", "hfov_deg"), ("camera", "max_range_m"), ("depth", "truncate_m"),
+                 ("depth", "uint8_full_scale_m"), ("action", "speed_limit_mps"), ("policy_rate_hz",)):
+        value = _field(manifest, path, source)
+        if not (math.isfinite(value) and value > 0):
+            raise BundleError(f"{source}: manifest field '{'.'.join(path)}' = {value!r} must be a finite number > 0")
+    if manifest["depth"]["mode"] not in ("shallow", "deep"):
+        raise BundleError(f"{source}: manifest field 'depth.mode' = {manifest['depth']['mode']!r}: expected "
+                          f"'shallow' or 'deep'")
+    expected_dim = {"unit_vector": 2, "distance": 1}.get(manifest["target"]["encoding"])
+    if expected_dim is None or manifest["target"]["dim"] != expected_dim:
+        raise BundleError(f"{source}: manifest fields 'target.encoding' = {manifest['target']['encoding']!r} and "
+                          f"'target.dim' = {manifest['target']['dim']!r} do not fit (unit_vector: 2, distance: 1)")
+    cam, depth = manifest["camera"], manifest["depth"]
+    depth_shape = [depth["stack_k"], cam["height_px"], cam["width_px"]]
+    if manifest["inputs"]["depth"]["shape"] != depth_shape:
+        raise BundleError(f"{source}: manifest field 'inputs.depth.shape' = {manifest['inputs']['depth']['shape']} "
+                          f"does not fit depth.stack_k x camera.height_px x camera.width_px = {depth_shape}")
+    if manifest["inputs"]["target"]["shape"] != [manifest["target"]["dim"]]:
+        raise BundleError(f"{source}: manifest field 'inputs.target.shape' = "
+                          f"{manifest['inputs']['target']['shape']} does not fit target.dim = "
+                          f"{manifest['target']['dim']}")
+    if manifest["onnx"]["file"] != ONNX_MEMBER:
+        raise BundleError(f"{source}: manifest field 'onnx.file' = {manifest['onnx']['file']!r}, expected "
+                          f"{ONNX_MEMBER!r}")
+
+
+def write_bundle(path: str | Path, onnx_bytes: bytes, manifest: Mapping[str, Any]) -> Path:
+    """Write the bundle zip (manifest validated first, so a bad one is never written)."""
+    path = Path(path)
+    validate_manifest(manifest, str(path))
+    if manifest["onnx"]["sha256"] != onnx_sha256(onnx_bytes):
+        raise BundleError(f"{path}: manifest field 'onnx.sha256' does not match the ONNX bytes being written")
+    buf = io.BytesIO()
+    with zipfile.ZipFile(buf, "w", compression=zipfile.ZIP_DEFLATED) as zf:
+        zf.writestr(MANIFEST_MEMBER, json.dumps(manifest, indent=2, sort_keys=True))
+        zf.writestr(ONNX_MEMBER, onnx_bytes)
+    path.write_bytes(buf.getvalue())
+    return path
+
+
+def read_bundle(path: str | Path) -> tuple[bytes, dict[str, Any]]:
+    """(ONNX bytes, manifest) of a bundle file, after checking the manifest and the checksum."""
+    path = Path(path)
+    source = str(path)
+    if not path.is_file():
+        raise BundleError(f"{source}: no such bundle file; give the path of a file written by `snakefly export`")
+    if not zipfile.is_zipfile(path):
+        raise BundleError(f"{source}: not a snakefly actor bundle (not a zip archive holding {ONNX_MEMBER} and "
+                          f"{MANIFEST_MEMBER})")
+    try:
+        with zipfile.ZipFile(path) as zf:
+            names = set(zf.namelist())
+            for member in (MANIFEST_MEMBER, ONNX_MEMBER):
+                if member not in names:
+                    raise BundleError(f"{source}: not a snakefly actor bundle: it has no {member} (members: "
+                                      f"{', '.join(sorted(names)) or 'none'})")
+            manifest_text = zf.read(MANIFEST_MEMBER)
+            onnx_bytes = zf.read(ONNX_MEMBER)
+    except (zipfile.BadZipFile, OSError) as exc:
+        raise BundleError(f"{source}: the bundle archive is damaged ({exc})") from exc
+    try:
+        manifest = json.loads(manifest_text)
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise BundleError(f"{source}: {MANIFEST_MEMBER} is not valid JSON ({exc})") from exc
+    validate_manifest(manifest, source)
+    digest = onnx_sha256(onnx_bytes)
+    if digest != manifest["onnx"]["sha256"]:
+        raise BundleError(f"{source}: checksum mismatch: {ONNX_MEMBER} has SHA-256 {digest}, manifest field "
+                          f"'onnx.sha256' says {manifest['onnx']['sha256']}; the file is damaged or was edited, "
+                          f"re-export it")
+    return onnx_bytes, manifest
+
+
+class ActorBundle:
+    """A loaded bundle: `act` maps one observation to an action in [-1, 1]^2 with onnxruntime."""
+
+    def __init__(self, onnx_bytes: bytes, manifest: dict[str, Any], source: str) -> None:
+        self.manifest = manifest
+        self.source = source
+        options = ort.SessionOptions()
+        options.intra_op_num_threads = 1  # batch-1 inference: more threads only add overhead
+        options.inter_op_num_threads = 1
+        try:
+            self._session = ort.InferenceSession(onnx_bytes, options, providers=["CPUExecutionProvider"])
+        except Exception as exc:  # onnxruntime raises its own (private) exception types for a bad model
+            raise BundleError(f"{source}: {ONNX_MEMBER} is not a loadable ONNX model ({exc}); re-export the "
+                              f"actor") from exc
+        self._check_session()
+        inputs = manifest["inputs"]
+        self._shapes = {name: tuple(inputs[name]["shape"]) for name in INPUT_NAMES}
+
+    @classmethod
+    def load(cls, path: str | Path) -> ActorBundle:
+        """Open a bundle file, verifying its manifest, its checksum and the ONNX model's inputs."""
+        onnx_bytes, manifest = read_bundle(path)
+        return cls(onnx_bytes, manifest, str(path))
+
+    def _check_session(self) -> None:
+        inputs = {i.name: i for i in self._session.get_inputs()}
+        if set(inputs) != set(INPUT_NAMES):
+            raise BundleError(f"{self.source}: {ONNX_MEMBER} has inputs {sorted(inputs)}, expected "
+                              f"{list(INPUT_NAMES)}")
+        for name in INPUT_NAMES:
+            spec = self.manifest["inputs"][name]
+            onnx_shape = list(inputs[name].shape[1:])
+            if onnx_shape != spec["shape"]:
+                raise BundleError(f"{self.source}: {ONNX_MEMBER} input '{name}' has shape {onnx_shape} after the "
+                                  f"batch axis, manifest field 'inputs.{name}.shape' says {spec['shape']}")
+        if inputs["depth"].type != "tensor(uint8)":
+            raise BundleError(f"{self.source}: {ONNX_MEMBER} input 'depth' is {inputs['depth'].type}, expected "
+                              f"tensor(uint8)")
+        outputs = [o.name for o in self._session.get_outputs()]
+        if outputs != [OUTPUT_NAME]:
+            raise BundleError(f"{self.source}: {ONNX_MEMBER} has outputs {outputs}, expected ['{OUTPUT_NAME}']")
+
+    # ---- what the bundle expects ----------------------------------------------------------------------
+
+    @property
+    def camera(self) -> CameraSpec:
+        """The camera the actor was trained with."""
+        return CameraSpec.from_any(self.manifest["camera"])
+
+    @property
+    def depth_shape(self) -> tuple[int, int, int]:
+        """(k, H, W) of the depth input."""
+        return self._shapes["depth"]  # type: ignore[return-value]
+
+    @property
+    def depth_mode(self) -> str:
+        """'shallow' or 'deep'."""
+        return self.manifest["depth"]["mode"]
+
+    @property
+    def shallow_truncate_m(self) -> float:
+        """Shallow depth truncation, metres."""
+        return float(self.manifest["depth"]["truncate_m"])
+
+    @property
+    def depth_full_scale_m(self) -> float:
+        """Depth (m) of uint8 code 255: encode images with `sim.render.depth_to_uint8(depth, this)`."""
+        return float(self.manifest["depth"]["uint8_full_scale_m"])
+
+    @property
+    def target_encoding(self) -> str:
+        """'unit_vector' or 'distance'."""
+        return self.manifest["target"]["encoding"]
+
+    @property
+    def speed_limit_mps(self) -> float:
+        """Velocity setpoint = action * this, per axis, in the route frame."""
+        return float(self.manifest["action"]["speed_limit_mps"])
+
+    @property
+    def policy_rate_hz(self) -> float:
+        """How often to ask for an action."""
+        return float(self.manifest["policy_rate_hz"])
+
+    # ---- use ------------------------------------------------------------------------------------------
+
+    def act(self, observation: Mapping[str, np.ndarray]) -> np.ndarray:
+        """The action (2,) float32 in [-1, 1] for one observation {"depth", "velocity", "target"}."""
+        feed = {}
+        for name in INPUT_NAMES:
+            if name not in observation:
+                raise ValueError(f"{self.source}: observation lacks '{name}' (needs {', '.join(INPUT_NAMES)})")
+            value = np.asarray(observation[name])
+            dtype = np.uint8 if name == "depth" else np.float32
+            if value.shape != self._shapes[name]:
+                raise ValueError(f"{self.source}: observation '{name}' has shape {value.shape}, the bundle "
+                                 f"expects {self._shapes[name]}")
+            if name == "depth":
+                if value.dtype != np.uint8:
+                    raise ValueError(f"{self.source}: observation 'depth' is {value.dtype}, the bundle expects "
+                                     f"uint8 codes (encode with depth_to_uint8(depth, {self.depth_full_scale_m}))")
+            elif not np.isfinite(value).all():
+                raise ValueError(f"{self.source}: observation '{name}' = {value} is not finite")
+            feed[name] = np.ascontiguousarray(value, dtype=dtype)[None]
+        action = self._session.run([OUTPUT_NAME], feed)[0][0]
+        if action.shape != (ACTION_DIM,) or not np.isfinite(action).all():
+            raise ValueError(f"{self.source}: the actor returned {action!r}, not {ACTION_DIM} finite numbers")
+        return action.astype(np.float32)
+
+    def check_camera(self, camera: Any) -> None:
+        """Raise BundleError if a mission's camera (a mapping or a `CameraConfig`) does not fit this bundle.
+
+        Resolution, field of view, depth kind and mount must match; the range must match for deep depth,
+        and reach at least the truncation distance for shallow depth (beyond it the images agree anyway).
+        """
+        have = CameraSpec.from_any(camera)
+        want = self.camera
+
+        def mismatch(name: str, fix: str) -> BundleError:
+            return BundleError(f"{self.source}: the actor was trained with camera {name} = {getattr(want, name)!r}, "
+                               f"the mission's camera has {name} = {getattr(have, name)!r}; {fix}")
+
+        for name in ("width_px", "height_px", "depth_kind"):
+            if getattr(have, name) != getattr(want, name):
+                raise mismatch(name, "set the mission's camera to match, or use an actor trained for that camera")
+        if abs(have.hfov_deg - want.hfov_deg) > HFOV_TOLERANCE_DEG:
+            raise mismatch("hfov_deg", "set the mission's camera to match, or use an actor trained for it")
+        if any(abs(a - b) > MOUNT_OFFSET_TOLERANCE_M for a, b in zip(have.mount_offset_frd_m, want.mount_offset_frd_m,
+                                                                     strict=True)):
+            raise mismatch("mount_offset_frd_m", "mount the camera as in training")
+        if any(abs(a - b) > MOUNT_ANGLE_TOLERANCE_DEG for a, b in zip(have.mount_rpy_deg, want.mount_rpy_deg,
+                                                                      strict=True)):
+            raise mismatch("mount_rpy_deg", "mount the camera as in training")
+        if self.depth_mode == "deep":
+            if abs(have.max_range_m - want.max_range_m) > RANGE_TOLERANCE_M:
+                raise mismatch("max_range_m", "deep depth needs the same range as in training")
+        elif have.max_range_m < self.shallow_truncate_m:
+            raise BundleError(f"{self.source}: the mission's camera max_range_m = {have.max_range_m} is shorter than "
+                              f"the bundle's shallow depth truncation {self.shallow_truncate_m} m; use a camera "
+                              f"that sees at least {self.shallow_truncate_m} m")

@@ -1,0 +1,261 @@
+"""The DDPG agent and its replay buffer: real learning on toy tasks, exact target updates, exact resume."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from policy.ddpg import DDPGAgent, DDPGConfig
+from policy.export import random_observation
+from policy.replay import Batch, ReplayBuffer
+
+# Small networks so each test takes a second or two; the shapes are the real code paths.
+TINY = DDPGConfig(stack_k=2, depth_height_px=6, depth_width_px=8, lstm_hidden=16, head_hidden=64, batch_size=64,
+                  learning_starts=0, policy_frequency=1, actor_lr=1e-3, critic_lr=1e-3, seed=7,
+                  update_threads=1)
+
+
+def toy_batch(cfg: DDPGConfig, n: int, rng: np.random.Generator) -> tuple[Batch, np.ndarray]:
+    """One-step task: reward = -|a - a*(s)|^2 with a*(s) = 0.5 * target, every transition terminal.
+
+    The best action depends on the observation, so the actor must read its input to score well.
+    """
+    obs = [random_observation(cfg, rng) for _ in range(n)]
+    depth = np.stack([o["depth"] for o in obs])
+    velocity = np.stack([o["velocity"] for o in obs])
+    target = np.stack([o["target"] for o in obs])
+    best = 0.5 * target
+    action = rng.uniform(-1, 1, (n, 2)).astype(np.float32)
+    reward = -((action - best) ** 2).sum(axis=1).astype(np.float32)
+    batch = Batch(depth=depth, velocity=velocity, target=target, action=action, reward=reward, next_depth=depth,
+                  next_velocity=velocity, next_target=target, terminated=np.ones(n, dtype=np.float32))
+    return batch, best
+
+
+def subset(batch: Batch, idx: np.ndarray) -> Batch:
+    return Batch(**{name: getattr(batch, name)[idx] for name in batch.__dataclass_fields__})
+
+
+def critic_loss(agent: DDPGAgent, batch: Batch) -> float:
+    with torch.no_grad():
+        q = agent.critic(torch.from_numpy(batch.depth), torch.from_numpy(batch.velocity),
+                         torch.from_numpy(batch.target), torch.from_numpy(batch.action))
+    return float(((q - torch.from_numpy(batch.reward)) ** 2).mean())
+
+
+def actor_error(agent: DDPGAgent, batch: Batch, best: np.ndarray) -> float:
+    with torch.no_grad():
+        a = agent.actor(torch.from_numpy(batch.depth), torch.from_numpy(batch.velocity),
+                        torch.from_numpy(batch.target)).numpy()
+    return float(((a - best) ** 2).sum(axis=1).mean())
+
+
+@pytest.mark.parametrize("shared_encoder", [True, False])
+def test_agent_learns_a_one_step_task(shared_encoder: bool) -> None:
+    cfg = replace(TINY, shared_encoder=shared_encoder)
+    agent = DDPGAgent(cfg)
+    rng = np.random.default_rng(0)
+    train, _ = toy_batch(cfg, 2000, rng)
+    held_out, best = toy_batch(cfg, 256, rng)
+    loss_before = critic_loss(agent, held_out)
+    error_before = actor_error(agent, held_out, best)
+    for _ in range(400):
+        agent.update(subset(train, rng.integers(0, 2000, cfg.batch_size)))
+    loss_after = critic_loss(agent, held_out)
+    error_after = actor_error(agent, held_out, best)
+    # An untrained actor outputs about 0: error E|0.5 t|^2 = 0.25. Learning must cut it well down,
+    # on observations it never trained on; the critic must fit Q = r on held-out transitions.
+    assert error_before > 0.2
+    assert error_after < 0.03, (error_before, error_after)
+    assert loss_after < 0.05 * loss_before, (loss_before, loss_after)
+
+
+@pytest.mark.parametrize("shared_encoder", [True, False])
+def test_target_networks_move_by_tau(shared_encoder: bool) -> None:
+    cfg = replace(TINY, tau=0.1, shared_encoder=shared_encoder)
+    agent = DDPGAgent(cfg)
+    rng = np.random.default_rng(1)
+    batch, _ = toy_batch(cfg, cfg.batch_size, rng)
+    agent.update(batch)  # move online away from target first, so the check below is not trivial
+    target_before = [p.detach().clone() for p in agent.target.parameters()]
+    agent.update(batch)
+    online_after = [p.detach().clone() for p in agent.online.parameters()]
+    moved = 0
+    for before, online, target in zip(target_before, online_after, agent.target.parameters(), strict=True):
+        expected = before + 0.1 * (online - before)
+        torch.testing.assert_close(target.detach(), expected, rtol=0, atol=1e-6)
+        moved += int(not torch.equal(before, target.detach()))
+    assert moved == len(target_before)  # every target tensor moved
+    if shared_encoder:
+        assert agent.actor.encoder is agent.critic.encoder
+        assert agent.target_actor.encoder is agent.target_critic.encoder
+        encoder_ids = {id(p) for p in agent.critic.encoder.parameters()}
+        actor_ids = {id(p) for g in agent.actor_optimizer.param_groups for p in g["params"]}
+        assert not encoder_ids & actor_ids  # the actor's loss never steps the shared LSTM
+
+
+def test_policy_frequency_delays_actor_and_targets() -> None:
+    agent = DDPGAgent(replace(TINY, policy_frequency=2))
+    batch, _ = toy_batch(agent.cfg, agent.cfg.batch_size, np.random.default_rng(2))
+    assert "actor_loss" in agent.update(batch)  # update 0
+    target = [p.detach().clone() for p in agent.target.parameters()]
+    info = agent.update(batch)  # update 1: critic only
+    assert "actor_loss" not in info
+    assert all(torch.equal(a, b) for a, b in zip(target, agent.target.parameters(), strict=True))
+
+
+def test_exploration_noise_schedule_and_kinds() -> None:
+    cfg = replace(TINY, learning_starts=100, noise_sigma_start=0.4, noise_sigma_end=0.1, noise_decay_steps=1000)
+    agent = DDPGAgent(cfg)
+    assert agent.noise.sigma(0) == pytest.approx(0.4)
+    assert agent.noise.sigma(100) == pytest.approx(0.4)
+    assert agent.noise.sigma(600) == pytest.approx(0.25)
+    assert agent.noise.sigma(5000) == pytest.approx(0.1)
+    white = np.array([agent.noise.sample(100) for _ in range(4000)])
+    assert white.std() == pytest.approx(0.4, rel=0.05)
+    assert abs(np.corrcoef(white[:-1, 0], white[1:, 0])[0, 1]) < 0.06
+    ou = DDPGAgent(replace(cfg, noise_kind="ou", ou_theta=0.15))
+    walk = np.array([ou.noise.sample(100) for _ in range(4000)])
+    assert np.corrcoef(walk[:-1, 0], walk[1:, 0])[0, 1] > 0.8  # OU noise is correlated in time
+    ou.reset_noise()
+    assert np.all(ou.noise.ou_state == 0.0)
+
+    obs = random_observation(cfg, np.random.default_rng(3))
+    actions = np.array([agent.explore(obs) for _ in range(150)])
+    assert agent.env_steps == 150
+    assert actions.min() >= -1.0 and actions.max() <= 1.0
+    assert actions[:100].std() > 0.5  # uniform random before learning_starts (std 0.577)
+
+
+def test_updates_due_keeps_the_update_to_data_ratio() -> None:
+    agent = DDPGAgent(replace(TINY, learning_starts=10, update_to_data=0.5))
+    agent.env_steps = 10
+    assert agent.updates_due() == 0
+    agent.env_steps = 31
+    assert agent.updates_due() == 10
+    agent.update_steps = 10
+    assert agent.updates_due() == 0
+
+
+def test_checkpoint_round_trip_resumes_exactly(tmp_path: Path) -> None:
+    cfg = replace(TINY, noise_kind="ou", learning_starts=3)
+    agent = DDPGAgent(cfg)
+    rng = np.random.default_rng(4)
+    train, _ = toy_batch(cfg, 256, rng)
+    for _ in range(5):
+        agent.update(subset(train, rng.integers(0, 256, cfg.batch_size)))
+    obs = random_observation(cfg, rng)
+    for _ in range(6):
+        agent.explore(obs)
+    path = tmp_path / "agent.pt"
+    agent.save(path)
+    restored = DDPGAgent.load(path)
+    assert restored.cfg == cfg
+    assert (restored.env_steps, restored.update_steps) == (agent.env_steps, agent.update_steps)
+    for _ in range(50):
+        o = random_observation(cfg, rng)
+        np.testing.assert_array_equal(restored.act(o), agent.act(o))
+    # Resume: the same batch and the same noise draws give bit-identical networks and actions.
+    batch = subset(train, np.arange(cfg.batch_size))
+    assert restored.update(batch) == agent.update(batch)
+    for a, b in zip(agent.online.state_dict().values(), restored.online.state_dict().values(), strict=True):
+        assert torch.equal(a, b)
+    for a, b in zip(agent.target.state_dict().values(), restored.target.state_dict().values(), strict=True):
+        assert torch.equal(a, b)
+    np.testing.assert_array_equal(restored.explore(obs), agent.explore(obs))
+
+
+def test_load_rejects_what_is_not_a_checkpoint(tmp_path: Path) -> None:
+    bad = tmp_path / "notes.txt"
+    bad.write_text("hello")
+    with pytest.raises(ValueError, match=r"notes\.txt"):
+        DDPGAgent.load(bad)
+    with pytest.raises(FileNotFoundError, match=r"missing\.pt"):
+        DDPGAgent.load(tmp_path / "missing.pt")
+    other = tmp_path / "other.pt"
+    torch.save({"format": "something-else"}, other)
+    with pytest.raises(ValueError, match="not a snakefly DDPG checkpoint"):
+        DDPGAgent.load(other)
+
+
+def test_config_rejects_bad_values_by_name() -> None:
+    with pytest.raises(ValueError, match="gamma"):
+        DDPGConfig(gamma=1.0)
+    with pytest.raises(ValueError, match="encoder"):
+        DDPGConfig(encoder="resnet")  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="batch_size"):
+        DDPGConfig(batch_size=0)
+
+
+# ---- replay buffer ---------------------------------------------------------------------------------
+
+def tagged_obs(episode: int, step: int) -> dict[str, np.ndarray]:
+    """An observation that says which episode and step it came from."""
+    return {"depth": np.full((2, 3, 4), (episode * 16 + step) % 256, dtype=np.uint8),
+            "velocity": np.array([episode, step], dtype=np.float32),
+            "target": np.array([step], dtype=np.float32)}
+
+
+def fill(buffer: ReplayBuffer, lengths: list[int], truncate_last: bool = True) -> None:
+    for episode, length in enumerate(lengths):
+        for step in range(length):
+            last = step == length - 1
+            terminated = last and not (truncate_last and episode % 2 == 1)
+            truncated = last and not terminated
+            buffer.add(tagged_obs(episode, step), np.array([episode, step], dtype=np.float32), float(step),
+                       tagged_obs(episode, step + 1), terminated, truncated)
+
+
+def check_batch(batch: Batch, lengths: list[int]) -> None:
+    assert batch.depth.dtype == np.uint8 and batch.next_depth.dtype == np.uint8
+    for i in range(len(batch.reward)):
+        episode, step = batch.velocity[i]
+        # s' is the step after s in the same episode, also at an episode's last step.
+        np.testing.assert_array_equal(batch.next_velocity[i], [episode, step + 1])
+        assert batch.next_depth[i, 0, 0, 0] == (int(episode) * 16 + int(step) + 1) % 256
+        np.testing.assert_array_equal(batch.action[i], [episode, step])
+        assert batch.reward[i] == step
+        last = step == lengths[int(episode)] - 1
+        assert batch.terminated[i] == float(last and int(episode) % 2 == 0)  # odd episodes were truncated
+
+
+def test_replay_next_observations_across_episode_boundaries() -> None:
+    lengths = [5, 3, 1, 4, 2]
+    buffer = ReplayBuffer(100, (2, 3, 4), velocity_dim=2, target_dim=1, seed=0)
+    fill(buffer, lengths)
+    assert len(buffer) == sum(lengths)
+    batch = buffer.sample(500)
+    check_batch(batch, lengths)
+    # Every transition is reachable.
+    assert {tuple(v) for v in batch.velocity} == {(e, s) for e, n in enumerate(lengths) for s in range(n)}
+    # Storage: one slot per step plus one per episode end, depth as uint8.
+    assert buffer._depth.dtype == np.uint8
+    assert buffer._pos == sum(lengths) + len(lengths)
+
+
+def test_replay_wraps_around_without_pairing_stale_slots() -> None:
+    lengths = [7, 4, 6, 3, 5, 8]
+    buffer = ReplayBuffer(11, (2, 3, 4), velocity_dim=2, target_dim=1, seed=1)
+    fill(buffer, lengths)
+    batch = buffer.sample(400)
+    check_batch(batch, lengths)
+    episodes = {int(e) for e in batch.velocity[:, 0]}
+    assert episodes <= {4, 5}  # only the newest 11 slots survive
+    assert 5 in episodes
+    assert len(buffer) <= 10
+
+
+def test_replay_rejects_a_broken_sequence() -> None:
+    buffer = ReplayBuffer(10, (2, 3, 4), velocity_dim=2, target_dim=1)
+    buffer.add(tagged_obs(0, 0), np.zeros(2), 0.0, tagged_obs(0, 1), False, False)
+    with pytest.raises(ValueError, match="next_obs"):
+        buffer.add(tagged_obs(0, 5), np.zeros(2), 0.0, tagged_obs(0, 6), False, False)
+    with pytest.raises(ValueError, match="uint8"):
+        buffer.add(tagged_obs(0, 1), np.zeros(2), 0.0, {**tagged_obs(0, 2), "depth": np.zeros((2, 3, 4))},
+                   False, False)
+    with pytest.raises(ValueError, match="no transition"):
+        ReplayBuffer(10, (2, 3, 4), 2, 1).sample(4)
