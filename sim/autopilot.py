@@ -45,7 +45,7 @@ from sim.mission import Mission
 from sim.params import ParameterStore
 from sim.sensors import BatteryState, GpsSample, ImuSample, SensorConfig, SensorNoise, SensorSuite
 from sim.truth_log import TruthLogWriter
-from sim.vehicle import QuadrotorVehicle, VehicleConfig, VehicleTruth
+from sim.vehicle import FT_M, QuadrotorVehicle, VehicleConfig, VehicleTruth
 
 NAN = math.nan
 
@@ -171,6 +171,9 @@ class AutopilotConfig:
     floor_crash_tilt_rad: float = math.radians(60.0)
     """Resting on the floor tilted more than this is a crash (tipped over)."""
     truth_log_rate_hz: float = 50.0
+    airborne_reset_time_s: float = 1.0
+    """Time since boot at which `reset_airborne` puts the vehicle in the air: after the first GPS fix,
+    as if it had taken off earlier, so that GPS fixes arrive at their normal cadence from the start."""
 
 
 @dataclass
@@ -210,6 +213,14 @@ class Autopilot:
         self.truth_log = truth_log
 
         self.dt_s = self.vehicle.dt_s
+        self._log_period = max(1, round(1.0 / (self.config.truth_log_rate_hz * self.dt_s)))
+        self._reset_commander()
+        c = mission.container
+        m = self.config.geofence_margin_m
+        self._fence = (m, c.length_m - m, -c.width_m / 2 + m, c.width_m / 2 - m, c.height_m - m)
+
+    def _reset_commander(self) -> None:
+        """Commander, mode and offboard state of a vehicle just booted: disarmed on the ground, in Hold."""
         self.armed = False
         self.crashed = False
         self.nav_state = NavState.AUTO_LOITER
@@ -218,7 +229,6 @@ class Autopilot:
         self._status: deque[tuple[int, str]] = deque(maxlen=256)
         self._offboard = _Offboard()
         self._step_count = 0
-        self._log_period = max(1, round(1.0 / (self.config.truth_log_rate_hz * self.dt_s)))
         self._hold_target: tuple[float, float, float] | None = None
         self._yaw_sp = self.vehicle.yaw_rad
         self._takeoff_target_z = 0.0
@@ -235,9 +245,63 @@ class Autopilot:
         self._collision_ref = (0.0, 0.0, 0.0)
         self._was_on_ground = True
         self._last_descent_mps = 0.0
-        c = mission.container
-        m = self.config.geofence_margin_m
-        self._fence = (m, c.length_m - m, -c.width_m / 2 + m, c.width_m / 2 - m, c.height_m - m)
+
+    def reset_airborne(self, position_ned_m: ArrayLike, yaw_rad: float, seed: int) -> None:
+        """Start a new flight hovering at `position_ned_m`, heading `yaw_rad`: armed, in OFFBOARD, converged.
+
+        For the policy env (one episode per call, no take-off): the same JSBSim instance is reset to a
+        level, motionless vehicle with the rotors at hover speed; the sensors and the estimator are
+        rebuilt from `seed` (so a seed gives bit-identical flights, whatever flew before) and the
+        estimate starts from a GPS fix, as the estimator's first fix initialises it, already valid;
+        controller integrators are cleared; the commander is armed, IN_AIR, in OFFBOARD with a
+        zero-velocity setpoint holding `yaw_rad`. Time restarts at `config.airborne_reset_time_s`.
+        Parameters and the truth log are kept (nothing is written to the log). `sensors` and `estimator`
+        are new objects afterwards: hold the Autopilot, not them, across resets.
+        Raises ValueError if the position is not finite, outside the geofence or touching an obstacle.
+        """
+        start = [float(c) for c in position_ned_m]
+        if len(start) != 3 or not all(math.isfinite(c) for c in start):
+            raise ValueError(f"reset_airborne: position_ned_m = {position_ned_m!r}: give three finite numbers "
+                             f"(north, east, down, metres)")
+        if not math.isfinite(yaw_rad):
+            raise ValueError(f"reset_airborne: yaw_rad = {yaw_rad!r} must be finite")
+        x, y, z = (float(c) for c in ned_to_mission(start))
+        x0, x1, y0, y1, z1 = self._fence
+        z0 = self.vehicle.config.rest_height_m + self.vehicle.config.collision_radius_m
+        if not (x0 <= x <= x1 and y0 <= y <= y1 and z0 <= z <= z1):
+            raise ValueError(f"reset_airborne: mission-frame start ({x:.3f}, {y:.3f}, {z:.3f}) m is outside the "
+                             f"geofence x in [{x0}, {x1}], y in [{y0}, {y1}], z in [{z0:.3f}, {z1}]; start inside it")
+        radius = self.vehicle.config.collision_radius_m
+        if self._scene is not None and self._scene.distance((x, y, z)) <= radius:
+            raise ValueError(f"reset_airborne: mission-frame start ({x:.3f}, {y:.3f}, {z:.3f}) m is within the "
+                             f"collision radius {radius} m of an obstacle; move the start")
+        now = self.config.airborne_reset_time_s
+        _reset_vehicle_hovering(self.vehicle, start, float(yaw_rad), now)
+        self.sensors = SensorSuite(self.vehicle, self.home, seed, self.noise, self.sensors.config)
+        self.estimator = StateEstimator(self.vehicle, self.sensors, self.noise, self.estimator.config)
+        # The estimator initialises itself from its first GPS fix; take that fix now and back-date the
+        # initialisation so the estimate is valid at once (a vehicle that has been flying for a while).
+        self.sensors._sample_gps()
+        self.estimator._fuse_gps()
+        self.estimator._init_time_s = now - self.estimator.config.valid_after_fix_s
+        self._pos_ctl.reset()
+        self._rate_ctl.reset()
+
+        self._reset_commander()
+        hover = self.params.get("MPC_THR_HOVER")
+        self.armed = True
+        self._armed_since_s = now
+        self.nav_state = NavState.OFFBOARD
+        self.landed_state = LandedState.IN_AIR
+        self._was_on_ground = False
+        self._motors_idle = False
+        self._yaw_sp = float(yaw_rad)
+        self._hold_target = (start[0], start[1], start[2])
+        self._att_sp = AttitudeSetpoint(_yaw_quaternion(float(yaw_rad)), hover)
+        self._offboard = _Offboard(time_s=now, trajectory=TrajectorySetpoint(
+            position_ned_m=(NAN, NAN, NAN), velocity_ned_mps=(0.0, 0.0, 0.0),
+            acceleration_ned_mps2=(NAN, NAN, NAN), yaw_rad=float(yaw_rad), yaw_rate_radps=NAN))
+        self._inside_fence = self._inside_geofence()
 
     # ---------------------------------------------------------------------------------------------
     # Published state
@@ -781,6 +845,41 @@ class Autopilot:
             self._say(Severity.CRITICAL, "Crash detected")
         if self.truth_log is not None:
             self._log_row(event.split(" ")[0])
+
+
+def _yaw_quaternion(yaw_rad: float) -> tuple[float, float, float, float]:
+    """Level attitude heading `yaw_rad` (NED), as a (w, x, y, z) quaternion."""
+    return (math.cos(0.5 * yaw_rad), 0.0, 0.0, math.sin(0.5 * yaw_rad))
+
+
+def _reset_vehicle_hovering(vehicle: QuadrotorVehicle, position_ned_m: list[float], yaw_rad: float,
+                            time_s: float) -> None:
+    """Put the same JSBSim instance level and motionless at a NED position, rotors at hover speed.
+
+    Reuses the instance (reset in about 12 us; creating one takes about 0.9 ms). The rotor forces are
+    set before the reset, whose run_ic() seeds JSBSim's multistep integrators with them (a zero-thrust
+    seed would make the first steps fall). Belongs with QuadrotorVehicle; kept here because the
+    vehicle module is not this change's to edit.
+    """
+    cfg = vehicle.config
+    hover = cfg.hover_thrust_fraction
+    omega = math.sqrt(hover) * cfg.rotor_max_speed_radps
+    vehicle._u[:] = [hover] * 4
+    vehicle._omega[:] = [omega] * 4
+    vehicle._apply_rotor_forces()
+    # The local frame is the tangent plane at lat = lon = 0, shifted by the vehicle's origin.
+    vehicle._origin_n, vehicle._origin_e = position_ned_m[0], position_ned_m[1]
+    fdm = vehicle._fdm
+    fdm["ic/lat-gc-deg"] = 0.0
+    fdm["ic/long-gc-deg"] = 0.0
+    fdm["ic/h-agl-ft"] = -position_ned_m[2] / FT_M
+    fdm["ic/psi-true-deg"] = math.degrees(yaw_rad)
+    for name in ("ic/u-fps", "ic/v-fps", "ic/w-fps", "ic/p-rad_sec", "ic/q-rad_sec", "ic/r-rad_sec",
+                 "ic/phi-deg", "ic/theta-deg"):
+        fdm[name] = 0.0
+    fdm.reset_to_initial_conditions(0)
+    vehicle.time_s = time_s
+    vehicle._read_state()
 
 
 def _wrap_pi(a: float) -> float:

@@ -1,0 +1,314 @@
+"""The Gymnasium env: the SITL's vehicle and flight controller, the depth camera and the paper's rewards.
+
+dm_control style, the env only orchestrates; each concern lives elsewhere:
+
+    physics      sim.autopilot.Autopilot    JSBSim quadrotor, PX4-like controller, sensors, estimate, commander
+    camera       sim.render.DepthRenderer   depth at the TRUE pose (what a camera sees)
+    geometry     sim.geometry.Scene         exact d_obs for the margin reward
+    action       policy.action              action (vx, vy) in [-1, 1]^2 -> NED velocity setpoint (as the bridge)
+    observation  policy.observation         depth stack, route-frame velocity and target, the spaces
+    task         policy.rewards             the paper's reward terms (policy.config.RewardConfig)
+
+One step: action -> `action_to_setpoint` at the ESTIMATED position -> SET_POSITION_TARGET_LOCAL_NED
+(velocity + yaw) -> the autopilot runs 1 / policy_rate_hz seconds in lockstep (stopping at a crash) ->
+depth rendered at the true pose -> observation (velocity and target from the estimate) -> reward terms from
+the TRUE trajectory. Each episode starts airborne, hovering at the jittered route start in OFFBOARD
+(`Autopilot.reset_airborne`): no take-off per episode.
+
+Ends: terminated on a collision (`Autopilot.crashed`: obstacle, wall, floor) or on arrival (true position
+within the route's goal_radius_m of the goal; a crash in the same step wins); truncated at the time limit,
+on leaving the container, or when the geofence switched the vehicle out of OFFBOARD (GF_ACTION hold).
+
+Reward vectors: R_towards uses the horizontal (route-plane) way to the goal v_d and the horizontal true
+velocity v_vel -- the policy steers only horizontally, altitude is the controller's; R_smooth and R_f use
+the 3-D true positions p_{t-1}, p_t, p_{t+1} in the mission frame. d_obs is the exact distance from the
+true centre of gravity to the nearest obstacle or wall surface.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, fields, replace
+from typing import Any, ClassVar
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+from numpy.typing import NDArray
+
+from policy.action import ActionConfig, action_to_setpoint
+from policy.config import RewardConfig
+from policy.observation import (
+    DEPTH_KEY,
+    TARGET_KEY,
+    VELOCITY_KEY,
+    DepthStack,
+    ObservationSpec,
+    encode_depth,
+    target_observation,
+    velocity_observation,
+)
+from policy.rewards import step_reward
+from sim.autopilot import (
+    PT_IGNORE_AX,
+    PT_IGNORE_AY,
+    PT_IGNORE_AZ,
+    PT_IGNORE_X,
+    PT_IGNORE_Y,
+    PT_IGNORE_YAW_RATE,
+    PT_IGNORE_Z,
+    Autopilot,
+    NavState,
+)
+from sim.frames import mission_to_ned, yaw_mission_to_ned
+from sim.geometry import Scene
+from sim.mission import Mission, load_mission
+from sim.render import CameraConfig, DepthRenderer
+from sim.route import RouteFrame
+from sim.sensors import SensorNoise
+
+VELOCITY_YAW_MASK = (PT_IGNORE_X | PT_IGNORE_Y | PT_IGNORE_Z | PT_IGNORE_AX | PT_IGNORE_AY | PT_IGNORE_AZ
+                     | PT_IGNORE_YAW_RATE)
+"""SET_POSITION_TARGET_LOCAL_NED type_mask of a velocity + yaw setpoint (2503, as MAVSDK sends it)."""
+
+_ZERO3 = (0.0, 0.0, 0.0)
+
+
+@dataclass(frozen=True)
+class EnvConfig:
+    """Everything that defines an env instance; `NavEnv(**fields)` or `gymnasium.make(ID, **fields)` set them."""
+
+    mission: str | Mission = "train"
+    """Mission name (bundled: train, ts1, ts2, ts3), path to a mission YAML file, or a loaded Mission."""
+    policy_rate_hz: float = 10.0
+    """Actions per simulated second; each step runs the 250 Hz autopilot for 1 / policy_rate_hz s."""
+    action: ActionConfig = field(default_factory=ActionConfig)
+    """Action scaling (speed limit), altitude hold and climb limit: policy.action, shared with the bridge."""
+    stack_size: int = 4
+    """k, the number of depth frames stacked in the observation (the paper's depth history)."""
+    camera: CameraConfig = field(default_factory=lambda: CameraConfig(width_px=32, height_px=24))
+    """The depth camera: 32x24 (90 deg hfov, 20 m range) by default, the update-cost-driven choice."""
+    rewards: RewardConfig = field(default_factory=RewardConfig)
+    """Reward constants and the paper's ablation switches (smoothness, depth mode, target encoding)."""
+    sensor_noise: bool = True
+    """Sensor noise (and so estimation error) on; seeded per episode from the env's seed. Off: perfect sensors."""
+    time_limit_s: float | None = None
+    """Episode length in simulated seconds before truncation; None: the mission's trials.time_limit_s."""
+    start_jitter_m: tuple[float, float, float] | None = None
+    """Uniform start jitter, +- metres per mission axis (x, y, z); None: the mission's trials.start_jitter_m."""
+    velocity_bound_mps: float | None = None
+    """Bound of the velocity observation's Box (clipped to it); None: three times the speed limit."""
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.mission, str | Mission):
+            raise ValueError(f"EnvConfig.mission = {self.mission!r}: give a mission name, a YAML path or a Mission")
+        if not (_number(self.policy_rate_hz) and self.policy_rate_hz > 0):
+            raise ValueError(f"EnvConfig.policy_rate_hz = {self.policy_rate_hz!r}: must be a positive number of Hz")
+        if isinstance(self.stack_size, bool) or not isinstance(self.stack_size, int) or self.stack_size < 1:
+            raise ValueError(f"EnvConfig.stack_size = {self.stack_size!r}: must be a whole number of frames >= 1")
+        for name, cls in (("action", ActionConfig), ("camera", CameraConfig), ("rewards", RewardConfig)):
+            if not isinstance(getattr(self, name), cls):
+                raise ValueError(f"EnvConfig.{name} = {getattr(self, name)!r}: must be a {cls.__name__}")
+        if self.time_limit_s is not None and not (_number(self.time_limit_s) and self.time_limit_s > 0):
+            raise ValueError(f"EnvConfig.time_limit_s = {self.time_limit_s!r}: must be a positive number of "
+                             f"seconds, or None for the mission's")
+        if self.start_jitter_m is not None:
+            jitter = tuple(self.start_jitter_m)
+            if len(jitter) != 3 or not all(_number(j) and j >= 0 for j in jitter):
+                raise ValueError(f"EnvConfig.start_jitter_m = {self.start_jitter_m!r}: give three numbers >= 0 "
+                                 f"(metres, mission x, y, z), or None for the mission's")
+        if self.velocity_bound_mps is not None and not (_number(self.velocity_bound_mps)
+                                                        and self.velocity_bound_mps > 0):
+            raise ValueError(f"EnvConfig.velocity_bound_mps = {self.velocity_bound_mps!r}: must be > 0 m/s or None")
+
+
+def _number(value: object) -> bool:
+    return isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value)
+
+
+class NavEnv(gym.Env[dict[str, NDArray[Any]], NDArray[np.float32]]):
+    """Fly from the route start to the goal around the mission's obstacles (see the module docstring).
+
+    Observation: Dict(depth uint8 (k, H, W), velocity float32 (2,) m/s, target float32 (2,) or (1,)), see
+    policy.observation. Action: float32 (2,) in [-1, 1], route-frame (vx, vy) as a fraction of the speed
+    limit. `info`: every reward term (`reward_margin`, `reward_towards`, `reward_smooth`, `reward_goal`,
+    `reward_collision`, `reward_forward`, `reward_total`), `d_obs_m`, `progress_m`, `deviation_m`,
+    `success`, `collided`, `geofence_hold`, `left_container`, `time_limit`, `true_position_m` (mission frame),
+    `true_velocity_mps`, `time_s` (since the episode's start).
+    reset(options={"start_m": (x, y, z)}) starts at a given mission-frame point instead of the jittered start.
+    """
+
+    metadata: ClassVar[dict[str, Any]] = {"render_modes": ["rgb_array"], "render_fps": 10}
+
+    def __init__(self, config: EnvConfig | None = None, render_mode: str | None = None, **overrides: Any) -> None:
+        """Build the vehicle, camera and scene once; `overrides` replace EnvConfig fields by name."""
+        config = config if config is not None else EnvConfig()
+        if overrides:
+            known = {f.name for f in fields(EnvConfig)}
+            unknown = sorted(set(overrides) - known)
+            if unknown:
+                raise TypeError(f"NavEnv: unknown option(s) {', '.join(unknown)}; EnvConfig fields are "
+                                f"{', '.join(sorted(known))}")
+            config = replace(config, **overrides)
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(f"NavEnv: render_mode = {render_mode!r}: use one of {self.metadata['render_modes']} "
+                             f"or None")
+        self.config = config
+        self.render_mode = render_mode
+        self.mission = config.mission if isinstance(config.mission, Mission) else load_mission(config.mission)
+        mission = self.mission
+        self.metadata = {**self.metadata, "render_fps": config.policy_rate_hz}
+
+        self.route = RouteFrame.from_route(mission.route)
+        self.scene = Scene.from_mission(mission)
+        self.renderer = DepthRenderer(self.scene, config.camera)
+        noise = SensorNoise() if config.sensor_noise else SensorNoise.none()
+        self.autopilot = Autopilot(mission, seed=0, noise=noise)
+
+        dt_s = self.autopilot.dt_s
+        substeps = 1.0 / (config.policy_rate_hz * dt_s)
+        if abs(substeps - round(substeps)) > 1e-6 or round(substeps) < 1:
+            raise ValueError(f"EnvConfig.policy_rate_hz = {config.policy_rate_hz!r}: the {1.0 / dt_s:.0f} Hz "
+                             f"autopilot needs a whole number of steps per action; use a divisor such as 10, "
+                             f"25 or 50 Hz")
+        self._substeps = round(substeps)
+        loss_s = self.autopilot.params.get("COM_OF_LOSS_T")
+        if 1.0 / config.policy_rate_hz >= loss_s:
+            raise ValueError(f"EnvConfig.policy_rate_hz = {config.policy_rate_hz!r}: setpoints would arrive "
+                             f"less often than COM_OF_LOSS_T = {loss_s} s and trigger the offboard failsafe")
+        time_limit_s = config.time_limit_s if config.time_limit_s is not None else mission.trials.time_limit_s
+        self.time_limit_s = float(time_limit_s)
+        self._max_steps = max(1, math.ceil(self.time_limit_s * config.policy_rate_hz - 1e-9))
+        jitter = config.start_jitter_m if config.start_jitter_m is not None else mission.trials.start_jitter_m
+        self.start_jitter_m = np.asarray(jitter, dtype=np.float64)
+        self._yaw_ned_rad = yaw_mission_to_ned(self.route.heading_rad)
+
+        cam = config.camera
+        c = mission.container
+        velocity_bound = config.velocity_bound_mps if config.velocity_bound_mps is not None \
+            else 3.0 * config.action.speed_limit_mps
+        self.observation_spec = ObservationSpec(
+            stack_size=config.stack_size, height_px=cam.height_px, width_px=cam.width_px,
+            depth_mode=config.rewards.depth_mode,
+            depth_full_scale_m=config.rewards.depth_full_scale_m(cam.max_range_m),
+            target_encoding=config.rewards.target_encoding, velocity_bound_mps=float(velocity_bound),
+            distance_bound_m=float(math.hypot(c.length_m, c.width_m, c.height_m)))
+        self.observation_space = self.observation_spec.space()
+        self.action_space = spaces.Box(-1.0, 1.0, (2,), np.float32)
+
+        self._stack = DepthStack(self.observation_spec)
+        self._depth_m = np.empty(self.renderer.shape, dtype=np.float32)
+        self._container_lo = self.scene.container_box[0].copy()
+        self._container_hi = self.scene.container_box[1].copy()
+        self._goal_m = self.route.goal_m.copy()
+        self._steps = 0
+        self._done = True
+        self._p_prev = self._p_now = np.zeros(3)
+
+    # ------------------------------------------------------------------------------------------------------
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) \
+            -> tuple[dict[str, NDArray[Any]], dict[str, Any]]:
+        """Hover at the jittered route start (or options["start_m"]), yaw along the route, in OFFBOARD."""
+        super().reset(seed=seed)
+        options = options or {}
+        unknown = sorted(set(options) - {"start_m"})
+        if unknown:
+            raise ValueError(f"NavEnv.reset: unknown option(s) {', '.join(unknown)}; the only option is 'start_m'")
+        if "start_m" in options:
+            start_m = np.asarray(options["start_m"], dtype=np.float64)
+            if start_m.shape != (3,) or not np.all(np.isfinite(start_m)):
+                raise ValueError(f"NavEnv.reset: options['start_m'] = {options['start_m']!r}: give three finite "
+                                 f"numbers (mission x, y, z, metres)")
+        else:
+            start_m = self.route.start_m + self.np_random.uniform(-self.start_jitter_m, self.start_jitter_m)
+        sensor_seed = int(self.np_random.integers(0, 2**63 - 1))
+        self.autopilot.reset_airborne(mission_to_ned(start_m), self._yaw_ned_rad, sensor_seed)
+        self._t0_s = self.autopilot.time_s
+        self._steps = 0
+        self._done = False
+        p = self._true_position_m()
+        self._p_prev, self._p_now = p, p
+        self._stack.reset(self._render_frame())
+        info = self._base_info(p, self._true_velocity_m())
+        info.update(success=False, collided=False, geofence_hold=False, left_container=False, time_limit=False,
+                    start_m=start_m)
+        return self._observation(), info
+
+    def step(self, action: NDArray[np.float32]) \
+            -> tuple[dict[str, NDArray[Any]], float, bool, bool, dict[str, Any]]:
+        """Fly one action for 1 / policy_rate_hz seconds; see the module docstring for the reward and the ends."""
+        if self._done:
+            raise RuntimeError("NavEnv.step: the episode has ended (or never started); call reset() first")
+        ap = self.autopilot
+        est = ap.estimator
+        setpoint = action_to_setpoint(action, est.pos, self.route, self.config.action)
+        if not ap.set_position_target_local_ned(VELOCITY_YAW_MASK, _ZERO3, setpoint.velocity_ned_mps, _ZERO3,
+                                                setpoint.yaw_ned_rad, 0.0):
+            raise RuntimeError(f"NavEnv.step: the autopilot refused the setpoint {setpoint}: "
+                               f"{ap.pop_status_texts()}")
+        for _ in range(self._substeps):
+            ap.step()
+            if ap.crashed:
+                break  # p_{t+1} is where the vehicle hit; nothing after a crash is the policy's doing
+        self._steps += 1
+
+        p_next = self._true_position_m()
+        v_next = self._true_velocity_m()
+        collided = ap.crashed
+        arrived = not collided and float(np.linalg.norm(p_next - self._goal_m)) <= self.mission.route.goal_radius_m
+        outcome = "collided" if collided else ("arrived" if arrived else "flying")
+        d_obs_m = self.scene.distance(p_next)
+        to_goal_route = self.route.mission_to_route(self._goal_m - p_next)[:2]
+        velocity_route = self.route.mission_to_route(v_next)[:2]
+        terms = step_reward(self.config.rewards, outcome, d_obs_m, to_goal_route, velocity_route,
+                            self._p_prev, self._p_now, p_next, self.route.start_m, self.route.goal_m)
+        left_container = bool(np.any(p_next < self._container_lo) or np.any(p_next > self._container_hi))
+        geofence_hold = not collided and ap.nav_state != NavState.OFFBOARD
+        time_limit = self._steps >= self._max_steps
+        terminated = collided or arrived
+        truncated = not terminated and (time_limit or left_container or geofence_hold)
+        self._done = terminated or truncated
+
+        self._p_prev, self._p_now = self._p_now, p_next
+        self._stack.push(self._render_frame())
+        info = self._base_info(p_next, v_next, d_obs_m)
+        info.update(terms.as_info())
+        info.update(success=arrived, collided=collided, geofence_hold=geofence_hold,
+                    left_container=left_container, time_limit=time_limit and not terminated)
+        return self._observation(), float(terms.total), terminated, truncated, info
+
+    def render(self) -> NDArray[np.uint8] | None:
+        """rgb_array: the newest depth frame as a grey (H, W, 3) image, near = dark; None without render_mode."""
+        if self.render_mode != "rgb_array":
+            return None
+        frame = self._stack.array()[-1]
+        return np.repeat(frame[:, :, None], 3, axis=2)
+
+    # ------------------------------------------------------------------------------------------------------
+    def _true_position_m(self) -> NDArray[np.float64]:
+        v = self.autopilot.vehicle
+        return np.array([v.px_m, -v.py_m, -v.pz_m])
+
+    def _true_velocity_m(self) -> NDArray[np.float64]:
+        v = self.autopilot.vehicle
+        return np.array([v.vx_mps, -v.vy_mps, -v.vz_mps])
+
+    def _render_frame(self) -> NDArray[np.uint8]:
+        v = self.autopilot.vehicle
+        self.renderer.render((v.px_m, v.py_m, v.pz_m), v.quaternion_wxyz(), out=self._depth_m)
+        return encode_depth(self._depth_m, self.observation_spec)
+
+    def _observation(self) -> dict[str, NDArray[Any]]:
+        est = self.autopilot.estimator
+        return {DEPTH_KEY: self._stack.array(),
+                VELOCITY_KEY: velocity_observation(est.vel, self.route, self.observation_spec),
+                TARGET_KEY: target_observation(est.pos, self.route, self.observation_spec)}
+
+    def _base_info(self, p_m: NDArray[np.float64], v_m: NDArray[np.float64], d_obs_m: float | None = None) \
+            -> dict[str, Any]:
+        return {"d_obs_m": self.scene.distance(p_m) if d_obs_m is None else d_obs_m,
+                "progress_m": self.route.progress_m(p_m),
+                "deviation_m": self.route.deviation_m(p_m),
+                "distance_to_goal_m": float(np.linalg.norm(self._goal_m - p_m)),
+                "true_position_m": p_m, "true_velocity_mps": v_m,
+                "time_s": self._steps / self.config.policy_rate_hz}
