@@ -17,9 +17,16 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 from sim.errors import UserInputError
 from sim.frames import PX4_SITL_HOME, GeodeticPoint
 
-PositiveLength = Annotated[float, Field(gt=0.0, allow_inf_nan=False)]
-NonNegativeLength = Annotated[float, Field(ge=0.0, allow_inf_nan=False)]
-Finite = Annotated[float, Field(allow_inf_nan=False)]
+# Scenes are rooms, not planets: bounding every length and coordinate keeps the geometry kernels in the
+# range where float64 arithmetic is exact enough (1e308 or 5e-324 m would overflow or divide by zero).
+MAX_EXTENT_M = 100_000.0
+MIN_SIZE_M = 0.001
+PositiveLength = Annotated[float, Field(ge=MIN_SIZE_M, le=MAX_EXTENT_M, allow_inf_nan=False)]
+NonNegativeLength = Annotated[float, Field(ge=0.0, le=MAX_EXTENT_M, allow_inf_nan=False)]
+Finite = Annotated[float, Field(ge=-MAX_EXTENT_M, le=MAX_EXTENT_M, allow_inf_nan=False)]
+# A mission file is a page of YAML; anything far larger is not one (and would make the parser slow).
+MAX_FILE_BYTES = 1_000_000
+MAX_NESTING = 32
 Point2 = tuple[Finite, Finite]
 Point3 = tuple[Finite, Finite, Finite]
 
@@ -72,7 +79,7 @@ class HexPrism(_Strict):
     center: Point2
     diameter_m: PositiveLength
     height_m: PositiveLength
-    yaw_deg: Finite = 0.0
+    yaw_deg: Annotated[float, Field(ge=-3600.0, le=3600.0, allow_inf_nan=False)] = 0.0
 
 
 class Box(_Strict):
@@ -81,7 +88,7 @@ class Box(_Strict):
     shape: Literal["box"]
     center: Point3
     size_m: tuple[PositiveLength, PositiveLength, PositiveLength]
-    yaw_deg: Finite = 0.0
+    yaw_deg: Annotated[float, Field(ge=-3600.0, le=3600.0, allow_inf_nan=False)] = 0.0
 
 
 class Cylinder(_Strict):
@@ -125,7 +132,7 @@ class Door(_Strict):
     width_m: PositiveLength
     height_m: PositiveLength
     thickness_m: PositiveLength
-    yaw_deg: Finite = 0.0
+    yaw_deg: Annotated[float, Field(ge=-3600.0, le=3600.0, allow_inf_nan=False)] = 0.0
     opening: DoorOpening
 
     @model_validator(mode="after")
@@ -219,8 +226,13 @@ def load_mission(name_or_path: str | Path) -> Mission:
 
 def parse_mission(text: str, source: str = "<string>") -> Mission:
     """Validate mission YAML text; `source` names it in error messages."""
+    _refuse_unreasonable_yaml(text, source)
     try:
         data = yaml.safe_load(text)
+    except (RecursionError, ValueError) as exc:
+        # PyYAML recursion on absurd nesting, or Python's limit on integer literals (4300 digits).
+        raise MissionError(f"{source}: cannot read the YAML ({type(exc).__name__}: {str(exc)[:120]}); a mission "
+                           f"file holds short numbers and shallow mappings, see docs/missions.md") from None
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
         where = f"{mark.line + 1}:{mark.column + 1}:" if mark is not None else ""
@@ -247,8 +259,8 @@ def parse_mission(text: str, source: str = "<string>") -> Mission:
 
 _FIXES = {
     "greater_than": "give a positive value",
-    "greater_than_equal": "give a value that is not negative",
-    "less_than_equal": "give a smaller value",
+    "greater_than_equal": "give a larger value",
+    "less_than_equal": "give a smaller value (scenes are at most 100 km across)",
     "finite_number": "give a finite number",
     "float_parsing": "give a number",
     "float_type": "give a number",
@@ -261,6 +273,33 @@ _FIXES = {
     "too_long": "remove the extra values",
     "literal_error": "use one of the allowed values",
 }
+
+
+def _refuse_unreasonable_yaml(text: str, source: str) -> None:
+    """Refuse input no mission file looks like before PyYAML spends time or memory on it."""
+    if len(text) > MAX_FILE_BYTES:
+        raise MissionError(f"{source}: {len(text)} characters is too large for a mission file (at most "
+                           f"{MAX_FILE_BYTES}); give the scene's YAML, see docs/missions.md")
+    depth = deepest = 0
+    for ch in text:
+        if ch in "[{":
+            depth += 1
+            deepest = max(deepest, depth)
+        elif ch in "]}":
+            depth -= 1
+    if deepest > MAX_NESTING:
+        raise MissionError(f"{source}: brackets nest {deepest} deep (at most {MAX_NESTING}); a mission file "
+                           f"needs only a few levels, see docs/missions.md")
+    try:
+        for token in yaml.scan(text):
+            if isinstance(token, yaml.AliasToken | yaml.AnchorToken):
+                mark = token.start_mark
+                raise MissionError(f"{source}:{mark.line + 1}:{mark.column + 1}: YAML anchors and aliases "
+                                   f"(&name, *name) are not supported in mission files; write the values out")
+    except yaml.YAMLError:
+        return  # the parser reports syntax errors with their position
+    except RecursionError:
+        raise MissionError(f"{source}: the YAML nests too deeply to read; see docs/missions.md") from None
 
 
 def _format_validation_error(source: str, text: str, data: dict, exc: ValidationError) -> str:
@@ -288,9 +327,15 @@ def _format_validation_error(source: str, text: str, data: dict, exc: Validation
         else:
             msg = err["msg"].removeprefix("Value error, ")
             fix = _FIXES.get(kind)
-            shown = "" if isinstance(value, dict) else f" = {value!r}"
+            if kind == "greater_than_equal" and err.get("ctx", {}).get("ge") == MIN_SIZE_M:
+                msg, fix = f"must be a positive length of at least {MIN_SIZE_M} m", "give a positive value"
+            shown = "" if isinstance(value, dict | list) else f" = {_short(repr(value))}"
             out.append(f"{where}{path}{shown}: {msg}" + (f"; {fix}" if fix else ""))
     return "\n".join(out)
+
+
+def _short(text: str, limit: int = 80) -> str:
+    return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
 def _field_path(loc: tuple) -> str:

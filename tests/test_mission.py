@@ -33,12 +33,12 @@ EXPECTED_ERRORS = {
         "(see docs/missions.md)"
     ),
     "negative_container.yaml": (
-        "{path}: 1 problem(s) in the mission:\n{path}:2: container.width_m = -15.0: Input should be "
-        "greater than 0; give a positive value"
+        "{path}: 1 problem(s) in the mission:\n{path}:2: container.width_m = -15.0: must be a "
+        "positive length of at least 0.001 m; give a positive value"
     ),
     "negative_diameter.yaml": (
-        "{path}: 1 problem(s) in the mission:\n{path}:5: obstacles[0].diameter_m = -2.55: Input "
-        "should be greater than 0; give a positive value"
+        "{path}: 1 problem(s) in the mission:\n{path}:5: obstacles[0].diameter_m = -2.55: must be a "
+        "positive length of at least 0.001 m; give a positive value"
     ),
     "not_a_mapping.yaml": (
         "{path}: a mission file must be a YAML mapping with keys name, container, route, obstacles;"

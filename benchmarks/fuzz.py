@@ -1,0 +1,90 @@
+"""Fuzz a target with seeded inputs and report crashes, hangs and throughput.
+
+    python benchmarks/fuzz.py --target mission --count 100000 [--seed 1] [--timeout-s 1] [--out runs/fuzz]
+
+Targets: `mission` (sim.mission.parse_mission: only MissionError is allowed) and `mavlink-parser`
+(pymavlink's robust common-dialect parser as the endpoints use it: nothing may be raised). The SITL
+endpoint and the bridge link become targets through `sim.fuzz.UdpPingTarget` once they run standalone.
+The first crashing and hanging inputs are saved under --out (one .bin with the input, one .txt with
+the traceback); replay one with `python -c "from sim.fuzz import mission_target; mission_target(open(P,'rb').read())"`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import sys
+import warnings
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from sim.fuzz import Target, frame_inputs, fuzz_target, mavlink_parser_target, mission_target, mission_texts
+from sim.mission import MissionError
+
+
+@dataclass(frozen=True)
+class FuzzTargetSpec:
+    """A target, its input generator and the exceptions it may raise on bad input."""
+
+    target: Target
+    inputs: Callable[[np.random.Generator, int], Iterator[bytes]]
+    expected: tuple[type[BaseException], ...]
+
+
+TARGETS = {
+    "mission": FuzzTargetSpec(mission_target, mission_texts, (MissionError,)),
+    "mavlink-parser": FuzzTargetSpec(mavlink_parser_target, frame_inputs, ()),
+}
+
+
+def machine() -> str:
+    cpu = "unknown CPU"
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    usable = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    return (f"{cpu}; {os.cpu_count()} logical cores ({usable} usable); {platform.system()} {platform.machine()}; "
+            f"Python {platform.python_version()}, numpy {np.__version__}")
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--target", choices=sorted(TARGETS), action="append",
+                   help="target to fuzz (repeatable; default: all)")
+    p.add_argument("--count", type=int, default=10_000, help="inputs per target (default 10000)")
+    p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--timeout-s", type=float, default=1.0, help="time limit per input (default 1 s)")
+    p.add_argument("--out", type=Path, default=Path("runs/fuzz"), help="folder for crashing inputs")
+    p.add_argument("--keep", type=int, default=5, help="findings saved per kind (default 5)")
+    args = p.parse_args()
+    print(f"machine: {machine()}")
+    print(f"seed {args.seed}, {args.count} inputs per target, limit {args.timeout_s} s per input")
+    failed = False
+    for name in args.target or sorted(TARGETS):
+        spec = TARGETS[name]
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)  # numpy overflow warnings from extreme values
+            report = fuzz_target(spec.target, spec.inputs(np.random.default_rng(args.seed), args.count),
+                                 timeout_s=args.timeout_s, expected=spec.expected, name=name,
+                                 save_dir=args.out / name, max_saved=args.keep)
+        print(report.summary())
+        print(f"  crashes {report.crashes} {report.error_types or ''}, hangs {report.hangs}, "
+              f"{report.inputs_per_s:.0f} inputs/s over {report.elapsed_s:.1f} s")
+        for f in report.findings:
+            print(f"  #{f.index} {f.outcome.value}: {f.error[:140]} -> {f.saved_to}")
+        failed |= report.crashes > 0 or report.hangs > 0
+    return 1 if failed else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
