@@ -41,6 +41,18 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("-o", "--out", required=True, type=Path, help="output image (PNG)")
     p.set_defaults(func=_cmd_render)
 
+    p = sub.add_parser("keygen", help="write a new MAVLink 2 signing key file (see docs/reliability.md)")
+    p.add_argument("path", type=Path, help="key file to create (32 random bytes as hex, mode 0600)")
+    p.add_argument("--force", action="store_true", help="replace an existing key file")
+    p.set_defaults(func=_cmd_keygen)
+
+    from sim import faultproxy
+
+    p = sub.add_parser("faultproxy", parents=[faultproxy.build_parser()], add_help=False,
+                       description=faultproxy.build_parser().description,
+                       help="UDP proxy that injects loss, delay, jitter, duplication, reordering, blackouts")
+    p.set_defaults(func=faultproxy.run)
+
 
 def _xyz(text: str) -> tuple[float, float, float]:
     parts = text.split(",")
@@ -105,4 +117,12 @@ def _cmd_render(args: argparse.Namespace) -> int:
     except ValueError as exc:
         raise UserInputError(str(exc)) from None
     print(f"wrote {args.out}")
+    return 0
+
+
+def _cmd_keygen(args: argparse.Namespace) -> int:
+    from sim.signing import create_key_file
+
+    path = create_key_file(args.path, overwrite=args.force)
+    print(f"wrote {path} (load it on both sides with --signing-key {path})")
     return 0

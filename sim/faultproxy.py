@@ -447,7 +447,11 @@ def _format_counters(counters: dict[Direction, DirectionCounters]) -> str:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the proxy in the foreground until Ctrl-C; return the process exit code."""
-    args = build_parser().parse_args(argv)
+    return run(build_parser().parse_args(argv))
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run the proxy with parsed options (`build_parser`) until Ctrl-C; return the exit code."""
     try:
         faults = LinkFaults(loss_pct=args.loss, delay_ms=args.delay_ms, jitter_ms=args.jitter_ms,
                             duplicate_pct=args.duplicate, reorder_pct=args.reorder,

@@ -46,3 +46,13 @@ def test_user_mistakes_exit_2_without_traceback(args: list[str], message: str, t
     assert result.returncode == 2
     assert message in result.stderr
     assert "Traceback" not in result.stderr
+
+
+def test_keygen_writes_an_owner_only_key_and_refuses_to_overwrite(tmp_path: Path) -> None:
+    key = tmp_path / "link.key"
+    result = snakefly("keygen", str(key))
+    assert result.returncode == 0, result.stderr
+    assert len(bytes.fromhex(key.read_text().strip())) == 32
+    assert key.stat().st_mode & 0o077 == 0
+    again = snakefly("keygen", str(key))
+    assert again.returncode == 2 and "already exists" in again.stderr
