@@ -161,3 +161,94 @@ class EkfConfig:
 
 DEFAULT_LINK_CONFIG = LinkConfig()
 DEFAULT_EKF_CONFIG = EkfConfig()
+
+
+@dataclass(frozen=True)
+class SafetyConfig:
+    """Limits of the bridge's watchdog and guards (bridge/safety.py, docs/bridge.md "Safety").
+
+    The state-age limit is wall-clock time on the companion computer: telemetry that stops arriving
+    stops the vehicle clock the bridge sees too, so only the local clock can notice it.
+    """
+
+    max_state_age_s: float = 0.35
+    """Local seconds since the newest measurement the EKF fused arrived; older -> zero velocity, then HOLD.
+    With the 0.02 s loop wake this commands HOLD within 0.4 s of the last received message."""
+    max_inference_s: float = 0.1
+    """Actor inference longer than this (a 10 Hz policy period: the step would be late) -> zero velocity, then
+    HOLD. A fault detector for a hung actor, not a performance target (that is benchmarks/bridge.py's)."""
+    max_horizontal_speed_mps: float = 3.0
+    """Clamp on the commanded horizontal speed (above the actor's 2 m/s full scale, so it only catches faults)."""
+    max_vertical_speed_mps: float = 1.0
+    """Clamp on the commanded climb/sink rate (the altitude hold's own limit)."""
+    max_acceleration_mps2: float = 6.0
+    """Rate limit of the commanded velocity: |v_k - v_{k-1}| <= this * dt. Above PX4's MPC_ACC_HOR_MAX
+    (5 m/s^2), which the vehicle applies anyway, so it changes only what the vehicle could not follow."""
+    corridor_half_width_m: float = 5.0
+    """Distance from the route segment beyond which the vehicle is out of its corridor -> HOLD."""
+    max_consecutive_bad_actions: int = 3
+    """NaN or out-of-range actions in a row before the bridge gives up and commands HOLD (each -> zero velocity)."""
+    land_after_abort: bool = True
+    """After a HOLD (watchdog, guard, vehicle failsafe or Ctrl-C), land where the vehicle holds."""
+
+    def __post_init__(self) -> None:
+        for name in ("max_state_age_s", "max_inference_s", "max_horizontal_speed_mps", "max_vertical_speed_mps",
+                     "max_acceleration_mps2", "corridor_half_width_m"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not (isinstance(value, int | float) and 0.0 < value < float("inf")):
+                raise ValueError(f"SafetyConfig.{name} = {value!r}: must be a positive finite number")
+        if isinstance(self.max_consecutive_bad_actions, bool) or not (
+                isinstance(self.max_consecutive_bad_actions, int) and self.max_consecutive_bad_actions >= 1):
+            raise ValueError(f"SafetyConfig.max_consecutive_bad_actions = {self.max_consecutive_bad_actions!r}: "
+                             f"must be a whole number >= 1")
+
+
+@dataclass(frozen=True)
+class FlightConfig:
+    """The mission checklist's tolerances and timeouts (bridge/sequence.py, docs/bridge.md).
+
+    Timeouts of flight phases are in vehicle time (the SITL's may run faster than real time); the
+    connection and command timeouts are local time.
+    """
+
+    connect_timeout_s: float = 15.0
+    """Local seconds to wait for the autopilot's first HEARTBEAT."""
+    health_timeout_s: float = 30.0
+    """Vehicle seconds to wait for a valid position, the home and a healthy EKF."""
+    takeoff_timeout_s: float = 40.0
+    altitude_tolerance_m: float = 0.3
+    """Take-off is done when the altitude is within this of the route start's and the vehicle holds."""
+    goto_start_timeout_s: float = 30.0
+    start_tolerance_m: float = 0.4
+    """At the start point when within this distance of it ..."""
+    start_max_speed_mps: float = 0.3
+    """... and slower than this."""
+    setpoint_rate_hz: float = 10.0
+    """Rate of the position setpoints streamed on the way to the start (PX4 needs > 2 Hz)."""
+    policy_rate_hz: float | None = None
+    """Actor steps per vehicle second; None = the bundle manifest's `policy_rate_hz` (what it trained at)."""
+    route_timeout_s: float | None = None
+    """Vehicle seconds of route following before giving up; None = the mission's trials.time_limit_s."""
+    hold_settle_s: float = 1.0
+    """Vehicle seconds of HOLD after arrival before the LAND command."""
+    land_timeout_s: float = 60.0
+    """Vehicle seconds from the LAND command to the disarm."""
+    loop_wake_s: float = 0.02
+    """Longest local wait for telemetry in one loop turn, so the watchdog runs at least this often."""
+
+    def __post_init__(self) -> None:
+        for name in ("connect_timeout_s", "health_timeout_s", "takeoff_timeout_s", "altitude_tolerance_m",
+                     "goto_start_timeout_s", "start_tolerance_m", "start_max_speed_mps", "setpoint_rate_hz",
+                     "hold_settle_s", "land_timeout_s", "loop_wake_s"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not (isinstance(value, int | float) and 0.0 < value < float("inf")):
+                raise ValueError(f"FlightConfig.{name} = {value!r}: must be a positive finite number")
+        for name in ("policy_rate_hz", "route_timeout_s"):
+            value = getattr(self, name)
+            if value is not None and (isinstance(value, bool) or not (isinstance(value, int | float)
+                                                                      and 0.0 < value < float("inf"))):
+                raise ValueError(f"FlightConfig.{name} = {value!r}: must be a positive finite number or None")
+
+
+DEFAULT_SAFETY_CONFIG = SafetyConfig()
+DEFAULT_FLIGHT_CONFIG = FlightConfig()

@@ -702,12 +702,15 @@ class MavlinkLink:
 
     def _on_timesync(self, msg: MAVMessage, now_s: float) -> None:
         tc1, ts1 = int(msg.tc1), int(msg.ts1)
-        if tc1 == 0:
+        if ts1 in self._timesync_sent:
+            # An answer to one of our requests, whatever its tc1: a vehicle whose clock still reads 0
+            # (a lockstep SITL waiting at t = 0) answers with tc1 = 0, which is also how a request looks.
+            if tc1 > 0:
+                self.timesync.add_round_trip(ts1 * 1e-9, tc1 * 1e-9, now_s)
+        elif tc1 == 0:
             # The vehicle asks for our clock (PX4 estimates its offset to us this way; the SITL's
             # lockstep reads it as "the bridge has seen this time").
             self.send(self._mav.timesync_encode(round(now_s * 1e9), ts1))
-        elif ts1 in self._timesync_sent:
-            self.timesync.add_round_trip(ts1 * 1e-9, tc1 * 1e-9, now_s)
 
     def _on_restart(self, now_s: float, detail: str) -> None:
         self.counters.restarts += 1

@@ -161,6 +161,7 @@ def decode_param_value(wire_value: float, param_type: int) -> float:
 
 M = mavlink2  # short alias for the tables below
 MAVLINK_MSG_ID_TIMESYNC = M.MAVLINK_MSG_ID_TIMESYNC
+MAVLINK_MSG_ID_HEARTBEAT = M.MAVLINK_MSG_ID_HEARTBEAT
 
 # PX4's MAVLINK_MODE_ONBOARD defaults (src/modules/mavlink/mavlink_main.cpp, configure_streams_to_default),
 # the mode PX4 SITL runs on its offboard-API link (14580 -> 14540). GPS_RAW_INT is "unlimited" there, i.e.
@@ -993,8 +994,10 @@ class MavlinkEndpoint:
 
     def _on_timesync(self, msg: MAVMessage, link: MavlinkLink) -> None:
         if int(msg.tc1) == 0:
-            # A request: answer with our (simulated) clock and the requester's ts1, as PX4 does.
-            link.send(link.encoder.timesync_encode(_time_us(self.autopilot.time_s) * 1000, int(msg.ts1)))
+            # A request: answer with our (simulated) clock and the requester's ts1, as PX4 does. At boot
+            # the clock reads 0, and tc1 = 0 would make the answer look like a request: send 1 ns instead.
+            tc1 = max(1, _time_us(self.autopilot.time_s) * 1000)
+            link.send(link.encoder.timesync_encode(tc1, int(msg.ts1)))
         else:
             # An answer to our request: ts1 echoes our simulated time, i.e. the client has seen that time.
             self._note_client_stamp(link, int(msg.ts1) // 1000)

@@ -33,6 +33,7 @@ from typing import IO, Any
 
 from sim.errors import UserInputError
 from sim.mavlink_endpoint import (
+    MAVLINK_MSG_ID_HEARTBEAT,
     MAVLINK_MSG_ID_TIMESYNC,
     PX4_GCS_LOCAL_PORT,
     PX4_GCS_REMOTE_PORT,
@@ -344,7 +345,7 @@ class SitlRunner:
             lock.engaged = True
             return False
         wait_start = time.monotonic()
-        last_send = wait_start
+        last_send = last_heartbeat = wait_start
         self.stats.lockstep_waits += 1
         while not self._stop.is_set() and link.client_stamp_us < needed_us:
             now = time.monotonic()
@@ -359,6 +360,12 @@ class SitlRunner:
                 # Repeat the marker: a client that connected late (or lost a datagram) still gets it.
                 self.endpoint.send_timesync_request(link, ap.time_s)
                 last_send = now
+            if now - last_heartbeat >= 1.0:
+                # Simulated time stands still, so the 1 Hz HEARTBEAT would too: a client that starts while
+                # the SITL waits (a bridge launched after `snakefly sitl --lockstep`) must still discover it.
+                for any_link in self.endpoint.links:
+                    self.endpoint.send_message_now(any_link, MAVLINK_MSG_ID_HEARTBEAT)
+                last_heartbeat = now
             self._serve(min(lock.config.resend_s, 0.05))
         else:
             lock.engaged = lock.engaged or link.client_stamp_us >= needed_us
@@ -432,8 +439,11 @@ class SitlProcess:
     """`python -m sim.sitl ARGS` as a child process; `start()` returns once it prints READY_LINE."""
 
     def __init__(self, args: Sequence[str], *, startup_timeout_s: float = 60.0,
-                 log_file: IO[str] | None = None) -> None:
+                 log_file: IO[str] | None = None, new_session: bool = False) -> None:
+        """`new_session` starts the SITL in a session of its own, so a terminal's Ctrl-C reaches only the
+        parent (which can then hold and land the vehicle while the SITL keeps flying it)."""
         self.args = [sys.executable, "-m", "sim.sitl", *args]
+        self.new_session = new_session
         self.startup_timeout_s = startup_timeout_s
         self.output: list[str] = []
         self._log_file = log_file
@@ -447,7 +457,7 @@ class SitlProcess:
         env = dict(os.environ, PYTHONUNBUFFERED="1")
         env["PYTHONPATH"] = os.pathsep.join(p for p in (str(root), env.get("PYTHONPATH", "")) if p)
         self.proc = subprocess.Popen(self.args, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                                     cwd=root, env=env)
+                                     cwd=root, env=env, start_new_session=self.new_session)
         self._reader = threading.Thread(target=self._read, name="sitl-output", daemon=True)
         self._reader.start()
         if not self._ready.wait(self.startup_timeout_s):

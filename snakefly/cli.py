@@ -16,6 +16,7 @@ from sim.errors import UserInputError
 
 def build_parser() -> argparse.ArgumentParser:
     """The full argument parser with every layer's sub-commands."""
+    from bridge import cli as bridge_cli
     from sim import cli as sim_cli
     from sim import sitl
 
@@ -27,6 +28,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     sim_cli.register(sub)
     sitl.register(sub)
+    bridge_cli.register(sub)
     return parser
 
 

@@ -1,0 +1,129 @@
+"""Bridge timing over a real flight against the SITL: telemetry -> setpoint latency, inference, EKF, CPU.
+
+Run: `python benchmarks/bridge.py [--speed 1|max] [--rate-hz 20] [--route-s 30]` (about a minute at
+real time). The SITL runs as its own process (`python -m sim.sitl`, lockstep), the bridge in this one,
+exactly as `snakefly fly` runs them; the actor is the untrained LSTM actor of `policy.export` (made in a
+child process, so this process never imports torch), flown at `--rate-hz` on ts1 until the route time
+runs out (an untrained actor hovers, so the flight is long and safe).
+
+Prints the machine, then over the route-following phase:
+* latency from reading the telemetry message that triggers a policy step to sending its setpoint
+  (p50, p99, max) -- the work of one step: EKF prediction, depth rendering, observation, actor, safety;
+* actor inference (p50, p99);
+* EKF time per message, by message type, replaying the flight's received messages from its tlog
+  through a fresh `TelemetryFusion` (the same code and order as in flight);
+* CPU of the bridge process: CPU seconds over wall seconds of the whole flight (100 % = one core).
+Target (issue 5): latency p99 <= 5 ms at a 20 Hz policy rate.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import resource
+import sys
+import tempfile
+import time
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from benchmarks.machine import describe_machine
+from bridge import cli
+from bridge.config import FlightConfig
+from bridge.depth_source import RenderedDepthSource
+from bridge.ekf import PositionVelocityEkf, TelemetryFusion
+from bridge.mission_log import MissionLog, read_tlog
+from bridge.runtime import PolicyRuntime, bundle_camera
+from bridge.sequence import MissionFlight
+from policy.bundle import ActorBundle
+from sim.mission import load_mission
+
+LATENCY_TARGET_P99_MS = 5.0
+
+
+def _cpu_s() -> float:
+    usage = resource.getrusage(resource.RUSAGE_SELF)
+    return usage.ru_utime + usage.ru_stime
+
+
+def ekf_times_by_type(tlog_path: Path, mission_name: str) -> dict[str, list[float]]:
+    """Seconds per `TelemetryFusion.handle` call, by message type, over the flight's received messages."""
+    from pymavlink.dialects.v20 import common as mavlink2
+
+    mission = load_mission(mission_name)
+    fusion = TelemetryFusion(PositionVelocityEkf(), home=mission.home.geodetic())
+    parser = mavlink2.MAVLink(None, 0, 0)
+    parser.robust_parsing = True
+    times: dict[str, list[float]] = defaultdict(list)
+    for record in read_tlog(tlog_path):
+        if record.source != (1, 1):
+            continue
+        for msg in parser.parse_buffer(record.frame) or []:
+            t0 = time.perf_counter()
+            fusion.handle(msg)
+            times[msg.get_type()].append(time.perf_counter() - t0)
+    return times
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--speed", default="1", help="SITL speed: 1 (real time, default) or max")
+    parser.add_argument("--rate-hz", type=float, default=20.0, help="policy rate (default 20 Hz)")
+    parser.add_argument("--route-s", type=float, default=30.0, help="route-following time (default 30 s)")
+    parser.add_argument("--mission", default="ts1")
+    args = parser.parse_args()
+    print(f"machine: {describe_machine()}")
+    work = Path(tempfile.mkdtemp(prefix="snakefly_bench_bridge_"))
+    bundle = ActorBundle.load(cli.make_untrained_bundle_file(work / cli.UNTRAINED_BUNDLE_NAME, seed=0))
+    mission = load_mission(args.mission)
+    runtime = PolicyRuntime(bundle, mission, bundle_camera(bundle))
+    depth = RenderedDepthSource(mission, runtime.camera)
+    cli._warm_up(runtime, depth)
+    port = cli._free_udp_port()
+    log = MissionLog(work)
+    flight = MissionFlight(f"udpin:127.0.0.1:{port}", mission, runtime, depth, log,
+                           flight=FlightConfig(policy_rate_hz=args.rate_hz, route_timeout_s=args.route_s))
+    flight.open_link()
+    sitl_args = ["--mission", args.mission, "--speed", args.speed, "--lockstep", "--offboard-port", "0",
+                 "--offboard-remote-port", str(port), "--no-gcs", "--log", str(work)]
+    sitl = cli.start_sitl_process(sitl_args)
+    cpu0, wall0 = _cpu_s(), time.monotonic()
+    try:
+        result = flight.run()
+    finally:
+        log.close()
+        sitl.stop()
+    cpu_s, wall_s = _cpu_s() - cpu0, time.monotonic() - wall0
+    lat_ms = np.asarray(result.latencies_us, dtype=np.float64) * 1e-3
+    inf_ms = np.asarray(result.inference_s, dtype=np.float64) * 1e3
+    print(f"flight: {args.mission}, SITL speed {args.speed} (lockstep), actor {bundle.depth_shape} untrained LSTM "
+          f"at {args.rate_hz:g} Hz, {result.steps} steps, outcome {result.outcome} ({result.reason})")
+    if lat_ms.size == 0:
+        print("no actor steps were flown: nothing to measure")
+        return 1
+    p50, p99 = np.percentile(lat_ms, [50, 99])
+    print(f"telemetry -> setpoint latency: p50 {p50:.3f} ms, p99 {p99:.3f} ms, max {lat_ms.max():.3f} ms "
+          f"(target p99 <= {LATENCY_TARGET_P99_MS:g} ms: {'met' if p99 <= LATENCY_TARGET_P99_MS else 'NOT met'})")
+    i50, i99 = np.percentile(inf_ms, [50, 99])
+    print(f"actor inference (onnxruntime, 1 thread): p50 {i50:.3f} ms, p99 {i99:.3f} ms")
+    times = ekf_times_by_type(log.tlog_path, args.mission)
+    for kind in ("HIGHRES_IMU", "LOCAL_POSITION_NED", "GPS_RAW_INT", "ATTITUDE_QUATERNION"):
+        if times.get(kind):
+            t = np.asarray(times[kind]) * 1e6
+            print(f"EKF per {kind}: p50 {np.percentile(t, 50):.1f} us, p99 {np.percentile(t, 99):.1f} us "
+                  f"({t.size} messages)")
+    total = sum(sum(v) for v in times.values())
+    count = sum(len(v) for v in times.values())
+    print(f"EKF over all {count} received messages: {total:.3f} s of CPU")
+    print(f"bridge process CPU: {cpu_s:.2f} s over {wall_s:.2f} s wall = {100.0 * cpu_s / wall_s:.1f} % of one core "
+          f"(whole flight: connect to disarm)")
+    print(f"logs: {work}")
+    return 0 if math.isfinite(p99) else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

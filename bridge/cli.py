@@ -1,0 +1,483 @@
+"""`snakefly fly` (start the SITL and fly a mission with the actor) and `snakefly bridge` (fly a vehicle
+that is already running: the SITL, PX4 SITL or a real drone).
+
+Both check every input before anything is armed (mission, bundle, camera against the manifest,
+connection string) and exit with code 2 and a clear message when one is wrong. Exit code 0: the
+mission succeeded; 1: the flight ran but did not succeed (collision, stop, time-out). With `--json`
+the terminal stays quiet and one JSON object is printed at the end.
+
+`fly` imports the SITL (it runs it in a thread of this process, so that Ctrl-C reaches only the
+bridge, which then holds and lands); `bridge` never does. Neither imports torch: the untrained actor
+`fly` uses when no `--policy` is given is made by `policy.export` in a child process.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import socket
+import subprocess
+import sys
+import time
+from dataclasses import fields, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from bridge.depth_source import RenderedDepthSource
+from bridge.link import ConnectionStringError, parse_connection_string
+from bridge.mission_log import MissionLog
+from bridge.runtime import PolicyRuntime, bundle_camera, load_policy
+from bridge.sequence import FlightResult, MissionFlight, PreflightError, QuietReporter, Reporter
+from policy.bundle import ActorBundle
+from sim.errors import UserInputError
+from sim.frames import mission_to_ned
+from sim.mission import Mission, load_mission, resolve_mission_path
+from sim.render import CameraConfig
+
+DEFAULT_RUNS_DIR = Path("runs")
+UNTRAINED_BUNDLE_NAME = "untrained_actor.snakefly"
+TRAJECTORY_PLOT_NAME = "trajectory.png"
+SUMMARY_NAME = "summary.json"
+SITL_OUTPUT_NAME = "sitl_output.txt"
+REQUIRED_JSON_KEYS = ("success", "collided", "avg_acceleration_mps2", "avg_curvature_per_m", "cac_percent", "log_dir")
+
+
+# ---------------------------------------------------------------------------------------------------
+# Terminal output
+# ---------------------------------------------------------------------------------------------------
+
+
+class ConsoleReporter:
+    """The checklist on the terminal with rich: a tick per item, a line every few seconds of flight."""
+
+    def __init__(self) -> None:
+        from rich.console import Console
+
+        self.console = Console(highlight=False)
+
+    def step(self, text: str) -> None:
+        """A checklist item done."""
+        self.console.print(f"[green]✓[/green] {text}")
+
+    def info(self, text: str) -> None:
+        """A progress line."""
+        self.console.print(text, style="dim")
+
+    def warn(self, text: str) -> None:
+        """A problem."""
+        self.console.print(f"[yellow]![/yellow] {text}")
+
+
+# ---------------------------------------------------------------------------------------------------
+# Inputs
+# ---------------------------------------------------------------------------------------------------
+
+
+def parse_camera_overrides(text: str, base: CameraConfig) -> CameraConfig:
+    """`width_px=64,height_px=48,...` on top of `base` (the bundle's camera); UserInputError when wrong."""
+    names = {f.name: f for f in fields(CameraConfig)}
+    changes: dict[str, Any] = {}
+    for item in filter(None, (part.strip() for part in text.split(","))):
+        key, sep, value = item.partition("=")
+        key = key.strip()
+        if not sep or key not in names:
+            raise UserInputError(f"--camera {text!r}: {item!r} is not KEY=VALUE with KEY one of "
+                                 f"{', '.join(n for n in names if not n.startswith('mount'))}")
+        try:
+            if key in ("width_px", "height_px"):
+                changes[key] = int(value)
+            elif key == "depth_kind":
+                changes[key] = value.strip()
+            else:
+                changes[key] = float(value)
+        except ValueError:
+            raise UserInputError(f"--camera {text!r}: {key} = {value!r} is not a number") from None
+    try:
+        return replace(base, **changes)
+    except ValueError as exc:
+        raise UserInputError(f"--camera {text!r}: {exc}") from None
+
+
+def _load_mission(name_or_path: str) -> Mission:
+    return load_mission(name_or_path)  # MissionError is a UserInputError naming the file and the field
+
+
+def _speed(text: str) -> float:
+    if text.strip().lower() in ("max", "inf", "fast"):
+        return math.inf
+    try:
+        value = float(text)
+    except ValueError:
+        value = math.nan
+    if not (value > 0.0 and math.isfinite(value)):
+        raise argparse.ArgumentTypeError(f"expected a positive factor (1 = real time) or 'max', got {text!r}")
+    return value
+
+
+def default_log_dir(mission: Mission, command: str) -> Path:
+    """runs/<command>/<mission>_<local time>: flights never overwrite each other."""
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    base = DEFAULT_RUNS_DIR / command / f"{mission.name}_{stamp}"
+    path, n = base, 1
+    while path.exists():
+        n += 1
+        path = base.with_name(f"{base.name}_{n}")
+    return path
+
+
+def make_untrained_bundle_file(path: Path, seed: int) -> Path:
+    """An untrained actor bundle (random weights) made by `policy.export` in a child process.
+
+    The child imports torch; this process never does, so `fly` stays on the companion-computer path.
+    """
+    code = ("import sys; from policy.export import make_untrained_bundle; "
+            "make_untrained_bundle(sys.argv[1], seed=int(sys.argv[2]))")
+    root = Path(__file__).resolve().parent.parent
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join(p for p in (str(root), env.get("PYTHONPATH", "")) if p)
+    proc = subprocess.run([sys.executable, "-c", code, str(path), str(int(seed))], capture_output=True, text=True,
+                          cwd=root, env=env, timeout=300)
+    if proc.returncode != 0 or not path.is_file():
+        raise RuntimeError(f"could not make the untrained actor bundle {path} (policy.export, exit code "
+                           f"{proc.returncode}):\n{proc.stderr[-2000:]}")
+    return path
+
+
+def start_sitl_process(sitl_args: list[str]) -> Any:
+    """`python -m sim.sitl ARGS` in a child process of its own session, started and ready.
+
+    A process of its own: the SITL and the bridge each get a core and no GIL is shared, as with a
+    real vehicle. Its own session: the terminal's Ctrl-C reaches only the bridge, which then holds
+    and lands the vehicle while the SITL keeps flying it.
+    """
+    from sim.sitl import SitlProcess  # the SITL only here, never on the bridge path
+
+    sitl = SitlProcess(sitl_args, new_session=True)
+    try:
+        return sitl.start()
+    except RuntimeError as exc:
+        raise UserInputError(f"the SITL did not start: {exc}") from None
+
+
+def _truth_log_path(sitl_output: list[str], log_dir: Path) -> Path | None:
+    """The truth log the SITL announced ("  truth log: PATH"), else the newest CSV in the log dir."""
+    for line in sitl_output:
+        if line.strip().startswith("truth log:"):
+            return Path(line.split("truth log:", 1)[1].strip())
+    found = sorted(log_dir.glob("*.csv"), key=lambda p: p.stat().st_mtime)
+    return found[-1] if found else None
+
+
+def _free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+# ---------------------------------------------------------------------------------------------------
+# Results
+# ---------------------------------------------------------------------------------------------------
+
+
+def _percentiles(values: list[float], scale: float) -> dict[str, float | None]:
+    if not values:
+        return {"p50": None, "p99": None}
+    a = np.asarray(values, dtype=np.float64) * scale
+    return {"p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99))}
+
+
+def truth_segment(truth_path: Path, result: FlightResult) -> tuple[Any, Any] | tuple[None, None]:
+    """(route-following Trajectory, whole-flight mission-frame positions) from the SITL's truth log.
+
+    The segment runs from the actor's first step to the end of the route phase, extended to a
+    collision recorded in the truth log.
+    """
+    from sim.frames import ned_to_mission
+    from sim.metrics import Trajectory
+    from sim.truth_log import read_truth_log
+
+    truth = read_truth_log(truth_path)
+    whole = ned_to_mission(truth.position_ned_m)
+    t0, t1 = result.route_start_vehicle_s, result.route_end_vehicle_s
+    if t0 is None or len(truth.t_s) < 2:
+        return None, whole
+    collision = truth.collision_time_s
+    collision = collision if collision is not None and collision >= t0 else None
+    end = t1 if t1 is not None else float(truth.t_s[-1])
+    if collision is not None:
+        end = max(end, collision)
+    keep = (truth.t_s >= t0) & (truth.t_s <= end + 1e-9)
+    t, p = truth.t_s[keep], truth.position_ned_m[keep]
+    t, unique = np.unique(t, return_index=True)  # an event row repeats its time
+    p = p[unique]
+    if len(t) < 2:
+        return None, whole
+    if collision is not None:
+        collision = min(max(collision, float(t[0])), float(t[-1]))
+    return Trajectory.from_ned(t, p, collision), whole
+
+
+def estimate_segment(log_dir: Path, result: FlightResult) -> Any:
+    """The route-following segment as the bridge's EKF saw it (for `snakefly bridge`: no truth log)."""
+    from bridge.mission_log import read_policy_log
+    from sim.metrics import Trajectory
+
+    steps = read_policy_log(log_dir).steps
+    if len(steps) < 2:
+        return None
+    t = np.array([s["t_vehicle_s"] for s in steps])
+    p = np.array([s["ekf"]["position_ned_m"] for s in steps])
+    t, unique = np.unique(t, return_index=True)
+    if len(t) < 2:
+        return None
+    collision = float(t[-1]) if result.collided else None
+    return Trajectory.from_ned(t, p[unique], collision)
+
+
+def summarize_flight(mission: Mission, result: FlightResult, trajectory: Any, log_dir: Path,
+                     metrics_source: str, extra: dict[str, Any]) -> dict[str, Any]:
+    """The JSON object printed with --json (and written to summary.json)."""
+    from sim.geometry import Scene
+    from sim.metrics import compute_metrics
+
+    metrics: dict[str, Any] = {"success": False, "collided": result.collided, "avg_acceleration_mps2": None,
+                               "avg_curvature_per_m": None, "cac_percent": None}
+    if trajectory is not None:
+        metrics = compute_metrics(trajectory, mission, Scene.from_mission(mission).distance).as_dict()
+    return {**metrics, "log_dir": str(log_dir), "metrics_source": metrics_source,
+            "metrics_segment": "route following: actor's first step to arrival / collision / stop",
+            "mission": mission.name, "bridge": result.as_dict(),
+            "latency_ms": _percentiles([float(v) for v in result.latencies_us], 1e-3),
+            "inference_ms": _percentiles(result.inference_s, 1e3), **extra}
+
+
+def _print_summary(summary: dict[str, Any], reporter: Reporter, as_json: bool) -> None:
+    if as_json:
+        print(json.dumps(summary, default=str))
+        return
+    from rich.console import Console
+    from rich.table import Table
+
+    table = Table(title=f"flight of {summary['mission']} ({summary['metrics_source']})")
+    table.add_column("metric")
+    table.add_column("value", justify="right")
+    for key in ("success", "collided", "arrival_time_s", "avg_acceleration_mps2", "avg_curvature_per_m",
+                "cac_percent", "path_length_m", "min_clearance_m", "max_route_deviation_m", "duration_s"):
+        if key in summary:
+            value = summary[key]
+            table.add_row(key, f"{value:.4g}" if isinstance(value, float) else str(value))
+    b = summary["bridge"]
+    table.add_row("bridge outcome", f"{b['outcome']}: {b['reason']}" if b["reason"] else b["outcome"])
+    table.add_row("actor steps", str(b["steps"]))
+    lat = summary["latency_ms"]
+    if lat["p50"] is not None:
+        table.add_row("telemetry -> setpoint p50 / p99", f"{lat['p50']:.2f} / {lat['p99']:.2f} ms")
+    console = Console(highlight=False)
+    console.print(table)
+    console.print(f"logs: {summary['log_dir']}")
+    for key in ("tlog", "policy_log", "truth_log", "plot"):
+        if summary.get(key):
+            console.print(f"  {key}: {summary[key]}")
+
+
+# ---------------------------------------------------------------------------------------------------
+# Commands
+# ---------------------------------------------------------------------------------------------------
+
+
+def _prepare(args: argparse.Namespace, command: str) -> tuple[Mission, Path, PolicyRuntime, str]:
+    """Everything that can be wrong in the user's input, checked before any connection or arming."""
+    mission = _load_mission(args.mission)
+    log_dir = Path(args.log_dir) if args.log_dir is not None else default_log_dir(mission, command)
+    try:
+        log_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise UserInputError(f"--log-dir {log_dir}: cannot create it ({exc}); give a writable directory") from None
+    if args.policy is not None:
+        bundle = load_policy(args.policy)
+        policy_note = str(args.policy)
+    else:
+        path = make_untrained_bundle_file(log_dir / UNTRAINED_BUNDLE_NAME, args.seed)
+        bundle = ActorBundle.load(path)
+        policy_note = (f"UNTRAINED actor (random weights, made for this flight: {path}); no trained actor is "
+                       f"shipped yet: pass --policy FILE.snakefly for a trained one")
+    camera = bundle_camera(bundle)
+    if args.camera:
+        camera = parse_camera_overrides(args.camera, camera)
+    runtime = PolicyRuntime(bundle, mission, camera)  # BundleError (camera mismatch) before anything flies
+    return mission, log_dir, runtime, policy_note
+
+
+def _flight_meta(mission: Mission, runtime: PolicyRuntime, flight: MissionFlight, policy_note: str) -> dict[str, Any]:
+    from dataclasses import asdict
+
+    return {"mission": mission.model_dump(mode="json"), "bundle": runtime.bundle.source,
+            "bundle_manifest": runtime.bundle.manifest, "policy": policy_note, "camera": asdict(runtime.camera),
+            "observation_spec": asdict(runtime.spec), "action_config": asdict(runtime.action_config),
+            "safety_config": asdict(flight.safety), "flight_config": asdict(flight.flight),
+            "ekf_config": asdict(flight.ekf.config),
+            "policy_rate_hz": flight.policy_rate_hz, "connection": str(flight.connection),
+            "bridge_ids": [flight.link_config.system_id, flight.link_config.component_id]}
+
+
+def _build_flight(connection: str, mission: Mission, runtime: PolicyRuntime, log_dir: Path, reporter: Reporter,
+                  policy_note: str) -> tuple[MissionFlight, MissionLog]:
+    depth = RenderedDepthSource(mission, runtime.camera)
+    mission_log = MissionLog(log_dir)
+    try:
+        flight = MissionFlight(connection, mission, runtime, depth, mission_log, reporter=reporter)
+    except ConnectionStringError as exc:
+        mission_log.close()
+        raise UserInputError(str(exc)) from None
+    mission_log.start_policy_log(_flight_meta(mission, runtime, flight, policy_note), runtime.spec.depth_shape)
+    _warm_up(runtime, depth)
+    return flight, mission_log
+
+
+def _warm_up(runtime: PolicyRuntime, depth: RenderedDepthSource) -> None:
+    """Compile the renderer and load the ONNX kernels before the vehicle flies (not in the first step)."""
+    start_ned = mission_to_ned(runtime.route.start_m)
+    frame = depth.frame(0.0, start_ned, (1.0, 0.0, 0.0, 0.0))
+    obs = runtime.observe(frame.depth_m, start_ned, np.zeros(3))
+    runtime.act(obs)
+    runtime.reset()
+
+
+def run_fly(args: argparse.Namespace) -> int:
+    """`snakefly fly`: start the SITL, fly the mission with the actor, print the metrics, write logs and plot."""
+    reporter: Reporter = QuietReporter() if args.json else ConsoleReporter()
+    mission, log_dir, runtime, policy_note = _prepare(args, "fly")
+    reporter.step(f"policy: {policy_note}")
+    port = _free_udp_port()
+    speed = args.speed
+    sitl_args = ["--mission", str(resolve_mission_path(args.mission)),
+                 "--speed", "max" if math.isinf(speed) else repr(speed),
+                 "--seed", str(int(args.seed)), "--log", str(log_dir.resolve()), "--offboard-port", "0",
+                 "--offboard-remote-port", str(port), "--no-gcs", *([] if args.no_lockstep else ["--lockstep"])]
+    flight, mission_log = _build_flight(f"udpin:127.0.0.1:{port}", mission, runtime, log_dir, reporter, policy_note)
+    wall_start = time.monotonic()
+    sitl = None
+    try:
+        flight.open_link()  # bound before the SITL's first HEARTBEAT goes out
+        sitl = start_sitl_process(sitl_args)
+        reporter.step(f"SITL started: mission {mission.name}, speed {'max' if math.isinf(speed) else f'{speed:g}x'}"
+                      f"{'' if args.no_lockstep else ', lockstep'}, seed {args.seed}")
+        result = _fly(flight)
+    finally:
+        mission_log.close()
+        if sitl is not None:
+            sitl.stop()
+            (log_dir / SITL_OUTPUT_NAME).write_text("".join(sitl.output), encoding="utf-8")
+    if result is None:
+        return 1
+    truth_path = _truth_log_path(sitl.output, log_dir)
+    trajectory, whole = truth_segment(truth_path, result) if truth_path is not None else (None, None)
+    plot = None
+    if whole is not None and len(whole) >= 2:
+        from sim.scene_plot import plot_scene
+
+        plot = plot_scene(mission, log_dir / TRAJECTORY_PLOT_NAME, trajectories=[whole],
+                          title=f"{mission.name}: {result.outcome}")
+    summary = summarize_flight(mission, result, trajectory, log_dir, "SITL ground truth", {
+        "policy": policy_note, "untrained_policy": runtime.untrained, "tlog": str(mission_log.tlog_path),
+        "policy_log": str(log_dir / "policy.jsonl"), "truth_log": None if truth_path is None else str(truth_path),
+        "plot": None if plot is None else str(plot), "wall_time_s": time.monotonic() - wall_start})
+    (log_dir / SUMMARY_NAME).write_text(json.dumps(summary, indent=2, default=str), encoding="utf-8")
+    _print_summary(summary, reporter, args.json)
+    return 0 if summary["success"] else 1
+
+
+def run_bridge(args: argparse.Namespace) -> int:
+    """`snakefly bridge`: fly a running vehicle (SITL, PX4 SITL, drone) with the actor."""
+    reporter: Reporter = QuietReporter() if args.json else ConsoleReporter()
+    try:
+        parse_connection_string(args.connect)
+    except ConnectionStringError as exc:
+        raise UserInputError(f"--connect: {exc}") from None
+    mission, log_dir, runtime, policy_note = _prepare(args, "bridge")
+    reporter.step(f"policy: {policy_note}")
+    flight, mission_log = _build_flight(args.connect, mission, runtime, log_dir, reporter, policy_note)
+    try:
+        result = _fly(flight)
+    finally:
+        mission_log.close()
+    if result is None:
+        return 1
+    trajectory = estimate_segment(log_dir, result)
+    summary = summarize_flight(mission, result, trajectory, log_dir, "bridge EKF estimate", {
+        "policy": policy_note, "untrained_policy": runtime.untrained, "tlog": str(mission_log.tlog_path),
+        "policy_log": str(log_dir / "policy.jsonl")})
+    (log_dir / SUMMARY_NAME).write_text(json.dumps(summary, indent=2, default=str), encoding="utf-8")
+    _print_summary(summary, reporter, args.json)
+    return 0 if summary["success"] else 1
+
+
+def _fly(flight: MissionFlight) -> FlightResult | None:
+    """Run the checklist; None (after printing why) when the vehicle never got ready: nothing armed."""
+    try:
+        return flight.run()
+    except PreflightError as exc:
+        print(f"snakefly: the vehicle is not ready, nothing was armed: {exc}", file=sys.stderr)
+        return None
+
+
+def _add_common(p: argparse.ArgumentParser, *, policy_required: bool) -> None:
+    p.add_argument("--mission", required=True, metavar="NAME_OR_PATH",
+                   help="bundled mission (train, ts1, ts2, ts3) or a mission YAML file")
+    p.add_argument("--policy", required=policy_required, default=None, metavar="FILE",
+                   help="actor bundle (.snakefly) written by `snakefly export`"
+                        + ("" if policy_required else "; default: an UNTRAINED actor made for the flight"))
+    p.add_argument("--camera", default=None, metavar="KEY=VALUE,...",
+                   help="the depth camera when it differs from the bundle's, e.g. width_px=64,height_px=48 "
+                        "(checked against the bundle's manifest before arming)")
+    p.add_argument("--seed", type=int, default=0, help="SITL sensor-noise seed and untrained-actor seed (default 0)")
+    p.add_argument("--json", action="store_true", help="print one JSON object at the end, nothing else")
+    p.add_argument("--log-dir", default=None, metavar="DIR",
+                   help="where the tlog, policy log (and truth log, plot) go (default runs/<command>/<mission>_<time>)")
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    """Add `fly` and `bridge` to the `snakefly` command line."""
+    fly = subparsers.add_parser("fly", help="start the SITL and fly a mission with the actor (the demo)",
+                                description="Start the SITL (fast, lockstep), fly the mission with the actor over "
+                                            "MAVLink, print the flight's metrics, write the logs and a top-view "
+                                            "plot. See docs/bridge.md.")
+    _add_common(fly, policy_required=False)
+    fly.add_argument("--speed", type=_speed, default=math.inf, metavar="max|N",
+                     help="SITL speed: max (default, with lockstep) or N times real time")
+    fly.add_argument("--no-lockstep", action="store_true", help="let the SITL run without waiting for the bridge")
+    fly.set_defaults(func=run_fly)
+    bridge = subparsers.add_parser("bridge", help="fly a running vehicle (SITL, PX4 SITL, drone) with the actor",
+                                   description="Connect to a running PX4 vehicle, fly the mission with the actor "
+                                               "and land. See docs/bridge.md.")
+    bridge.add_argument("--connect", required=True, metavar="URL",
+                        help="MAVLink connection: udpin://0.0.0.0:14540, udpin:0.0.0.0:14540, udpout:HOST:PORT, "
+                             "tcp:HOST:PORT, /dev/ttyACM0:57600")
+    _add_common(bridge, policy_required=True)
+    bridge.set_defaults(func=run_bridge)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """`python -m bridge.cli fly|bridge ...`: the same commands without the snakefly entry point."""
+    import logging
+
+    parser = argparse.ArgumentParser(prog="python -m bridge.cli")
+    register(parser.add_subparsers(dest="command", required=True))
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    try:
+        return int(args.func(args))
+    except UserInputError as exc:
+        print(f"snakefly: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("snakefly: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

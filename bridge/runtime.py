@@ -1,0 +1,153 @@
+"""The policy runtime on the companion computer: bundle, depth stack, observation, action, setpoint.
+
+`PolicyRuntime` wraps an `ActorBundle` (onnxruntime only) for one mission and one depth camera:
+
+* before anything is armed it checks the bundle's manifest against the camera the depth frames come
+  from (`ActorBundle.check_camera`: the error names the field and both values) and that the actor is
+  stateless (the manifest's `recurrent_state`; the LSTM runs over the k-frame stack at every step, as
+  in the paper, so the depth stack is the only state to keep);
+* it builds every observation with the env's own code (`policy.observation`: `encode_depth`,
+  `DepthStack`, `velocity_observation`, `target_observation`) and the env's `ObservationSpec` rules,
+  so the actor sees in flight what it saw in training;
+* it times the inference and turns the action into the velocity setpoint with `policy.action`'s
+  `action_to_setpoint`, the env's mapping.
+
+Neither torch nor jsbsim is imported here (tests/test_bridge_noimport.py).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from policy.action import ActionConfig, VelocitySetpoint, action_to_setpoint
+from policy.bundle import BUNDLE_SUFFIX, ActorBundle, BundleError
+from policy.observation import (
+    DEPTH_KEY,
+    TARGET_KEY,
+    VELOCITY_KEY,
+    DepthStack,
+    ObservationSpec,
+    encode_depth,
+    target_observation,
+    velocity_observation,
+)
+from sim.frames import yaw_mission_to_ned
+from sim.mission import Mission
+from sim.render import CameraConfig
+from sim.route import RouteFrame
+
+VELOCITY_BOUND_PER_SPEED_LIMIT = 3.0
+"""The env's velocity-observation bound is three times the speed limit (policy.env.EnvConfig); the
+manifest does not record it, so the runtime applies the env's rule."""
+
+
+def load_policy(name_or_path: str | Path) -> ActorBundle:
+    """Open an actor bundle file; a name that is not a file gets an error saying what to pass instead."""
+    path = Path(name_or_path)
+    if path.is_file():
+        return ActorBundle.load(path)
+    text = str(name_or_path)
+    if "/" not in text and not text.endswith(BUNDLE_SUFFIX):
+        raise BundleError(f"--policy {text!r}: there is no bundle file of that name and no shipped actor called "
+                          f"{text!r} in this installation; give the path of a {BUNDLE_SUFFIX} file written by "
+                          f"`snakefly export`, or leave --policy out to fly an untrained actor")
+    raise BundleError(f"--policy {text!r}: no such bundle file; give the path of a {BUNDLE_SUFFIX} file written "
+                      f"by `snakefly export`")
+
+
+def bundle_camera(bundle: ActorBundle) -> CameraConfig:
+    """The camera the bundle was trained with, as a `CameraConfig` the renderer takes."""
+    cam = bundle.camera
+    return CameraConfig(width_px=cam.width_px, height_px=cam.height_px, hfov_deg=cam.hfov_deg,
+                        mount_offset_frd_m=tuple(cam.mount_offset_frd_m), mount_rpy_deg=tuple(cam.mount_rpy_deg),
+                        max_range_m=cam.max_range_m, depth_kind=cam.depth_kind)  # type: ignore[arg-type]
+
+
+@dataclass(frozen=True)
+class ActorOutput:
+    """One inference: the action (None when the actor gave nothing usable), its time and the error."""
+
+    action: NDArray[np.float32] | None
+    inference_s: float
+    error: str | None = None
+
+
+class PolicyRuntime:
+    """The actor for one mission and camera; see the module docstring.
+
+    Per policy step: `observe(depth_m, position, velocity)` (the first call after `reset()` fills the
+    stack with its frame, as the env's reset does), `act(obs)`, `setpoint(action, position)`.
+    """
+
+    def __init__(self, bundle: ActorBundle, mission: Mission, camera: CameraConfig) -> None:
+        bundle.check_camera(camera)
+        state = str(bundle.manifest.get("recurrent_state", "none"))
+        if not state.startswith("none"):
+            raise BundleError(f"{bundle.source}: manifest field 'recurrent_state' = {state!r}; this runtime runs "
+                              f"stateless actors only (recurrent_state 'none'): re-export the actor")
+        self.bundle = bundle
+        self.mission = mission
+        self.camera = camera
+        self.route = RouteFrame.from_route(mission.route)
+        k, height, width = bundle.depth_shape
+        c = mission.container
+        self.spec = ObservationSpec(
+            stack_size=k, height_px=height, width_px=width, depth_mode=bundle.depth_mode,  # type: ignore[arg-type]
+            depth_full_scale_m=bundle.depth_full_scale_m,
+            target_encoding=bundle.target_encoding,  # type: ignore[arg-type]
+            velocity_bound_mps=VELOCITY_BOUND_PER_SPEED_LIMIT * bundle.speed_limit_mps,
+            distance_bound_m=float(math.hypot(c.length_m, c.width_m, c.height_m)))
+        self.action_config = ActionConfig(speed_limit_mps=bundle.speed_limit_mps)
+        self._stack = DepthStack(self.spec)
+        self._started = False
+
+    @property
+    def policy_rate_hz(self) -> float:
+        """The rate the actor was trained at (manifest)."""
+        return self.bundle.policy_rate_hz
+
+    @property
+    def untrained(self) -> bool:
+        """Whether the manifest says the actor was never trained."""
+        return bool(self.bundle.manifest.get("training", {}).get("untrained", False))
+
+    def reset(self) -> None:
+        """Forget the depth history: the next `observe` starts a new stack."""
+        self._started = False
+
+    def observe(self, depth_m: ArrayLike, position_ned_m: ArrayLike, velocity_ned_mps: ArrayLike) \
+            -> dict[str, NDArray[np.generic]]:
+        """The observation for a depth image (metres) and the estimated position and velocity (NED)."""
+        frame = encode_depth(depth_m, self.spec)
+        if self._started:
+            self._stack.push(frame)
+        else:
+            self._stack.reset(frame)
+            self._started = True
+        return {DEPTH_KEY: self._stack.array(),
+                VELOCITY_KEY: velocity_observation(velocity_ned_mps, self.route, self.spec),
+                TARGET_KEY: target_observation(position_ned_m, self.route, self.spec)}
+
+    def act(self, observation: dict[str, NDArray[np.generic]]) -> ActorOutput:
+        """Run the actor; a non-finite or malformed output comes back as an error, never as an action."""
+        t0 = time.perf_counter()
+        try:
+            action = self.bundle.act(observation)
+        except ValueError as exc:  # ActorBundle.act: the actor returned NaN / wrong shape, or a bad input
+            return ActorOutput(None, time.perf_counter() - t0, str(exc))
+        return ActorOutput(action, time.perf_counter() - t0)
+
+    def setpoint(self, action: ArrayLike, position_ned_m: ArrayLike) -> VelocitySetpoint:
+        """The env's velocity setpoint for an action at the estimated position (altitude hold, yaw along route)."""
+        return action_to_setpoint(action, position_ned_m, self.route, self.action_config)
+
+    @property
+    def route_yaw_ned_rad(self) -> float:
+        """Yaw along the route, NED (what every setpoint of this runtime carries)."""
+        return yaw_mission_to_ned(self.route.heading_rad)

@@ -1,0 +1,668 @@
+"""The mission checklist: fly one mission with the actor over MAVLink, as a pilot would.
+
+`MissionFlight.run()` reads like the checklist it is::
+
+    connect              first HEARTBEAT of an autopilot on the connection
+    wait for health      EKF initialised and healthy, home known, GPS and pre-arm checks good
+    arm
+    take off             NAV_TAKEOFF to the route start's altitude; done when there and holding
+    go to the start      position setpoints streamed, OFFBOARD entered, until at the start and slow
+    follow the route     the actor at its fixed rate: EKF state -> depth -> observation -> action ->
+                         velocity setpoint (policy.action), through the safety guards
+    hold                 zero velocity, then AUTO.LOITER
+    land                 NAV_LAND, until the vehicle disarms
+
+Everything runs in one thread around `MavlinkLink.poll()`: every received message goes to the EKF
+(`TelemetryFusion`) and the `VehicleMonitor` in the order it arrived (the order the tlog records), and
+the actor runs when a vehicle message's time stamp reaches the next policy step. So the steps depend
+only on the message stream, and a replay of the tlog reproduces them.
+
+Safety (bridge/safety.py) in every phase after arming: a stale state (no fused measurement for
+`max_state_age_s` of local time) or an unhealthy EKF, a slow or failed inference, persistent bad
+actions, leaving the corridor -> one zero-velocity setpoint, then HOLD, then (by default) land. A crash
+(STATUSTEXT "Crash ..." or an unexpected disarm) stops the sequence; the vehicle leaving OFFBOARD on its
+own (its failsafe) stops the actor without fighting the vehicle. Ctrl-C holds, then lands; a second
+Ctrl-C leaves the vehicle holding or landing on its own.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from typing import Any, Protocol
+
+import numpy as np
+from pymavlink.dialects.v20 import common as mavlink2
+
+from bridge.config import (
+    DEFAULT_EKF_CONFIG,
+    DEFAULT_FLIGHT_CONFIG,
+    DEFAULT_SAFETY_CONFIG,
+    EkfConfig,
+    FlightConfig,
+    LinkConfig,
+    SafetyConfig,
+)
+from bridge.depth_source import DepthSource
+from bridge.ekf import STATE_NAMES, PositionVelocityEkf, TelemetryFusion
+from bridge.link import (
+    PX4_MAIN_AUTO,
+    PX4_SUB_AUTO_LOITER,
+    LinkEventKind,
+    MavlinkLink,
+    PendingCommand,
+    message_vehicle_time_s,
+    parse_connection_string,
+    px4_mode_parts,
+)
+from bridge.mission_log import MissionLog, frame_source
+from bridge.runtime import PolicyRuntime
+from bridge.safety import ActionGuard, Corridor, VehicleMonitor, VelocityLimiter, Watchdog, WatchdogState
+from sim.errors import UserInputError
+from sim.frames import mission_to_ned, ned_to_mission
+from sim.mission import Mission
+
+log = logging.getLogger(__name__)
+M = mavlink2
+
+# Messages that carry a position the EKF may fuse: their fusion refreshes the watchdog's state age.
+_POSITION_MESSAGES = frozenset({M.MAVLINK_MSG_ID_LOCAL_POSITION_NED, M.MAVLINK_MSG_ID_GPS_RAW_INT,
+                                M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT})
+# SYS_STATUS sensor bits the health check needs (MAV_SYS_STATUS_SENSOR).
+_SENSOR_GPS = M.MAV_SYS_STATUS_SENSOR_GPS
+_SENSOR_PREARM = M.MAV_SYS_STATUS_PREARM_CHECK
+# A local-time cap on each vehicle-time timeout: a SITL slower than real time still gets this much.
+_LOCAL_TIMEOUT_FACTOR = 2.0
+_LOCAL_TIMEOUT_EXTRA_S = 5.0
+BRIDGE_LINK_CONFIG = LinkConfig(max_reads_per_poll=1)
+"""The link as the flight loop uses it: one datagram per `poll()`, so that each message is handled (and a
+policy step it triggers runs) the moment it is read, not after a burst of later ones. With a lockstep
+SITL this also keeps the simulation within about one lockstep period of the bridge."""
+PROGRESS_PERIOD_S = 2.0
+"""Vehicle seconds between progress lines while the actor flies."""
+
+
+class ConnectError(UserInputError):
+    """No autopilot answered on the connection: the address, port or vehicle is wrong (exit code 2)."""
+
+
+class PreflightError(RuntimeError):
+    """The vehicle could not be made ready (health, arming): nothing is armed or flying."""
+
+
+class Reporter(Protocol):
+    """Where the checklist's progress goes (the terminal, or nowhere with --json)."""
+
+    def step(self, text: str) -> None:
+        """A checklist item done."""
+        ...
+
+    def info(self, text: str) -> None:
+        """A progress line."""
+        ...
+
+    def warn(self, text: str) -> None:
+        """Something went wrong (a guard, a failsafe)."""
+        ...
+
+
+class QuietReporter:
+    """Says nothing (`--json`)."""
+
+    def step(self, text: str) -> None:
+        """Nothing."""
+
+    def info(self, text: str) -> None:
+        """Nothing."""
+
+    def warn(self, text: str) -> None:
+        """Nothing."""
+
+
+@dataclass
+class FlightResult:
+    """How the flight went, in the bridge's view (the truth log has the vehicle's)."""
+
+    outcome: str = "not started"
+    """'arrived', 'collision', 'failsafe', 'stopped' (a guard), 'timeout', 'interrupted', 'link lost'."""
+    reason: str = ""
+    arrived: bool = False
+    collided: bool = False
+    steps: int = 0
+    rejected_actions: int = 0
+    route_start_vehicle_s: float | None = None
+    """Vehicle time of the actor's first step: the start of the route-following segment."""
+    route_end_vehicle_s: float | None = None
+    """Vehicle time the segment ended (arrival, collision, stop)."""
+    hold_commanded_unix_us: int | None = None
+    landed: bool = False
+    disarmed: bool = False
+    mode_changes: list[tuple[float | None, str]] = field(default_factory=list)
+    latencies_us: list[int] = field(default_factory=list)
+    """Per actor step: from reading the telemetry message that triggered it to sending its setpoint."""
+    inference_s: list[float] = field(default_factory=list)
+
+    def as_dict(self) -> dict[str, Any]:
+        """JSON-ready summary (without the per-step lists)."""
+        out = asdict(self)
+        out.pop("latencies_us")
+        out.pop("inference_s")
+        return out
+
+
+class _PhaseEnd(Exception):  # noqa: N818 -- a control-flow signal, not an error
+    """Internal: end the current phase; the sequence holds and lands (or stops after a crash)."""
+
+    def __init__(self, outcome: str, reason: str) -> None:
+        super().__init__(reason)
+        self.outcome = outcome
+        self.reason = reason
+
+
+class MissionFlight:
+    """One mission flown with one actor over one MAVLink connection; see the module docstring.
+
+    The connection string is checked here (a bad one raises `ConnectionStringError` before anything
+    opens). `run()` flies and returns a `FlightResult`; it raises `ConnectError` / `PreflightError`
+    only before arming.
+    """
+
+    def __init__(self, connection: str, mission: Mission, runtime: PolicyRuntime, depth: DepthSource,
+                 log_dir: MissionLog, *, link_config: LinkConfig = BRIDGE_LINK_CONFIG,
+                 ekf_config: EkfConfig = DEFAULT_EKF_CONFIG, safety: SafetyConfig = DEFAULT_SAFETY_CONFIG,
+                 flight: FlightConfig = DEFAULT_FLIGHT_CONFIG, reporter: Reporter | None = None,
+                 clock: Callable[[], float] = time.monotonic) -> None:
+        self.connection = parse_connection_string(connection)
+        self.mission = mission
+        self.runtime = runtime
+        self.depth = depth
+        self.log = log_dir
+        self.link_config = link_config
+        self.safety = safety
+        self.flight = flight
+        self.report: Reporter = reporter if reporter is not None else QuietReporter()
+        self._clock = clock
+        self.fusion = TelemetryFusion(PositionVelocityEkf(ekf_config), home=mission.home.geodetic())
+        self.monitor = VehicleMonitor()
+        self.watchdog = Watchdog(safety)
+        self.guard = ActionGuard(safety)
+        self.limiter = VelocityLimiter(safety)
+        self.corridor = Corridor(runtime.route, safety.corridor_half_width_m)
+        self.result = FlightResult()
+        self.policy_rate_hz = flight.policy_rate_hz if flight.policy_rate_hz is not None else runtime.policy_rate_hz
+        self.route_timeout_s = flight.route_timeout_s if flight.route_timeout_s is not None \
+            else float(mission.trials.time_limit_s)
+        self._start_ned = mission_to_ned(runtime.route.start_m)
+        self._goal_m = runtime.route.goal_m
+        self._yaw_ned_rad = runtime.route_yaw_ned_rad
+        self.link: MavlinkLink | None = None
+        self.rx_count = 0
+        self._rx_read_us: deque[int] = deque()
+        self._route_active = False
+        self._route_stop: _PhaseEnd | None = None
+        self._next_step_s = math.inf
+        self._last_progress_s = -math.inf
+        self._holding = False
+
+    # ---- the checklist ------------------------------------------------------------------------------
+
+    def run(self) -> FlightResult:
+        """Fly the mission: connect, health, arm, take off, start, route, hold, land."""
+        try:
+            self.connect()
+            self.wait_for_health()
+            self.arm()
+            try:
+                self.take_off()
+                self.go_to_start()
+                self.follow_route()
+            except _PhaseEnd as stop:
+                self._finish_route(stop)
+            except KeyboardInterrupt:
+                self.report.warn("Ctrl-C: holding, then landing (Ctrl-C again leaves the vehicle holding)")
+                self._finish_route(_PhaseEnd("interrupted", "Ctrl-C"))
+            self.hold_and_land()
+        finally:
+            self._event("end", outcome=self.result.outcome, reason=self.result.reason)
+            self.result.mode_changes = list(self.monitor.mode_changes)
+            self.result.rejected_actions = self.guard.total_rejections
+            if self.link is not None:
+                self.link.close()
+        return self.result
+
+    def open_link(self) -> MavlinkLink:
+        """Open the transport (bind the UDP port) without waiting for anything; `connect()` does it if needed.
+
+        Open it before starting a SITL that sends to this port, so its first HEARTBEAT is not lost.
+        """
+        if self.link is None:
+            self.link = MavlinkLink(self.connection, self.link_config, tlog=self._on_packet, clock=self._clock)
+        return self.link
+
+    def connect(self) -> None:
+        """Open the link and wait for the autopilot's HEARTBEAT."""
+        self.open_link()
+        deadline = self._clock() + self.flight.connect_timeout_s
+        while self.link.autopilot is None:
+            if self._clock() > deadline:
+                raise ConnectError(f"no autopilot HEARTBEAT on {self.connection} within "
+                                   f"{self.flight.connect_timeout_s:g} s: check the connection string (--connect), "
+                                   f"that the vehicle or SITL is running and sends to this address and port")
+            self._pump(self.flight.loop_wake_s)
+        ap = self.link.autopilot
+        self._event("connected", system_id=ap.system_id, component_id=ap.component_id)
+        self.report.step(f"connected to autopilot {ap.system_id}/{ap.component_id} on {self.connection}")
+
+    def wait_for_health(self) -> None:
+        """Wait for a healthy EKF, the home position, a GPS fix and the vehicle's pre-arm checks."""
+        def problems() -> list[str]:
+            out = []
+            health = self.ekf.health()
+            if not health.healthy:
+                out.extend(health.reasons)
+            if self._link.status.home is None:
+                out.append("no HOME_POSITION yet")
+            if self.monitor.sensor_healthy(_SENSOR_GPS) is not True:
+                out.append("SYS_STATUS: GPS not healthy")
+            if self.monitor.sensor_healthy(_SENSOR_PREARM) is not True:
+                out.append("SYS_STATUS: pre-arm checks not passed")
+            return out
+
+        try:
+            self._wait(lambda: not problems(), self.flight.health_timeout_s, "health", armed=False)
+        except _PhaseEnd:
+            raise PreflightError(f"the vehicle did not become ready within {self.flight.health_timeout_s:g} s: "
+                                 f"{'; '.join(problems())}") from None
+        self._event("healthy")
+        self.report.step("vehicle healthy: EKF initialised and healthy, home known, GPS and pre-arm checks good")
+
+    def arm(self) -> None:
+        """Arm; a refusal raises PreflightError with the vehicle's reason."""
+        cmd = self._command(self._link.arm(wait_ack=False), "arm", armed=False)
+        if not cmd.accepted:
+            texts = "; ".join(self.monitor.status_texts[-3:]) or "no STATUSTEXT"
+            raise PreflightError(f"arming refused ({cmd.result_name}): {texts}")
+        try:
+            self._wait(lambda: bool(self.monitor.armed), 5.0, "armed flag", armed=False)
+        except _PhaseEnd:
+            raise PreflightError("the vehicle accepted the arm command but its HEARTBEAT never showed it armed; "
+                                 "it disarms by itself if it does not take off") from None
+        self._event("armed")
+        self.report.step("armed")
+
+    def take_off(self) -> None:
+        """Take off to the route start's altitude and wait until the vehicle holds there."""
+        altitude_m = float(self.runtime.route.start_m[2])
+        cmd = self._command(self._link.takeoff(altitude_m, wait_ack=False), "take-off")
+        if not cmd.accepted:
+            raise _PhaseEnd("stopped", f"take-off refused ({cmd.result_name})")
+
+        def at_altitude() -> bool:
+            main, sub = px4_mode_parts(self.monitor.custom_mode or 0)
+            altitude = -float(self.ekf.state.position_ned_m[2])
+            return (main, sub) == (PX4_MAIN_AUTO, PX4_SUB_AUTO_LOITER) \
+                and abs(altitude - altitude_m) <= self.flight.altitude_tolerance_m
+
+        self._wait(at_altitude, self.flight.takeoff_timeout_s, "take-off")
+        self._event("took_off", altitude_m=altitude_m)
+        self.report.step(f"took off to {altitude_m:.1f} m")
+
+    def go_to_start(self) -> None:
+        """Stream position setpoints at the route start, enter OFFBOARD, wait until there and slow."""
+        period = 1.0 / self.flight.setpoint_rate_hz
+        last_sent = [-math.inf]
+
+        def stream() -> None:
+            t = self._vehicle_time()
+            if t is not None and t - last_sent[0] >= period:
+                last_sent[0] = t
+                n, e, d = self._start_ned
+                self._link.send_position_setpoint_ned(n, e, d, yaw_rad=self._yaw_ned_rad)
+
+        stream()
+        self._command(self._link.start_offboard(wait_ack=False), "OFFBOARD", stream=stream)
+        self._wait(lambda: self.monitor.in_offboard, 5.0, "OFFBOARD", stream=stream)
+        self.monitor.expect_offboard(True)
+        self._event("offboard")
+        self.report.step("OFFBOARD: going to the route start")
+
+        def at_start() -> bool:
+            s = self.ekf.state
+            return float(np.linalg.norm(s.position_ned_m - self._start_ned)) <= self.flight.start_tolerance_m \
+                and float(np.linalg.norm(s.velocity_ned_mps)) <= self.flight.start_max_speed_mps
+
+        self._wait(at_start, self.flight.goto_start_timeout_s, "go to start", stream=stream)
+        self._event("at_start")
+        start = ", ".join(f"{v:.2f}" for v in self.runtime.route.start_m)
+        self.report.step(f"at the route start ({start}) m")
+
+    def follow_route(self) -> None:
+        """Run the actor at its rate until arrival, a guard, a crash, a failsafe or the time limit."""
+        self.runtime.reset()
+        self.limiter.reset(self.ekf.state.velocity_ned_mps)
+        self.ekf.pop_innovations()  # the first step logs the gates of its own period only
+        self._route_stop = None
+        self._next_step_s = self._vehicle_time() or 0.0
+        self._route_active = True
+        self.report.step(f"actor flying at {self.policy_rate_hz:g} Hz"
+                         + (" (UNTRAINED actor: random weights, expect it to wander or collide)"
+                            if self.runtime.untrained else ""))
+        self._event("route_start", policy_rate_hz=self.policy_rate_hz)
+        start_local = self._clock()
+        while self._route_stop is None:
+            self._pump(self.flight.loop_wake_s)
+            self._check_vehicle()
+            self._check_state()
+            t = self._vehicle_time()
+            start = self.result.route_start_vehicle_s
+            if start is not None and t is not None and t - start > self.route_timeout_s:
+                self._zero_and_hold()
+                raise _PhaseEnd("timeout", f"the goal was not reached within {self.route_timeout_s:g} s")
+            if self._clock() - start_local > _LOCAL_TIMEOUT_FACTOR * self.route_timeout_s + _LOCAL_TIMEOUT_EXTRA_S:
+                self._zero_and_hold()
+                raise _PhaseEnd("timeout", "the route took too long in local time (is the vehicle clock running?)")
+        raise self._route_stop
+
+    def hold_and_land(self) -> None:
+        """Hold (unless the vehicle crashed), then land and wait for the disarm."""
+        if self.result.collided or self.link is None:
+            self.result.disarmed = not bool(self.monitor.armed)
+            return
+        if not self.monitor.armed:
+            self.result.disarmed = True
+            return
+        if not self._holding:
+            self._zero_and_hold()
+        land = self.result.outcome == "arrived" or self.safety.land_after_abort
+        try:
+            self._wait(lambda: self._mode_is_loiter(), self.flight.hold_settle_s + 5.0, "hold", armed=True,
+                       watch=False)
+        except _PhaseEnd:
+            self.report.warn("the vehicle did not confirm HOLD; landing anyway" if land else
+                             "the vehicle did not confirm HOLD")
+        self._wait_vehicle_time(self.flight.hold_settle_s)
+        self.report.step(f"holding ({self.monitor.mode_name})")
+        if not land:
+            return
+        self.monitor.expect_disarm()
+        self._event("land")
+        cmd = self._link.land(wait_ack=False)
+        deadline_local = self._clock() + _LOCAL_TIMEOUT_FACTOR * self.flight.land_timeout_s + _LOCAL_TIMEOUT_EXTRA_S
+        start = self._vehicle_time()
+        while self.monitor.armed:
+            self._pump(self.flight.loop_wake_s)
+            if cmd.done and not cmd.accepted and self.monitor.armed:
+                cmd = self._link.land(wait_ack=False)  # the link was down or the vehicle busy: ask again
+            t = self._vehicle_time()
+            if (t is not None and start is not None and t - start > self.flight.land_timeout_s) \
+                    or self._clock() > deadline_local:
+                self.report.warn("the vehicle did not land and disarm in time; it is still armed")
+                return
+        self.result.landed = self.result.disarmed = True
+        self._event("disarmed")
+        self.report.step("landed and disarmed")
+
+    # ---- the actor step -----------------------------------------------------------------------------
+
+    def _route_step(self, t_s: float, read_us: int) -> None:
+        """One policy step at vehicle time t_s, triggered by a message read at `read_us` (Unix µs)."""
+        period = 1.0 / self.policy_rate_hz
+        self._next_step_s += period
+        if self._next_step_s <= t_s:
+            self._next_step_s = t_s + period  # behind (a gap in telemetry): no burst of catch-up steps
+        if self.result.route_start_vehicle_s is None:
+            self.result.route_start_vehicle_s = t_s
+        now = self._clock()
+        ekf = self.ekf
+        health = ekf.health(t_s)
+        trip = self.watchdog.check_state(now, health)
+        state = ekf.predict_to(t_s)
+        pos, vel = state.position_ned_m, state.velocity_ned_mps
+        quaternion = self.fusion.quaternion_wxyz
+        record: dict[str, Any] = {"step": self.result.steps, "t_vehicle_s": t_s, "t_local_s": now,
+                                  "rx_count": self.rx_count, "trigger_read_unix_us": read_us}
+        obs = out = None
+        rejected = None
+        depth_index = None
+        deviation = self.corridor.deviation_m(pos)
+        if trip is None and quaternion is not None:
+            frame = self.depth.frame(t_s, pos, quaternion)
+            obs = self.runtime.observe(frame.depth_m, pos, vel)
+            out = self.runtime.act(obs)
+            self.result.inference_s.append(out.inference_s)
+            trip = self.watchdog.check_inference(out.inference_s)
+            rejected = self.guard.check(out.action, out.error)
+            if rejected is not None and self.guard.persistent:
+                trip = f"{self.guard.consecutive_rejections} bad actions in a row, the last: {rejected}"
+            trip = trip or self.corridor.check(pos)
+        elif trip is None:
+            trip = "no attitude received yet"
+        arrived = trip is None and float(np.linalg.norm(ned_to_mission(pos) - self._goal_m)) \
+            <= self.mission.route.goal_radius_m
+        if trip is not None or rejected is not None or arrived:
+            velocity = np.zeros(3)
+            kind = "zero"
+            clamped = False
+            self.limiter.reset(velocity)
+        else:
+            setpoint = self.runtime.setpoint(out.action, pos)  # type: ignore[union-attr]
+            velocity, clamped = self.limiter.limit(setpoint.velocity_ned_mps, period)
+            kind = "actor"
+        self._link.send_velocity_setpoint_ned(float(velocity[0]), float(velocity[1]), float(velocity[2]),
+                                              yaw_rad=self._yaw_ned_rad)
+        sent_us = time.time_ns() // 1000
+        if trip is not None:
+            self._command_hold()
+            self._route_active = False
+            self._route_stop = _PhaseEnd("stopped", trip)
+        elif arrived:
+            self._route_active = False
+            self._route_stop = _PhaseEnd("arrived", "within the goal radius")
+        self.result.latencies_us.append(sent_us - read_us)
+        self.result.steps += 1
+        # Logging comes after the setpoint left, so it never adds to the latency.
+        if obs is not None:
+            depth_index = self.log.policy.write_depth(obs["depth"]) if self.log.policy is not None else None
+        record.update({
+            "ekf": {"time_s": state.time_s, "position_ned_m": pos, "velocity_ned_mps": vel,
+                    "accel_bias_frd_mps2": state.accel_bias_frd_mps2,
+                    "covariance_diagonal": dict(zip(STATE_NAMES, np.diag(state.covariance), strict=True)),
+                    "healthy": health.healthy, "health_reasons": list(health.reasons),
+                    "test_ratios": ekf.test_ratios,
+                    "gates": [[r.sensor, r.group, r.time_s, r.test_ratio, r.accepted]
+                              for r in ekf.pop_innovations()]},
+            "quaternion_wxyz": quaternion,
+            "depth_index": depth_index,
+            "actor": None if obs is None else {
+                "velocity": obs["velocity"], "target": obs["target"],
+                "action": None if out is None or out.action is None else out.action,
+                "inference_s": None if out is None else out.inference_s,
+                "error": None if out is None else out.error},
+            "setpoint": {"kind": kind, "velocity_ned_mps": velocity, "yaw_ned_rad": self._yaw_ned_rad,
+                         "clamped": clamped, "sent_unix_us": sent_us},
+            "rejected_action": rejected,
+            "watchdog": WatchdogState(self.watchdog.state_age_s(now), health.healthy,
+                                      None if out is None else out.inference_s, self.guard.consecutive_rejections,
+                                      deviation, trip).as_dict(),
+            "latency_us": sent_us - read_us,
+        })
+        if self.log.policy is not None:
+            self.log.policy.write_step(record)
+        if rejected is not None:
+            self.report.warn(f"step {record['step']}: action rejected ({rejected}): zero velocity sent")
+        if t_s - self._last_progress_s >= PROGRESS_PERIOD_S:
+            self._last_progress_s = t_s
+            to_goal = float(np.linalg.norm(ned_to_mission(pos) - self._goal_m))
+            self.report.info(f"  t {t_s - self.result.route_start_vehicle_s:5.1f} s  step {record['step']:4d}  "
+                             f"{to_goal:5.1f} m to the goal  speed {float(np.linalg.norm(vel)):.2f} m/s")
+
+    # ---- guards outside the actor step --------------------------------------------------------------
+
+    def _check_vehicle(self) -> None:
+        """Raise _PhaseEnd on a crash or the vehicle's own failsafe."""
+        if self.monitor.crash_reason is not None:
+            self._route_active = False
+            raise _PhaseEnd("collision", self.monitor.crash_reason)
+        if self.monitor.failsafe_reason is not None:
+            self._route_active = False
+            raise _PhaseEnd("failsafe", self.monitor.failsafe_reason)
+
+    def _check_state(self) -> None:
+        """Zero velocity and HOLD when the state is stale or the EKF unhealthy (also between actor steps)."""
+        reason = self.watchdog.check_state(self._clock(), self.ekf.health())
+        if reason is not None:
+            self._route_active = False
+            self._zero_and_hold()
+            raise _PhaseEnd("stopped", reason)
+
+    def _zero_and_hold(self) -> None:
+        """One zero-velocity setpoint (if in OFFBOARD), then the HOLD command."""
+        if self.link is None or self.link.autopilot is None:
+            return
+        if self.monitor.in_offboard:
+            self._link.send_velocity_setpoint_ned(0.0, 0.0, 0.0, yaw_rad=self._yaw_ned_rad)
+        self._command_hold()
+
+    def _command_hold(self) -> None:
+        if self._holding:
+            return
+        self._holding = True
+        self.monitor.expect_offboard(False)
+        self._link.hold(wait_ack=False)
+        self.result.hold_commanded_unix_us = time.time_ns() // 1000
+        self._event("hold_commanded")
+
+    def _finish_route(self, stop: _PhaseEnd) -> None:
+        """Record how the route phase ended; make sure the vehicle is told to stop (except after a crash)."""
+        self._route_active = False
+        if self.monitor.crash_reason is not None and stop.outcome != "collision":
+            stop = _PhaseEnd("collision", self.monitor.crash_reason)
+        self.result.outcome = stop.outcome
+        self.result.reason = stop.reason
+        self.result.arrived = stop.outcome == "arrived"
+        self.result.collided = stop.outcome == "collision"
+        self.result.route_end_vehicle_s = self._vehicle_time()
+        self._event("route_end", outcome=stop.outcome, reason=stop.reason)
+        if stop.outcome == "arrived":
+            self.report.step("arrived at the goal")
+        elif stop.outcome == "collision":
+            self.report.warn(f"collision: {stop.reason}")
+        else:
+            self.report.warn(f"{stop.outcome}: {stop.reason}")
+        if stop.outcome != "collision":
+            self._zero_and_hold()
+
+    # ---- plumbing -----------------------------------------------------------------------------------
+
+    @property
+    def _link(self) -> MavlinkLink:
+        if self.link is None:
+            raise RuntimeError("the link is not open: connect() first")
+        return self.link
+
+    @property
+    def ekf(self) -> PositionVelocityEkf:
+        """The bridge's estimator."""
+        return self.fusion.ekf
+
+    def _vehicle_time(self) -> float | None:
+        return None if self.link is None else self.link.status.latest_vehicle_time_s
+
+    def _mode_is_loiter(self) -> bool:
+        return px4_mode_parts(self.monitor.custom_mode or 0) == (PX4_MAIN_AUTO, PX4_SUB_AUTO_LOITER)
+
+    def _on_packet(self, unix_us: int, frame: bytes) -> None:
+        """The link's tlog hook: log every packet; remember when each received one was read."""
+        self.log.tlog.write(unix_us, frame)
+        if frame_source(frame) != (self.link_config.system_id, self.link_config.component_id):
+            self._rx_read_us.append(unix_us)
+
+    def _pump(self, timeout_s: float) -> None:
+        """Receive and handle every message that arrived (in order), then the link's events."""
+        link = self._link
+        messages = link.poll(timeout_s)
+        for msg in messages:
+            read_us = self._rx_read_us.popleft() if self._rx_read_us else time.time_ns() // 1000
+            self.rx_count += 1
+            self._handle(msg, read_us)
+        for event in link.pop_events():
+            self._event("link", kind=event.kind.value, detail=event.detail)
+            if event.kind == LinkEventKind.VEHICLE_RESTARTED:
+                self.fusion.reset()
+                self.report.warn(f"vehicle restarted: {event.detail}; EKF reset")
+            elif event.kind == LinkEventKind.LINK_LOST:
+                self.report.warn(f"link lost: {event.detail}")
+
+    def _handle(self, msg: mavlink2.MAVLink_message, read_us: int) -> None:
+        ap = self._link.autopilot
+        if ap is None or (msg.get_srcSystem(), msg.get_srcComponent()) != (ap.system_id, ap.component_id):
+            return
+        msg_id = msg.get_msgId()
+        accepted = self.ekf.counters["accepted"]
+        self.fusion.handle(msg)
+        if msg_id in _POSITION_MESSAGES and self.ekf.counters["accepted"] > accepted:
+            self.watchdog.note_fused(self._clock())
+        self.monitor.handle(msg, self._vehicle_time())
+        if self._route_active and self.ekf.initialized:
+            stamp = message_vehicle_time_s(msg)
+            if stamp is not None and stamp >= self._next_step_s:
+                self._route_step(stamp, read_us)
+
+    def _wait(self, done: Callable[[], bool], timeout_s: float, what: str, *, armed: bool = True,
+              stream: Callable[[], None] | None = None, watch: bool = True) -> None:
+        """Pump until `done()`; _PhaseEnd on timeout (vehicle time, capped in local time) or, when armed, a guard."""
+        start_v = self._vehicle_time()
+        deadline_local = self._clock() + _LOCAL_TIMEOUT_FACTOR * timeout_s + _LOCAL_TIMEOUT_EXTRA_S
+        while True:
+            if self.ekf.initialized and done():
+                return
+            self._pump(self.flight.loop_wake_s)
+            if armed and watch:
+                self._check_vehicle()
+                self._check_state()
+            if stream is not None:
+                stream()
+            t = self._vehicle_time()
+            if start_v is None:
+                start_v = t
+            if (t is not None and start_v is not None and t - start_v > timeout_s) or self._clock() > deadline_local:
+                if armed and watch:
+                    self._zero_and_hold()
+                raise _PhaseEnd("timeout", f"{what}: not done within {timeout_s:g} s")
+
+    def _wait_vehicle_time(self, duration_s: float) -> None:
+        start = self._vehicle_time()
+        deadline_local = self._clock() + _LOCAL_TIMEOUT_FACTOR * duration_s + _LOCAL_TIMEOUT_EXTRA_S
+        while self._clock() < deadline_local:
+            t = self._vehicle_time()
+            if start is None:
+                start = t
+            elif t is not None and t - start >= duration_s:
+                return
+            self._pump(self.flight.loop_wake_s)
+
+    def _command(self, cmd: PendingCommand, what: str, *, armed: bool = True,
+                 stream: Callable[[], None] | None = None) -> PendingCommand:
+        """Wait for a command's COMMAND_ACK while handling telemetry (never blocking in the link)."""
+        self._event("command", command=what)
+        while not cmd.done:
+            self._pump(self.flight.loop_wake_s)
+            if armed:
+                self._check_vehicle()
+                self._check_state()
+            if stream is not None:
+                stream()
+        self._event("command_done", command=what, result=cmd.result_name)
+        if not cmd.accepted:
+            self.report.warn(f"{what}: {cmd}")
+        return cmd
+
+    def _event(self, name: str, **fields: Any) -> None:
+        record = {"event": name, "t_vehicle_s": self._vehicle_time(), "t_local_s": self._clock(),
+                  "unix_us": time.time_ns() // 1000, **fields}
+        self.log.event(record)
+        log.debug("flight event %s", record)

@@ -1,0 +1,57 @@
+"""The companion-computer path never imports torch or jsbsim (nor the SITL, the env or the trainer).
+
+Checked in a fresh interpreter, so nothing another test imported can hide an import: the bridge's
+modules are imported, a bundle is loaded and the actor runs one step through `PolicyRuntime`, a
+`MissionFlight` is built, and then `sys.modules` is inspected.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+from test_bridge_flight import write_constant_bundle
+
+ROOT = Path(__file__).resolve().parent.parent
+FORBIDDEN_PACKAGES = ("torch", "jsbsim", "gymnasium")
+FORBIDDEN_MODULES = ("sim.sitl", "sim.autopilot", "sim.vehicle", "sim.mavlink_endpoint", "policy.env",
+                     "policy.export", "policy.ddpg", "policy.networks")
+
+_PROGRAM = """
+import json, sys
+import numpy as np
+from bridge import cli, config, depth_source, ekf, link, mission_log, runtime, safety, sequence
+from bridge.depth_source import RenderedDepthSource
+from bridge.mission_log import MissionLog
+from bridge.runtime import PolicyRuntime, bundle_camera, load_policy
+from bridge.sequence import MissionFlight
+from sim.frames import mission_to_ned
+from sim.mission import load_mission
+
+bundle = load_policy(sys.argv[1])
+mission = load_mission("ts1")
+rt = PolicyRuntime(bundle, mission, bundle_camera(bundle))
+depth = RenderedDepthSource(mission, rt.camera)
+start = mission_to_ned(rt.route.start_m)
+frame = depth.frame(0.0, start, (1.0, 0.0, 0.0, 0.0))
+out = rt.act(rt.observe(frame.depth_m, start, np.zeros(3)))
+log = MissionLog(sys.argv[2])
+flight = MissionFlight("udpin:127.0.0.1:14999", mission, rt, depth, log)
+log.close()
+print(json.dumps({"action": out.action.tolist(), "modules": sorted(sys.modules)}))
+"""
+
+
+def test_bridge_path_imports_neither_torch_nor_jsbsim(tmp_path: Path) -> None:
+    bundle = write_constant_bundle(tmp_path / "a.snakefly", (0.25, -0.5))
+    proc = subprocess.run([sys.executable, "-c", _PROGRAM, str(bundle), str(tmp_path / "log")], capture_output=True,
+                          text=True, cwd=ROOT, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    result = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert result["action"] == [0.25, -0.5]  # the actor really ran
+    modules = set(result["modules"])
+    assert "onnxruntime" in modules and "bridge.sequence" in modules
+    leaked = sorted(m for m in modules if m.split(".")[0] in FORBIDDEN_PACKAGES or m in FORBIDDEN_MODULES)
+    assert leaked == [], f"the bridge path imported {leaked}"
