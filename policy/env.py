@@ -15,6 +15,10 @@ depth rendered at the true pose -> observation (velocity and target from the est
 the TRUE trajectory. Each episode starts airborne, hovering at the jittered route start in OFFBOARD
 (`Autopilot.reset_airborne`): no take-off per episode.
 
+Generated scenes (`EnvConfig.scene_generator`, or `mission="generated"`): every `reset()` draws a new
+mission from `sim.scenegen.generate_mission(self.np_random, ...)` and rebuilds what depends on it (route
+frame, Scene, renderer, Autopilot); the observation space is fixed by the generator's largest container.
+
 Ends: terminated on a collision (`Autopilot.crashed`: obstacle, wall, floor) or on arrival (true position
 within the route's goal_radius_m of the goal; a crash in the same step wins); truncated at the time limit,
 on leaving the container, or when the geofence switched the vehicle out of OFFBOARD (GF_ACTION hold).
@@ -65,6 +69,7 @@ from sim.geometry import Scene
 from sim.mission import Mission, load_mission
 from sim.render import CameraConfig, DepthRenderer
 from sim.route import RouteFrame
+from sim.scenegen import GENERATED_MISSION_NAME, SceneGenConfig, generate_mission
 from sim.sensors import SensorNoise
 
 VELOCITY_YAW_MASK = (PT_IGNORE_X | PT_IGNORE_Y | PT_IGNORE_Z | PT_IGNORE_AX | PT_IGNORE_AY | PT_IGNORE_AZ
@@ -79,7 +84,8 @@ class EnvConfig:
     """Everything that defines an env instance; `NavEnv(**fields)` or `gymnasium.make(ID, **fields)` set them."""
 
     mission: str | Mission = "train"
-    """Mission name (bundled: train, ts1, ts2, ts3), path to a mission YAML file, or a loaded Mission."""
+    """Mission name (bundled: train, ts1, ts2, ts3), path to a mission YAML file, or a loaded Mission;
+    "generated": a new generated scene every reset (`scene_generator`, default SceneGenConfig())."""
     policy_rate_hz: float = 10.0
     """Actions per simulated second; each step runs the 250 Hz autopilot for 1 / policy_rate_hz s."""
     action: ActionConfig = field(default_factory=ActionConfig)
@@ -98,6 +104,8 @@ class EnvConfig:
     """Uniform start jitter, +- metres per mission axis (x, y, z); None: the mission's trials.start_jitter_m."""
     velocity_bound_mps: float | None = None
     """Bound of the velocity observation's Box (clipped to it); None: three times the speed limit."""
+    scene_generator: SceneGenConfig | None = None
+    """Draw a new scene (sim.scenegen) at every reset instead of flying `mission` (then "train" or "generated")."""
 
     def __post_init__(self) -> None:
         if not isinstance(self.mission, str | Mission):
@@ -120,6 +128,20 @@ class EnvConfig:
         if self.velocity_bound_mps is not None and not (_number(self.velocity_bound_mps)
                                                         and self.velocity_bound_mps > 0):
             raise ValueError(f"EnvConfig.velocity_bound_mps = {self.velocity_bound_mps!r}: must be > 0 m/s or None")
+        if self.scene_generator is not None:
+            if not isinstance(self.scene_generator, SceneGenConfig):
+                raise ValueError(f"EnvConfig.scene_generator = {self.scene_generator!r}: must be a SceneGenConfig "
+                                 f"or None")
+            if self.mission not in ("train", GENERATED_MISSION_NAME):
+                raise ValueError(f"EnvConfig.mission = {self.mission!r} with a scene_generator: generated scenes "
+                                 f"replace the mission; leave mission at its default or drop scene_generator")
+
+    @property
+    def generator(self) -> SceneGenConfig | None:
+        """The scene generator in effect: `scene_generator`, or the default one for mission="generated"."""
+        if self.scene_generator is not None:
+            return self.scene_generator
+        return SceneGenConfig() if self.mission == GENERATED_MISSION_NAME else None
 
 
 def _number(value: object) -> bool:
@@ -155,15 +177,15 @@ class NavEnv(gym.Env[dict[str, NDArray[Any]], NDArray[np.float32]]):
                              f"or None")
         self.config = config
         self.render_mode = render_mode
-        self.mission = config.mission if isinstance(config.mission, Mission) else load_mission(config.mission)
-        mission = self.mission
+        self._generator = config.generator
+        if self._generator is not None:
+            # A fixed first scene until the first reset draws one from np_random (seeded by reset(seed=...)).
+            mission = generate_mission(np.random.default_rng(0), self._generator)
+        else:
+            mission = config.mission if isinstance(config.mission, Mission) else load_mission(config.mission)
         self.metadata = {**self.metadata, "render_fps": config.policy_rate_hz}
-
-        self.route = RouteFrame.from_route(mission.route)
-        self.scene = Scene.from_mission(mission)
-        self.renderer = DepthRenderer(self.scene, config.camera)
-        noise = SensorNoise() if config.sensor_noise else SensorNoise.none()
-        self.autopilot = Autopilot(mission, seed=0, noise=noise)
+        self._noise = SensorNoise() if config.sensor_noise else SensorNoise.none()
+        self._use_mission(mission)
 
         dt_s = self.autopilot.dt_s
         substeps = 1.0 / (config.policy_rate_hz * dt_s)
@@ -176,44 +198,62 @@ class NavEnv(gym.Env[dict[str, NDArray[Any]], NDArray[np.float32]]):
         if 1.0 / config.policy_rate_hz >= loss_s:
             raise ValueError(f"EnvConfig.policy_rate_hz = {config.policy_rate_hz!r}: setpoints would arrive "
                              f"less often than COM_OF_LOSS_T = {loss_s} s and trigger the offboard failsafe")
+
+        cam = config.camera
+        c = mission.container
+        velocity_bound = config.velocity_bound_mps if config.velocity_bound_mps is not None \
+            else 3.0 * config.action.speed_limit_mps
+        # Generated containers vary; the space must not, so it is bounded by the largest one.
+        diagonal_m = self._generator.max_diagonal_m if self._generator is not None \
+            else math.hypot(c.length_m, c.width_m, c.height_m)
+        self.observation_spec = ObservationSpec(
+            stack_size=config.stack_size, height_px=cam.height_px, width_px=cam.width_px,
+            depth_mode=config.rewards.depth_mode,
+            depth_full_scale_m=config.rewards.depth_full_scale_m(cam.max_range_m),
+            target_encoding=config.rewards.target_encoding, velocity_bound_mps=float(velocity_bound),
+            distance_bound_m=float(diagonal_m))
+        self.observation_space = self.observation_spec.space()
+        self.action_space = spaces.Box(-1.0, 1.0, (2,), np.float32)
+
+        self._stack = DepthStack(self.observation_spec)
+        self._depth_m = np.empty(self.renderer.shape, dtype=np.float32)
+        self._steps = 0
+        self._done = True
+        self._p_prev = self._p_now = np.zeros(3)
+
+    def _use_mission(self, mission: Mission) -> None:
+        """Fly `mission` from the next episode on: route frame, Scene, renderer, Autopilot, limits, jitter."""
+        config = self.config
+        self.mission = mission
+        self.route = RouteFrame.from_route(mission.route)
+        self.scene = Scene.from_mission(mission)
+        self.renderer = DepthRenderer(self.scene, config.camera)
+        # A new Autopilot (about 4 ms): its scene, geofence and home are fixed at construction.
+        self.autopilot = Autopilot(mission, seed=0, noise=self._noise)
         time_limit_s = config.time_limit_s if config.time_limit_s is not None else mission.trials.time_limit_s
         self.time_limit_s = float(time_limit_s)
         self._max_steps = max(1, math.ceil(self.time_limit_s * config.policy_rate_hz - 1e-9))
         jitter = config.start_jitter_m if config.start_jitter_m is not None else mission.trials.start_jitter_m
         self.start_jitter_m = np.asarray(jitter, dtype=np.float64)
         self._yaw_ned_rad = yaw_mission_to_ned(self.route.heading_rad)
-
-        cam = config.camera
-        c = mission.container
-        velocity_bound = config.velocity_bound_mps if config.velocity_bound_mps is not None \
-            else 3.0 * config.action.speed_limit_mps
-        self.observation_spec = ObservationSpec(
-            stack_size=config.stack_size, height_px=cam.height_px, width_px=cam.width_px,
-            depth_mode=config.rewards.depth_mode,
-            depth_full_scale_m=config.rewards.depth_full_scale_m(cam.max_range_m),
-            target_encoding=config.rewards.target_encoding, velocity_bound_mps=float(velocity_bound),
-            distance_bound_m=float(math.hypot(c.length_m, c.width_m, c.height_m)))
-        self.observation_space = self.observation_spec.space()
-        self.action_space = spaces.Box(-1.0, 1.0, (2,), np.float32)
-
-        self._stack = DepthStack(self.observation_spec)
-        self._depth_m = np.empty(self.renderer.shape, dtype=np.float32)
         self._container_lo = self.scene.container_box[0].copy()
         self._container_hi = self.scene.container_box[1].copy()
         self._goal_m = self.route.goal_m.copy()
-        self._steps = 0
-        self._done = True
-        self._p_prev = self._p_now = np.zeros(3)
 
     # ------------------------------------------------------------------------------------------------------
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) \
             -> tuple[dict[str, NDArray[Any]], dict[str, Any]]:
-        """Hover at the jittered route start (or options["start_m"]), yaw along the route, in OFFBOARD."""
+        """Hover at the jittered route start (or options["start_m"]), yaw along the route, in OFFBOARD.
+
+        With a scene generator, a new mission is drawn from `np_random` first (`self.mission` is it).
+        """
         super().reset(seed=seed)
         options = options or {}
         unknown = sorted(set(options) - {"start_m"})
         if unknown:
             raise ValueError(f"NavEnv.reset: unknown option(s) {', '.join(unknown)}; the only option is 'start_m'")
+        if self._generator is not None:
+            self._use_mission(generate_mission(self.np_random, self._generator))
         if "start_m" in options:
             start_m = np.asarray(options["start_m"], dtype=np.float64)
             if start_m.shape != (3,) or not np.all(np.isfinite(start_m)):

@@ -1,0 +1,202 @@
+"""Generated training scenes: valid missions, flyable, varied, deterministic, mostly blocking the straight route;
+and the env that draws one per reset. Timing is not tested here."""
+
+from __future__ import annotations
+
+import warnings
+from collections import deque
+
+import gymnasium
+import numpy as np
+import pytest
+import yaml
+from gymnasium.utils.env_checker import check_env
+
+from policy.env import EnvConfig, NavEnv
+from sim.geometry import Scene
+from sim.mission import Mission, load_mission, parse_mission
+from sim.scenegen import SceneGenConfig, SceneGenError, clearance_mask, generate_mission, is_flyable
+
+CONFIG = SceneGenConfig()
+SCENES = 40
+VEHICLE_RADIUS_M = 0.342
+
+
+@pytest.fixture(scope="module")
+def scenes() -> list[Mission]:
+    rng = np.random.default_rng(1234)
+    return [generate_mission(rng, CONFIG) for _ in range(SCENES)]
+
+
+def _bfs_connected(mission: Mission, clearance_m: float, grid_m: float = 0.1) -> bool:
+    """An independent check (plain BFS on a finer grid, as tests/test_scenes.py): start reaches goal."""
+    scene = Scene.from_mission(mission)
+    c = mission.container
+    z = mission.route.start[2]
+    xs = np.arange(0.0, c.length_m, grid_m)
+    ys = np.arange(-c.width_m / 2, c.width_m / 2, grid_m)
+    gx, gy = np.meshgrid(xs, ys, indexing="ij")
+    free = scene.distances(np.column_stack([gx.ravel(), gy.ravel(), np.full(gx.size, z)])).reshape(gx.shape) \
+        > clearance_m
+
+    def cell(p: tuple[float, ...]) -> tuple[int, int]:
+        return round(p[0] / grid_m), round((p[1] + c.width_m / 2) / grid_m)
+
+    start, goal = cell(mission.route.start), cell(mission.route.goal)
+    if not (free[start] and free[goal]):
+        return False
+    seen = np.zeros_like(free)
+    seen[start] = True
+    queue = deque([start])
+    while queue:
+        i, j = queue.popleft()
+        if (i, j) == goal:
+            return True
+        for n in ((i + 1, j), (i - 1, j), (i, j + 1), (i, j - 1)):
+            if 0 <= n[0] < free.shape[0] and 0 <= n[1] < free.shape[1] and free[n] and not seen[n]:
+                seen[n] = True
+                queue.append(n)
+    return False
+
+
+def test_generated_missions_validate_like_files(scenes: list[Mission]) -> None:
+    for mission in scenes:
+        text = yaml.safe_dump(mission.model_dump(mode="json"), sort_keys=False)
+        assert parse_mission(text, source="generated") == mission
+        c = mission.container
+        assert CONFIG.length_range_m[0] <= c.length_m <= CONFIG.length_range_m[1]
+        assert (c.width_m, c.height_m) == (CONFIG.width_m, CONFIG.height_m)
+        assert mission.route.start == (2.0, 0.0, 5.0)
+        assert mission.route.goal == (c.length_m - 2.0, 0.0, 5.0)
+
+
+def test_generated_missions_are_flyable_by_an_independent_search(scenes: list[Mission]) -> None:
+    for mission in scenes:
+        assert is_flyable(mission, CONFIG)
+        assert _bfs_connected(mission, CONFIG.clearance_m), mission.description
+    assert CONFIG.clearance_m == pytest.approx(VEHICLE_RADIUS_M + 0.6)
+
+
+@pytest.mark.parametrize("name", ["generated", "ts1", "ts2", "ts3"])
+def test_coarse_to_fine_clearance_mask_equals_querying_every_cell(name: str, scenes: list[Mission]) -> None:
+    missions = scenes[:8] if name == "generated" else [load_mission(name)]
+    for mission in missions:
+        scene, c, z = Scene.from_mission(mission), mission.container, mission.route.start[2]
+        xs = np.arange(0.1, c.length_m, 0.2)
+        ys = np.arange(-c.width_m / 2 + 0.1, c.width_m / 2, 0.2)
+        gx, gy = np.meshgrid(xs, ys, indexing="ij")
+        every = scene.distances(np.column_stack([gx.ravel(), gy.ravel(), np.full(gx.size, z)])).reshape(gx.shape)
+        assert np.array_equal(clearance_mask(scene, xs, ys, z, CONFIG.clearance_m), every > CONFIG.clearance_m)
+
+
+def test_bundled_scenes_are_flyable_by_the_same_check() -> None:
+    for name in ("train", "ts1", "ts2", "ts3"):
+        assert is_flyable(load_mission(name), CONFIG), name
+
+
+def test_flyability_check_rejects_a_walled_off_route() -> None:
+    walled = Mission.model_validate({
+        "name": "walled", "container": {"length_m": 20.0, "width_m": 15.0, "height_m": 15.0},
+        "route": {"start": (2.0, 0.0, 5.0), "goal": (18.0, 0.0, 5.0)},
+        "obstacles": [{"shape": "box", "center": (10.0, 0.0, 7.5), "size_m": (0.5, 15.0, 15.0)}]})
+    assert not is_flyable(walled, CONFIG)
+    # A door whose opening is too narrow for the clearance is walled off too; a wide one is not.
+    door = {"shape": "door", "center": (10.0, 0.0), "width_m": 15.0, "height_m": 15.0, "thickness_m": 0.3}
+    narrow, wide = ({**door, "opening": {"width_m": w, "height_m": 3.0, "bottom_m": 3.5, "offset_m": 2.0}}
+                    for w in (1.5, 3.0))
+    base = walled.model_dump()
+    assert not is_flyable(Mission.model_validate({**base, "obstacles": [narrow]}), CONFIG)
+    assert is_flyable(Mission.model_validate({**base, "obstacles": [wide]}), CONFIG)
+
+
+def test_straight_route_is_blocked_in_most_scenes(scenes: list[Mission]) -> None:
+    s = np.linspace(0.0, 1.0, 2000)[:, None]
+    blocked = 0
+    for mission in scenes:
+        points = np.asarray(mission.route.start) + s * (np.asarray(mission.route.goal) - mission.route.start)
+        blocked += Scene.from_mission(mission).distances(points).min() < VEHICLE_RADIUS_M
+    assert blocked >= 0.9 * len(scenes)
+
+
+def test_scenes_are_varied(scenes: list[Mission]) -> None:
+    lengths = [m.container.length_m for m in scenes]
+    counts = {len(m.obstacles) for m in scenes}
+    shapes = {o.shape for m in scenes for o in m.obstacles}
+    assert max(lengths) - min(lengths) > 15.0
+    assert len(counts) >= 4
+    assert shapes == {"hex_prism", "box", "cylinder", "sphere", "door"}
+    prisms = sum(o.shape == "hex_prism" for m in scenes for o in m.obstacles)
+    assert prisms > 0.4 * sum(len(m.obstacles) for m in scenes)  # the paper's shape stays the common one
+    assert len({m.obstacles[0].center for m in scenes}) == len(scenes)
+
+
+def test_generation_is_deterministic_under_the_rng() -> None:
+    a = [generate_mission(np.random.default_rng(5), CONFIG) for _ in range(2)]
+    assert a[0] == a[1]
+    assert generate_mission(np.random.default_rng(6), CONFIG) != a[0]
+
+
+def test_impossible_config_is_refused_with_a_clear_error() -> None:
+    # One door whose opening is narrower than twice the clearance plus a grid cell: never flyable.
+    crowded = SceneGenConfig(obstacle_count_range=(1, 1), shape_probabilities=(0.0, 0.0, 0.0, 0.0, 1.0),
+                             door_opening_size_range_m=(1.95, 1.95), max_attempts=3)
+    with pytest.raises(SceneGenError, match="no flyable scene"):
+        generate_mission(np.random.default_rng(0), crowded)
+    with pytest.raises(ValueError, match="shape_probabilities"):
+        SceneGenConfig(shape_probabilities=(0.5, 0.5, 0.5, 0.0, 0.0))
+    with pytest.raises(ValueError, match="length_range_m"):
+        SceneGenConfig(length_range_m=(30.0, 20.0))
+
+
+# --------------------------------------------------------------------------------------------------------
+def test_env_with_generator_passes_the_env_checker() -> None:
+    # Made through the registry, so the checker also tries the rgb_array render mode from the spec.
+    env = gymnasium.make("policy.registration:snakefly/Nav-v0", scene_generator=SceneGenConfig())
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        check_env(env.unwrapped)
+    assert [str(w.message) for w in caught] == []
+
+
+def test_env_changes_scene_every_reset_with_a_fixed_space() -> None:
+    env = NavEnv(mission="generated")
+    space = env.observation_space
+    seen = []
+    for seed in (None, None, None):
+        obs, info = env.reset(seed=seed)
+        assert env.observation_space == space and space.contains(obs)
+        assert env.autopilot.mission is env.mission and env.scene.mission is env.mission
+        assert env.time_limit_s == env.mission.trials.time_limit_s
+        seen.append(env.mission)
+        obs, _, _, _, info = env.step(np.zeros(2, dtype=np.float32))
+        assert info["distance_to_goal_m"] == pytest.approx(
+            float(np.linalg.norm(np.asarray(env.mission.route.goal) - info["true_position_m"])))
+    assert len({m.model_dump_json() for m in seen}) == 3
+
+
+def test_env_with_generator_is_repeatable_under_a_seed() -> None:
+    env = NavEnv(scene_generator=SceneGenConfig())
+    runs = []
+    for _ in range(2):
+        obs, _ = env.reset(seed=11)
+        missions = [env.mission]
+        trace = [obs["depth"].copy()]
+        for _ in range(3):
+            obs, reward, *_ = env.step(np.array([0.5, 0.2], dtype=np.float32))
+            trace.append((obs["depth"].copy(), reward))
+        env.reset()
+        missions.append(env.mission)
+        runs.append((missions, trace))
+    (ma, ta), (mb, tb) = runs
+    assert ma == mb and ma[0] != ma[1]
+    assert np.array_equal(ta[0], tb[0])
+    for (depth_a, reward_a), (depth_b, reward_b) in zip(ta[1:], tb[1:], strict=True):
+        assert np.array_equal(depth_a, depth_b) and reward_a == reward_b
+
+
+def test_generator_with_an_explicit_mission_is_refused() -> None:
+    with pytest.raises(ValueError, match="scene_generator"):
+        EnvConfig(mission="ts1", scene_generator=SceneGenConfig())
+    with pytest.raises(ValueError, match="SceneGenConfig"):
+        EnvConfig(scene_generator={"length_range_m": (16.0, 20.0)})  # type: ignore[arg-type]
+    assert EnvConfig().generator is None
