@@ -134,9 +134,30 @@ def bundle_act_ms(steps: int = 500) -> float:
     return (time.perf_counter() - t0) / steps * 1e3
 
 
-def env_step_ms() -> float | None:
-    """Wall time of one env step with rendering, ms; None until `policy/env.py` exists (added with it)."""
-    return None
+def env_step_ms(steps: int = 500) -> float | None:
+    """Mean wall time of one env step (JSBSim autopilot, depth rendering, reward) on `train`, ms.
+
+    Uniform random actions from a seeded generator, resets (timed too) wherever episodes end, after 20
+    warm-up steps (numba compilation, caches). None if the env cannot be built here (no jsbsim).
+    """
+    try:
+        from policy.env import NavEnv
+    except ImportError:
+        return None
+    env = NavEnv(mission="train")
+    rng = np.random.default_rng(0)
+    env.reset(seed=0)
+
+    def run(n: int) -> None:
+        for _ in range(n):
+            _, _, terminated, truncated, _ = env.step(rng.uniform(-1.0, 1.0, 2).astype(np.float32))
+            if terminated or truncated:
+                env.reset()
+
+    run(20)
+    t0 = time.perf_counter()
+    run(steps)
+    return (time.perf_counter() - t0) / steps * 1e3
 
 
 def run_candidate(name: str, updates: int, rounds: int) -> dict[str, object]:

@@ -17,6 +17,7 @@ from sim.errors import UserInputError
 def build_parser() -> argparse.ArgumentParser:
     """The full argument parser with every layer's sub-commands."""
     from bridge import cli as bridge_cli
+    from policy import cli as policy_cli
     from sim import cli as sim_cli
     from sim import sitl
 
@@ -28,6 +29,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     sim_cli.register(sub)
     sitl.register(sub)
+    policy_cli.register(sub)
     bridge_cli.register(sub)
     return parser
 

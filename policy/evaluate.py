@@ -1,0 +1,179 @@
+"""Seeded evaluation trials of a policy in the env, measured with the world issue's metrics.
+
+    env = evaluation_env(bundle, "ts1")                  # the env a bundle was trained for
+    results = evaluate(bundle, "ts1", trials=100, seed=0, env=env)
+    report = summarize_trials(results)                    # success rate (Wilson 95 %), CAC, smoothness ...
+
+A policy is anything with `act(observation) -> action in [-1, 1]^2`: an exported `ActorBundle` (run with
+onnxruntime, the artefact the bridge flies) or a `DDPGAgent` during training. Actions are deterministic
+(no exploration noise). Trial i resets the env with seed `seed + i`, so the same (policy, mission,
+trials, seed) gives the same trials; the start jitter and the sensor noise of each trial follow from it.
+
+Each trial's TRUE trajectory (the route-following segment: route start to arrival, collision or the
+end of the episode, sampled at the policy rate) goes to `sim.metrics.compute_metrics`. Success is the
+metrics' definition (goal ball reached without collision within the mission's time limit); the env's
+own reason for ending the episode is kept beside it as `outcome`. A collision is dated at the end of
+the policy step in which it happened (within 1 / policy_rate_hz s).
+
+Needs the env (JSBSim, numba) and numpy; not torch.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any, Protocol
+
+import numpy as np
+
+from policy.action import ActionConfig
+from policy.bundle import ActorBundle
+from policy.config import RewardConfig
+from policy.env import EnvConfig, NavEnv
+from sim.metrics import FlightMetrics, MetricsSummary, Trajectory, compute_metrics, summarize
+from sim.mission import Mission, load_mission
+from sim.render import CameraConfig
+
+
+class Policy(Protocol):
+    """What `evaluate` flies: one deterministic action per observation."""
+
+    def act(self, observation: Mapping[str, np.ndarray]) -> np.ndarray: ...
+
+
+@dataclass(frozen=True)
+class TrialResult:
+    """One evaluation episode: its seed, what ended it, its return and the metrics of its true trajectory."""
+
+    mission: str
+    seed: int
+    outcome: str
+    """Why the env ended the episode: arrived, collided, time_limit, left_container or geofence_hold."""
+    episode_return: float
+    steps: int
+    metrics: FlightMetrics
+    trajectory: Trajectory
+
+    def as_dict(self) -> dict[str, Any]:
+        """JSON-ready: the scalars and the metrics (NaN as None), without the trajectory."""
+        return {"mission": self.mission, "seed": self.seed, "outcome": self.outcome,
+                "episode_return": self.episode_return, "steps": self.steps, **self.metrics.as_dict()}
+
+
+def env_config_for_bundle(bundle: ActorBundle, mission: str | Mission) -> EnvConfig:
+    """The env a bundle's manifest describes (camera, stack, depth mode and truncation, target, speed, rate).
+
+    Reward constants other than the ablation switches are the defaults: they change the reported
+    return, never the flight or its metrics.
+    """
+    cam = bundle.camera
+    camera = CameraConfig(width_px=cam.width_px, height_px=cam.height_px, hfov_deg=cam.hfov_deg,
+                          mount_offset_frd_m=tuple(cam.mount_offset_frd_m), mount_rpy_deg=tuple(cam.mount_rpy_deg),
+                          max_range_m=cam.max_range_m, depth_kind=cam.depth_kind)
+    rewards = RewardConfig(depth_mode=bundle.depth_mode, target_encoding=bundle.target_encoding,
+                           shallow_truncate_m=bundle.shallow_truncate_m)
+    return EnvConfig(mission=mission, policy_rate_hz=bundle.policy_rate_hz,
+                     action=ActionConfig(speed_limit_mps=bundle.speed_limit_mps), stack_size=bundle.depth_shape[0],
+                     camera=camera, rewards=rewards)
+
+
+def evaluation_env(bundle: ActorBundle, mission: str | Mission) -> NavEnv:
+    """An env for a bundle on a mission; raises BundleError if the env's camera does not fit the bundle."""
+    env = NavEnv(env_config_for_bundle(bundle, mission))
+    bundle.check_camera(env.config.camera)
+    return env
+
+
+def _outcome(info: Mapping[str, Any], terminated: bool) -> str:
+    if info["collided"]:
+        return "collided"
+    if terminated:
+        return "arrived"
+    for reason in ("time_limit", "left_container", "geofence_hold"):
+        if info[reason]:
+            return reason
+    return "truncated"
+
+
+def run_trial(policy: Policy, env: NavEnv, seed: int, mission_label: str) -> TrialResult:
+    """Fly one seeded episode without noise and measure its true trajectory."""
+    obs, info = env.reset(seed=seed)
+    times = [info["time_s"]]
+    positions = [np.array(info["true_position_m"], dtype=np.float64)]
+    episode_return = 0.0
+    steps = 0
+    while True:
+        action = np.asarray(policy.act(obs), dtype=np.float32)
+        obs, reward, terminated, truncated, info = env.step(np.clip(action, -1.0, 1.0))
+        episode_return += reward
+        steps += 1
+        times.append(info["time_s"])
+        positions.append(np.array(info["true_position_m"], dtype=np.float64))
+        if terminated or truncated:
+            break
+    collision_time_s = times[-1] if info["collided"] else None
+    trajectory = Trajectory(np.asarray(times), np.asarray(positions), collision_time_s)
+    metrics = compute_metrics(trajectory, env.mission, distance_fn=env.scene.distance)
+    return TrialResult(mission=mission_label, seed=seed, outcome=_outcome(info, terminated),
+                       episode_return=float(episode_return), steps=steps, metrics=metrics, trajectory=trajectory)
+
+
+def evaluate(policy: Policy, mission: str | Mission, trials: int, seed: int = 0, env: NavEnv | None = None,
+             env_config: EnvConfig | None = None) -> list[TrialResult]:
+    """`trials` seeded episodes (seeds seed, seed + 1, ...) of `policy` on `mission`, one result per trial.
+
+    The env is, in this order: `env` as given (reused, e.g. across periodic evaluations; its mission is
+    flown), one built from `env_config` with this mission, or, for an `ActorBundle`, the one its manifest
+    describes (`evaluation_env`). A `DDPGAgent` needs `env` or `env_config`.
+    """
+    if isinstance(trials, bool) or not isinstance(trials, int) or trials < 1:
+        raise ValueError(f"evaluate: trials = {trials!r} must be a whole number >= 1")
+    if env is None:
+        if env_config is not None:
+            env = NavEnv(env_config, mission=mission)
+        elif isinstance(policy, ActorBundle):
+            env = evaluation_env(policy, mission)
+        else:
+            raise ValueError("evaluate: give env or env_config for a policy that is not an ActorBundle")
+    label = mission if isinstance(mission, str) else mission.name
+    return [run_trial(policy, env, seed + i, label) for i in range(trials)]
+
+
+def _clean(value: float) -> float | None:
+    return None if isinstance(value, float) and math.isnan(value) else value
+
+
+def summarize_trials(results: Sequence[TrialResult]) -> dict[str, Any]:
+    """The aggregate report of some trials (one mission, or several pooled), JSON-ready (NaN as None).
+
+    Keys: trials, success_rate with success_ci95_low/high (Wilson), collision_rate, avg_acceleration_mps2,
+    avg_curvature_per_m, path_length_m (means over the successful trials, None if none succeeded, as the
+    paper's NA), cac_percent and min_clearance_m (means over all trials), mean_return, and `outcomes`
+    (count per env outcome). The `_n` keys say how many trials each mean used.
+    """
+    if not results:
+        raise ValueError("summarize_trials needs at least one trial")
+    summary: MetricsSummary = summarize([r.metrics for r in results])
+    means = summary.means
+    outcomes: dict[str, int] = {}
+    for r in results:
+        outcomes[r.outcome] = outcomes.get(r.outcome, 0) + 1
+    report: dict[str, Any] = {
+        "trials": summary.n_trials,
+        "success_rate": summary.success.rate,
+        "success_ci95_low": summary.success.ci_low,
+        "success_ci95_high": summary.success.ci_high,
+        "collision_rate": summary.collision.rate,
+    }
+    for name in ("avg_acceleration_mps2", "avg_curvature_per_m", "cac_percent", "path_length_m", "min_clearance_m"):
+        report[name] = _clean(means[name].mean)
+        report[f"{name}_n"] = means[name].n
+    report["mean_return"] = float(np.mean([r.episode_return for r in results]))
+    report["outcomes"] = dict(sorted(outcomes.items()))
+    return report
+
+
+def load_missions(names: Sequence[str]) -> dict[str, Mission]:
+    """Missions by bundled name or path, keyed as given; raises MissionError (a UserInputError) on a bad one."""
+    return {name: load_mission(name) for name in names}

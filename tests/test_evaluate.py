@@ -1,0 +1,125 @@
+"""Seeded evaluation trials (policy.evaluate) and shipped-actor names (policy.shipped).
+
+All real: the env's JSBSim vehicle and controller, the renderer, the metrics, and an exported bundle
+run through onnxruntime. The scripted policies are plain functions of the observation, so their
+outcomes are known in advance: straight ahead in an empty container arrives, straight ahead on the
+training scene hits the first prism.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from policy.bundle import ActorBundle
+from policy.env import EnvConfig
+from policy.evaluate import env_config_for_bundle, evaluate, evaluation_env, summarize_trials
+from policy.export import make_untrained_bundle
+from policy.shipped import resolve_actor, shipped_names
+from sim.errors import UserInputError
+from sim.mission import parse_mission
+
+EMPTY_MISSION = """\
+name: empty
+description: The training container without obstacles.
+container: {length_m: 20.0, width_m: 15.0, height_m: 15.0}
+route: {start: [2.0, 0.0, 5.0], goal: [18.0, 0.0, 5.0], goal_radius_m: 1.0}
+obstacles: []
+trials: {count: 5, start_jitter_m: [0.0, 0.3, 0.2], time_limit_s: 30.0}
+"""
+
+
+class Straight:
+    """Full speed along the route, whatever it sees."""
+
+    def act(self, observation: dict[str, np.ndarray]) -> np.ndarray:
+        return np.array([1.0, 0.0], dtype=np.float32)
+
+
+def test_straight_flight_in_an_empty_container_succeeds_with_a_smooth_path() -> None:
+    mission = parse_mission(EMPTY_MISSION, "empty.yaml")
+    results = evaluate(Straight(), mission, trials=2, seed=3, env_config=EnvConfig())
+    assert [r.seed for r in results] == [3, 4]
+    for r in results:
+        assert r.outcome == "arrived"
+        assert r.metrics.success and not r.metrics.collided
+        assert r.metrics.cac_percent == 100.0
+        start = r.trajectory.position_m[0]
+        assert abs(start[0] - 2.0) < 0.05 and abs(start[1]) <= 0.3 + 0.05
+        # The goal ball (radius 1 m) is 15-16 m ahead along a straight line: the path is that long, nearly straight.
+        assert 14.5 < r.metrics.path_length_m < 17.5
+        assert r.metrics.avg_curvature_per_m < 0.2
+        assert 1.5 < r.metrics.min_clearance_m <= 2.0  # the nearest surface: the end wall, 2 m behind the start
+    report = summarize_trials(results)
+    assert report["trials"] == 2 and report["success_rate"] == 1.0
+    assert report["success_ci95_low"] < 1.0 <= report["success_ci95_high"]
+    assert report["avg_acceleration_mps2_n"] == 2 and report["avg_acceleration_mps2"] > 0.0
+    assert report["outcomes"] == {"arrived": 2}
+
+
+def test_straight_flight_on_the_training_scene_collides_and_cac_counts_the_progress() -> None:
+    results = evaluate(Straight(), "train", trials=1, seed=0, env_config=EnvConfig())
+    r = results[0]
+    assert r.outcome == "collided" and r.metrics.collided and not r.metrics.success
+    # The first prism's face is near x = 3.9 m on a 16 m route that starts at x = 2 m.
+    assert 5.0 < r.metrics.cac_percent < 20.0
+    assert r.trajectory.collision_time_s == pytest.approx(r.trajectory.t_s[-1])
+    report = summarize_trials(results)
+    assert report["success_rate"] == 0.0 and report["collision_rate"] == 1.0
+    assert report["avg_acceleration_mps2"] is None and report["avg_curvature_per_m"] is None  # NA: no success
+
+
+@pytest.fixture(scope="module")
+def bundle(tmp_path_factory: pytest.TempPathFactory) -> ActorBundle:
+    path = make_untrained_bundle(tmp_path_factory.mktemp("bundle") / "untrained.snakefly", seed=4)
+    return ActorBundle.load(path)
+
+
+def test_bundle_trials_are_repeatable_under_a_seed_and_differ_across_seeds(bundle: ActorBundle) -> None:
+    env = evaluation_env(bundle, "train")
+    first = evaluate(bundle, "train", trials=2, seed=11, env=env)
+    again = evaluate(bundle, "train", trials=2, seed=11, env=env)
+    other = evaluate(bundle, "train", trials=1, seed=12, env=env)
+    # Equal to 1e-6 m, not bit for bit: the env's reset is repeatable only to about 1e-11 m after a different
+    # previous episode (found here, reported to the env's owner).
+    for a, b in zip(first, again, strict=True):
+        assert a.outcome == b.outcome and a.steps == b.steps
+        assert np.allclose(a.trajectory.position_m, b.trajectory.position_m, rtol=0.0, atol=1e-6)
+        assert a.metrics.success == b.metrics.success
+    assert np.allclose(first[1].trajectory.position_m, other[0].trajectory.position_m, rtol=0.0, atol=1e-6)
+    assert not np.allclose(first[0].trajectory.position_m[:5], first[1].trajectory.position_m[:5], atol=1e-3)
+
+
+def test_env_config_for_bundle_follows_its_manifest(bundle: ActorBundle) -> None:
+    cfg = env_config_for_bundle(bundle, "ts1")
+    assert (cfg.camera.width_px, cfg.camera.height_px) == (bundle.camera.width_px, bundle.camera.height_px)
+    assert cfg.stack_size == bundle.depth_shape[0]
+    assert cfg.rewards.depth_mode == bundle.depth_mode
+    assert cfg.rewards.target_encoding == bundle.target_encoding
+    assert cfg.action.speed_limit_mps == bundle.speed_limit_mps
+    assert cfg.policy_rate_hz == bundle.policy_rate_hz
+
+
+def test_evaluate_refuses_nonsense_trials_and_a_torch_policy_without_an_env() -> None:
+    with pytest.raises(ValueError, match="trials"):
+        evaluate(Straight(), "train", trials=0, env_config=EnvConfig())
+    with pytest.raises(ValueError, match="env or env_config"):
+        evaluate(Straight(), "train", trials=1)
+
+
+def test_resolve_actor_paths_names_and_errors(tmp_path: Path) -> None:
+    path = tmp_path / "a.snakefly"
+    path.write_bytes(b"x")
+    assert resolve_actor(str(path)) == path
+    with pytest.raises(UserInputError, match="no such bundle file"):
+        resolve_actor(str(tmp_path / "missing.snakefly"))
+    with pytest.raises(UserInputError, match="no_such_actor") as err:
+        resolve_actor("no_such_actor")
+    names = shipped_names()
+    if names:
+        assert all(n in str(err.value) for n in names)
+        assert resolve_actor(names[0]).is_file()
+    else:
+        assert "no actors are shipped yet" in str(err.value)

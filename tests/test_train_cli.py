@@ -1,0 +1,197 @@
+"""`snakefly train`, `evaluate` and `export` as a user runs them: the CI smoke test and the bad inputs.
+
+The smoke run is real (the env's JSBSim vehicle, the LSTM-DDPG agent, ONNX export, onnxruntime): a few
+hundred env steps with a small batch and buffer so that it stays well under a minute on two cores.
+The commands are parsed and run exactly as `snakefly` does (policy.cli.register on a fresh parser).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from policy import cli
+from policy.bundle import ActorBundle
+from policy.ddpg import DDPGAgent
+from policy.env import NavEnv
+from policy.train import load_run_config
+
+SMOKE_OPTIONS = ["--steps", "300", "--learning-starts", "100", "--batch-size", "32", "--buffer-size", "3000",
+                 "--log-every-steps", "100", "--eval-every-steps", "300", "--checkpoint-every-steps", "100",
+                 "--eval-episodes", "1", "--seed", "3", "--update-threads", "1"]
+
+
+def snakefly(*argv: str) -> int:
+    """Parse and run one policy command the way the `snakefly` entry point does."""
+    parser = argparse.ArgumentParser(prog="snakefly")
+    cli.register(parser.add_subparsers(dest="command", required=True))
+    args = parser.parse_args([str(a) for a in argv])
+    return args.func(args)
+
+
+@pytest.fixture(scope="module")
+def smoke_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    run_dir = tmp_path_factory.mktemp("runs") / "smoke"
+    assert snakefly("train", "--mission", "train", "--out", run_dir, *SMOKE_OPTIONS) == 0
+    return run_dir
+
+
+def _rows(run_dir: Path) -> list[dict[str, str]]:
+    with (run_dir / "progress.csv").open(newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def test_smoke_run_writes_logs_checkpoints_config_curve_and_bundle(smoke_run: Path) -> None:
+    for name in ("config.json", "progress.csv", "checkpoints/latest.pt", "checkpoints/latest.json",
+                 "checkpoints/best.pt", "checkpoints/best.json", "actor.snakefly", "curve.png"):
+        assert (smoke_run / name).is_file(), name
+    rows = _rows(smoke_run)
+    assert [int(r["step"]) for r in rows] == [100, 200, 300]
+    assert int(rows[-1]["updates"]) == 200  # update_to_data 1 after learning_starts 100
+    assert float(rows[-1]["critic_loss"]) >= 0.0 and np.isfinite(float(rows[-1]["critic_loss"]))
+    assert rows[-1]["eval_train_success_rate"] != "" and rows[0]["eval_train_success_rate"] == ""
+    assert 0.0 <= float(rows[-1]["eval_train_cac_percent"]) <= 100.0
+    config = json.loads((smoke_run / "config.json").read_text())
+    assert config["sections"]["ddpg"]["batch_size"] == 32 and config["sections"]["ddpg"]["seed"] == 3
+    assert config["sections"]["rewards"]["use_smoothness"] is True  # the w_smooth variant
+    assert config["env"]["camera"]["width_px"] == 32 and isinstance(config["command"], list)
+    assert (smoke_run / "curve.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert DDPGAgent.load(smoke_run / "checkpoints" / "latest.pt").env_steps == 300
+
+
+def test_tensorboard_events_hold_the_logged_scalars(smoke_run: Path) -> None:
+    event_accumulator = pytest.importorskip("tensorboard.backend.event_processing.event_accumulator")
+    acc = event_accumulator.EventAccumulator(str(smoke_run / "tb"))
+    acc.Reload()
+    returns = acc.Scalars("train/return_recent")
+    assert [e.step for e in returns][-1] == 300
+    assert [e.step for e in acc.Scalars("eval/train_success_rate")] == [300]
+
+
+def test_bundle_matches_the_torch_actor_on_recorded_observations(smoke_run: Path) -> None:
+    bundle = ActorBundle.load(smoke_run / "actor.snakefly")
+    agent = DDPGAgent.load(smoke_run / "checkpoints" / "best.pt")
+    env = NavEnv(load_run_config(smoke_run).env_config())
+    obs, _ = env.reset(seed=5)
+    worst = 0.0
+    for _ in range(30):
+        action = bundle.act(obs)
+        worst = max(worst, float(np.abs(action - agent.act(obs)).max()))
+        obs, _, terminated, truncated, _ = env.step(action)
+        if terminated or truncated:
+            obs, _ = env.reset()
+    assert worst <= 1e-5
+
+
+def test_export_command_writes_a_loadable_bundle(smoke_run: Path, tmp_path: Path) -> None:
+    out = tmp_path / "latest.snakefly"
+    assert snakefly("export", smoke_run, "-o", out, "--checkpoint", "latest") == 0
+    bundle = ActorBundle.load(out)
+    assert bundle.manifest["training"]["checkpoint"] == "latest"
+    assert bundle.manifest["training"]["env_steps"] == 300
+    assert bundle.depth_shape == (4, 24, 32)
+
+
+def test_evaluate_json_of_the_exported_bundle(smoke_run: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    capsys.readouterr()
+    code = snakefly("evaluate", "--policy", smoke_run / "actor.snakefly", "--mission", "train", "--trials", "2",
+                    "--seed", "7", "--json")
+    assert code == 0
+    report = json.loads(capsys.readouterr().out)
+    for key in ("trials", "success_rate", "avg_acceleration_mps2", "avg_curvature_per_m", "cac_percent",
+                "path_length_m", "min_clearance_m", "missions"):
+        assert key in report, key
+    assert report["trials"] == 2 and report["seed"] == 7 and report["pipeline"] == "env"
+    assert 0.0 <= report["success_rate"] <= 1.0
+    assert 0.0 <= report["cac_percent"] <= 100.0
+    assert sum(report["outcomes"].values()) == 2
+    assert report["min_clearance_m"] is not None and report["min_clearance_m"] < 10.0
+    for key in ("avg_acceleration_mps2", "avg_curvature_per_m"):  # NA (None) unless a trial succeeded
+        assert (report[key] is None) == (report["success_rate"] == 0.0)
+    assert report["missions"]["train"]["trials"] == 2
+
+
+def test_resume_continues_the_step_counter_and_the_logs(smoke_run: Path, tmp_path: Path) -> None:
+    run_dir = tmp_path / "resumed"
+    shutil.copytree(smoke_run, run_dir)
+    assert snakefly("train", "--mission", "train", "--out", run_dir, "--resume", "--steps", "400") == 0
+    assert DDPGAgent.load(run_dir / "checkpoints" / "latest.pt").env_steps == 400
+    rows = _rows(run_dir)
+    assert [int(r["step"]) for r in rows] == [100, 200, 300, 400]
+    # The refill after a resume (max(learning_starts, batch) = 100 steps) runs no updates.
+    assert int(rows[-1]["updates"]) == 200 and int(rows[-1]["updates_skipped"]) == 100
+    config = json.loads((run_dir / "config.json").read_text())
+    assert config["sections"]["train"]["steps"] == 400  # the raised total; the resume is recorded too
+    assert config["resumes"][-1]["steps"] == 400
+
+
+def _error(capsys: pytest.CaptureFixture[str], *argv: str) -> str:
+    capsys.readouterr()
+    assert snakefly(*argv) == 2
+    return capsys.readouterr().err
+
+
+def test_bad_inputs_exit_2_with_a_clear_message(tmp_path: Path, smoke_run: Path,
+                                                 capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "run"
+    assert "no_such_scene" in _error(capsys, "train", "--mission", "no_such_scene", "--out", out)
+    err = _error(capsys, "train", "--variant", "w_smoth", "--out", out)
+    assert "w_smoth" in err and "wo_smooth" in err
+    assert "--gamma" in _error(capsys, "train", "--gamma", "high", "--out", out)
+    assert "gamma" in _error(capsys, "train", "--gamma", "1.5", "--out", out)
+    assert "already holds a run" in _error(capsys, "train", "--out", smoke_run, *SMOKE_OPTIONS)
+    assert "no such directory" in _error(capsys, "export", tmp_path / "missing", "-o", tmp_path / "a.snakefly")
+    assert "no such directory" in _error(capsys, "train", "--out", tmp_path / "empty", "--resume")
+    err = _error(capsys, "train", "--out", smoke_run, "--resume", "--gamma", "0.5")
+    assert "cannot change on resume" in err and "ddpg.gamma" in err
+
+    bad_field = tmp_path / "bad_field.yaml"
+    bad_field.write_text("ddpg:\n  actor_learning_rate: 0.001\n")
+    err = _error(capsys, "train", "--config", bad_field, "--out", out)
+    assert "ddpg.actor_learning_rate" in err and "actor_lr" in err
+    bad_yaml = tmp_path / "bad.yaml"
+    bad_yaml.write_text("ddpg: [unclosed\n")
+    assert "not valid YAML" in _error(capsys, "train", "--config", bad_yaml, "--out", out)
+    bad_value = tmp_path / "bad_value.yaml"
+    bad_value.write_text("train:\n  steps: lots\n")
+    assert "train.steps" in _error(capsys, "train", "--config", bad_value, "--out", out)
+    err = _error(capsys, "train", "--config", tmp_path / "none.yaml", "--out", out)
+    assert "none.yaml" in err and "cannot read" in err
+    assert not out.exists()  # nothing was created by a refused command
+
+    assert "not built yet" in _error(capsys, "evaluate", "--policy", smoke_run / "actor.snakefly", "--mission",
+                                     "train", "--trials", "1", "--pipeline", "full")
+    assert "no_such_actor" in _error(capsys, "evaluate", "--policy", "no_such_actor", "--mission", "train")
+    assert "nowhere" in _error(capsys, "evaluate", "--policy", smoke_run / "actor.snakefly", "--mission",
+                               "nowhere", "--trials", "1")
+
+
+def test_config_file_sets_fields_and_options_win(tmp_path: Path) -> None:
+    from policy.train import RunConfig, read_config_file
+
+    path = tmp_path / "variant.yaml"
+    path.write_text("train:\n  variant: deep_dist\n  eval_missions: [ts1, ts2]\nrewards:\n  r_goal: 80\n"
+                    "ddpg:\n  actor_lr: 1e-4\n  lstm_hidden: 64\n")
+    overrides = read_config_file(path)
+    overrides["ddpg.lstm_hidden"] = 32  # as a command-line option would
+    run = RunConfig.build(overrides)
+    assert run.train.eval_missions == ("ts1", "ts2")
+    assert run.rewards.depth_mode == "deep" and run.rewards.target_encoding == "distance"
+    assert run.rewards.use_smoothness is False and run.rewards.r_goal == 80.0
+    assert run.ddpg.actor_lr == 1e-4 and run.ddpg.lstm_hidden == 32
+    assert run.ddpg.target_dim == 1  # derived from the distance variant
+
+
+def test_train_help_lists_the_dataclass_fields_with_their_docs(capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit) as exit_info:
+        snakefly("train", "--help")
+    assert exit_info.value.code == 0
+    text = " ".join(capsys.readouterr().out.split())
+    assert "--actor-lr" in text and "Adam learning rate of the actor" in text
+    assert "--c1-margin-soft" in text and "--eval-missions" in text and "--no-use-smoothness" in text
