@@ -441,7 +441,7 @@ def _add_common(p: argparse.ArgumentParser, *, policy_required: bool) -> None:
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    """Add `fly` and `bridge` to the `snakefly` command line."""
+    """Add `fly`, `bridge` and `replay` to the `snakefly` command line."""
     fly = subparsers.add_parser("fly", help="start the SITL and fly a mission with the actor (the demo)",
                                 description="Start the SITL (fast, lockstep), fly the mission with the actor over "
                                             "MAVLink, print the flight's metrics, write the logs and a top-view "
@@ -459,10 +459,103 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                              "tcp:HOST:PORT, /dev/ttyACM0:57600")
     _add_common(bridge, policy_required=True)
     bridge.set_defaults(func=run_bridge)
+    register_replay(subparsers)
+
+
+# ---------------------------------------------------------------------------------------------------
+# replay and the full-pipeline evaluation
+# ---------------------------------------------------------------------------------------------------
+
+REPLAY_DIR_NAME = "replay"
+
+
+def run_replay(args: argparse.Namespace) -> int:
+    """`snakefly replay LOG_DIR | --tlog FILE --mission M`: re-run EKF, renderer and actor; write the report.
+
+    Exit code 0: replayed (a snakefly log: every setpoint reproduced within 1e-6); 1: a snakefly log
+    whose setpoints were not all reproduced (or that ends before its last step), or a tlog without an
+    autopilot's messages; 2: bad input (no such directory, mission, bundle).
+    """
+    from bridge.replay import SETPOINT_TOLERANCE_MPS, replay_log, replay_tlog
+    from bridge.report import write_log_report, write_tlog_report
+
+    if (args.log_dir is None) == (args.tlog is None):
+        raise UserInputError("replay: give either a LOG_DIR of snakefly fly/bridge or --tlog FILE --mission M, "
+                             "not both and not neither")
+    if args.tlog is not None:
+        if args.mission is None:
+            raise UserInputError(f"replay --tlog {args.tlog}: also give --mission NAME_OR_PATH (the scene the flight "
+                                 f"was flown in), e.g. --mission ts1")
+        mission = _load_mission(args.mission)
+        bundle = load_policy(args.policy) if args.policy is not None else None
+        tlog = Path(args.tlog)
+        out = Path(args.out) if args.out is not None else tlog.with_name(f"{tlog.stem}_replay")
+        replay = replay_tlog(tlog, mission, bundle)
+        report = write_tlog_report(replay, out)
+        ok = replay.autopilot is not None  # nothing of a vehicle in the file: say so with exit code 1
+    else:
+        if args.mission is not None:
+            raise UserInputError("replay LOG_DIR: the mission is the one the log recorded; drop --mission (it is "
+                                 "for --tlog)")
+        log_dir = Path(args.log_dir)
+        out = Path(args.out) if args.out is not None else log_dir / REPLAY_DIR_NAME
+        replay = replay_log(log_dir, args.policy)
+        report = write_log_report(replay, out)
+        ok = replay.reproduced
+        print(f"largest setpoint difference: {replay.max_setpoint_diff_mps:.3g} m/s over {len(replay.steps)} of "
+              f"{replay.recorded_steps} steps (tolerance {SETPOINT_TOLERANCE_MPS:g}): "
+              f"{'reproduced' if ok else 'NOT reproduced'}")
+    for line in report.lines:
+        print(line)
+    if report.metrics is not None:
+        m = report.metrics
+        print(f"metrics ({report.metrics_source}): success {m.success}, collided {m.collided}, avg acceleration "
+              f"{m.avg_acceleration_mps2:.4g} m/s^2, avg curvature {m.avg_curvature_per_m:.4g} 1/m, CAC "
+              f"{m.cac_percent:.4g} %")
+    print(f"report: {report.files['report']}")
+    return 0 if ok else 1
+
+
+def register_replay(subparsers: argparse._SubParsersAction) -> None:
+    """Add `replay` to the `snakefly` command line."""
+    p = subparsers.add_parser("replay", help="replay a flight's log: recompute setpoints and metrics, write a report",
+                              description="Re-run the EKF, the depth renderer and the actor on a flight's recorded "
+                                          "messages, compare the setpoints with the ones sent (largest difference), "
+                                          "recompute the metrics and write a report folder with plots. With --tlog, "
+                                          "replay a .tlog of another tool (MAVProxy, QGroundControl, PX4). See "
+                                          "docs/replay.md.")
+    p.add_argument("log_dir", nargs="?", default=None, metavar="LOG_DIR",
+                   help="log directory of snakefly fly / snakefly bridge (its --log-dir)")
+    p.add_argument("-o", "--out", default=None, metavar="REPORT_DIR",
+                   help="report folder (default LOG_DIR/replay, or FILE_replay next to the --tlog)")
+    p.add_argument("--tlog", default=None, metavar="FILE", help="a .tlog recorded by another tool")
+    p.add_argument("--mission", default=None, metavar="NAME_OR_PATH", help="with --tlog: the mission flown")
+    p.add_argument("--policy", default=None, metavar="FILE",
+                   help="with LOG_DIR: the bundle that flew, if it is no longer where the log says; with --tlog: "
+                        "the actor whose would-be commands to show")
+    p.set_defaults(func=run_replay)
+
+
+def evaluate_full_command(args: argparse.Namespace) -> int:
+    """`snakefly evaluate --pipeline full`: seeded trials through SITL + MAVLink + bridge (bridge.evaluate_full).
+
+    Reads the `snakefly evaluate` options policy, mission (list), trials, seed, json, and, when the
+    parser has them, workers, out, trial_timeout_s (see `register_evaluate_full_options`).
+    """
+    from bridge.evaluate_full import run_command
+
+    return run_command(args)
+
+
+def register_evaluate_full_options(parser: argparse.ArgumentParser) -> None:
+    """The options only the full pipeline uses, for `snakefly evaluate` (the lead hooks them in)."""
+    from bridge.evaluate_full import add_full_pipeline_arguments
+
+    add_full_pipeline_arguments(parser)
 
 
 def main(argv: list[str] | None = None) -> int:
-    """`python -m bridge.cli fly|bridge ...`: the same commands without the snakefly entry point."""
+    """`python -m bridge.cli fly|bridge|replay ...`: the same commands without the snakefly entry point."""
     import logging
 
     parser = argparse.ArgumentParser(prog="python -m bridge.cli")

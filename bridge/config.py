@@ -218,6 +218,8 @@ class FlightConfig:
     takeoff_timeout_s: float = 40.0
     altitude_tolerance_m: float = 0.3
     """Take-off is done when the altitude is within this of the route start's and the vehicle holds."""
+    arrival_margin_m: float = 0.3
+    """The route ends when the estimate is this far inside the goal ball: success is judged on the truth."""
     goto_start_timeout_s: float = 30.0
     start_tolerance_m: float = 0.4
     """At the start point when within this distance of it ..."""

@@ -36,6 +36,7 @@ from dataclasses import asdict, dataclass, field
 from typing import Any, Protocol
 
 import numpy as np
+from numpy.typing import ArrayLike
 from pymavlink.dialects.v20 import common as mavlink2
 
 from bridge.config import (
@@ -163,6 +164,16 @@ class _PhaseEnd(Exception):  # noqa: N818 -- a control-flow signal, not an error
         self.reason = reason
 
 
+def estimate_arrived(position_ned_m: ArrayLike, goal_m: ArrayLike, goal_radius_m: float, flight: FlightConfig) -> bool:
+    """Has the estimated position reached the goal? (The flight loop and its replay decide alike.)
+
+    Arrival is judged on the estimate but success on the truth: the route ends a little inside the goal
+    ball (`flight.arrival_margin_m`), so that the estimate's error does not end it just outside.
+    """
+    distance = float(np.linalg.norm(ned_to_mission(position_ned_m) - np.asarray(goal_m, dtype=np.float64)))
+    return distance <= goal_radius_m - flight.arrival_margin_m
+
+
 class MissionFlight:
     """One mission flown with one actor over one MAVLink connection; see the module docstring.
 
@@ -175,7 +186,9 @@ class MissionFlight:
                  log_dir: MissionLog, *, link_config: LinkConfig = BRIDGE_LINK_CONFIG,
                  ekf_config: EkfConfig = DEFAULT_EKF_CONFIG, safety: SafetyConfig = DEFAULT_SAFETY_CONFIG,
                  flight: FlightConfig = DEFAULT_FLIGHT_CONFIG, reporter: Reporter | None = None,
-                 clock: Callable[[], float] = time.monotonic) -> None:
+                 clock: Callable[[], float] = time.monotonic, start_m: ArrayLike | None = None) -> None:
+        """`start_m`: where (mission frame) the actor takes over; default the route start. Evaluation
+        passes the jittered start of each trial."""
         self.connection = parse_connection_string(connection)
         self.mission = mission
         self.runtime = runtime
@@ -196,7 +209,7 @@ class MissionFlight:
         self.policy_rate_hz = flight.policy_rate_hz if flight.policy_rate_hz is not None else runtime.policy_rate_hz
         self.route_timeout_s = flight.route_timeout_s if flight.route_timeout_s is not None \
             else float(mission.trials.time_limit_s)
-        self._start_ned = mission_to_ned(runtime.route.start_m)
+        self._start_ned = mission_to_ned(runtime.route.start_m if start_m is None else start_m)
         self._goal_m = runtime.route.goal_m
         self._yaw_ned_rad = runtime.route_yaw_ned_rad
         self.link: MavlinkLink | None = None
@@ -441,8 +454,7 @@ class MissionFlight:
             trip = trip or self.corridor.check(pos)
         elif trip is None:
             trip = "no attitude received yet"
-        arrived = trip is None and float(np.linalg.norm(ned_to_mission(pos) - self._goal_m)) \
-            <= self.mission.route.goal_radius_m
+        arrived = trip is None and estimate_arrived(pos, self._goal_m, self.mission.route.goal_radius_m, self.flight)
         if trip is not None or rejected is not None or arrived:
             velocity = np.zeros(3)
             kind = "zero"
@@ -663,6 +675,6 @@ class MissionFlight:
 
     def _event(self, name: str, **fields: Any) -> None:
         record = {"event": name, "t_vehicle_s": self._vehicle_time(), "t_local_s": self._clock(),
-                  "unix_us": time.time_ns() // 1000, **fields}
+                  "unix_us": time.time_ns() // 1000, "rx_count": self.rx_count, **fields}
         self.log.event(record)
         log.debug("flight event %s", record)

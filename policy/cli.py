@@ -224,8 +224,9 @@ def _print_report(title: str, report: dict[str, Any]) -> None:
 def _cmd_evaluate(args: argparse.Namespace) -> int:
     """`snakefly evaluate`."""
     if args.pipeline == "full":
-        raise UserInputError("--pipeline full: the full pipeline (SITL over MAVLink + bridge) is not built yet; use "
-                             "--pipeline env")
+        # The full pipeline belongs to the bridge, a layer above this one; `snakefly evaluate` (snakefly/cli.py)
+        # routes it there. Reached only when this parser is used on its own.
+        raise UserInputError("--pipeline full needs the bridge: run it as `snakefly evaluate --pipeline full`")
     if args.trials is not None and args.trials < 1:
         raise UserInputError(f"--trials {args.trials}: give a whole number of trials >= 1")
     from policy.bundle import ActorBundle

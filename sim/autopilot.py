@@ -27,16 +27,17 @@ from collections import deque
 from dataclasses import dataclass
 from enum import IntEnum
 
+import numpy as np
 from numpy.typing import ArrayLike
 
 from sim.controller import (
     AttitudeControl,
     AttitudeSetpoint,
+    InnerLoop,
     MixerConfig,
     PositionControl,
     RateControl,
     TrajectorySetpoint,
-    mix,
     thrust_to_attitude,
 )
 from sim.estimator import EstimatorConfig, StateEstimator, VehicleEstimate
@@ -45,7 +46,7 @@ from sim.mission import Mission
 from sim.params import ParameterStore
 from sim.sensors import BatteryState, GpsSample, ImuSample, SensorConfig, SensorNoise, SensorSuite
 from sim.truth_log import TruthLogWriter
-from sim.vehicle import FT_M, QuadrotorVehicle, VehicleConfig, VehicleTruth
+from sim.vehicle import QuadrotorVehicle, VehicleConfig, VehicleTruth
 
 NAN = math.nan
 
@@ -209,6 +210,8 @@ class Autopilot:
         self._att_ctl = AttitudeControl(self.params)
         self._rate_ctl = RateControl(self.params)
         self._mixer = MixerConfig(idle_thrust=self.config.idle_thrust)
+        self._inner = InnerLoop(self._att_ctl, self._rate_ctl, self._mixer)
+        self._rotor_cmd = np.zeros(4)  # the inner loop's output, handed to the vehicle every step
         self._scene = _load_scene(mission)
         self.truth_log = truth_log
 
@@ -276,14 +279,13 @@ class Autopilot:
             raise ValueError(f"reset_airborne: mission-frame start ({x:.3f}, {y:.3f}, {z:.3f}) m is within the "
                              f"collision radius {radius} m of an obstacle; move the start")
         now = self.config.airborne_reset_time_s
-        _reset_vehicle_hovering(self.vehicle, start, float(yaw_rad), now)
+        self.vehicle.reset_hovering(start, float(yaw_rad), now)
         self.sensors = SensorSuite(self.vehicle, self.home, seed, self.noise, self.sensors.config)
         self.estimator = StateEstimator(self.vehicle, self.sensors, self.noise, self.estimator.config)
-        # The estimator initialises itself from its first GPS fix; take that fix now and back-date the
-        # initialisation so the estimate is valid at once (a vehicle that has been flying for a while).
-        self.sensors._sample_gps()
-        self.estimator._fuse_gps()
-        self.estimator._init_time_s = now - self.estimator.config.valid_after_fix_s
+        # The estimator initialises itself from its first GPS fix; take that fix now and start as if it
+        # had been fusing for a while, so the estimate is valid at once.
+        self.sensors.sample_gps_now()
+        self.estimator.start_converged()
         self._pos_ctl.reset()
         self._rate_ctl.reset()
 
@@ -343,6 +345,8 @@ class Autopilot:
 
     def pop_status_texts(self) -> list[tuple[int, str]]:
         """(MAV_SEVERITY, text) queued since the last call."""
+        if not self._status:
+            return []
         out = list(self._status)
         self._status.clear()
         return out
@@ -487,17 +491,18 @@ class Autopilot:
 
     def _enter(self, state: NavState) -> None:
         e = self.estimator
+        pos = e.pos
         if state in (NavState.AUTO_LOITER, NavState.POSCTL):
             # Brake at MPC_ACC_HOR, then hold where the vehicle stops (PX4's loiter / position mode).
             acc = self.params.get("MPC_ACC_HOR")
-            vx, vy = e.vel[0], e.vel[1]
+            vx, vy = e.vel[:2]
             speed = math.hypot(vx, vy)
             t_stop = speed / (2.0 * acc)
-            self._hold_target = self._clamp_to_fence((e.pos[0] + vx * t_stop, e.pos[1] + vy * t_stop, e.pos[2]))
+            self._hold_target = self._clamp_to_fence((pos[0] + vx * t_stop, pos[1] + vy * t_stop, pos[2]))
         if state == NavState.AUTO_LAND:
-            self._land_xy = (e.pos[0], e.pos[1])
+            self._land_xy = (pos[0], pos[1])
         if state == NavState.ALTCTL:
-            self._hold_target = (NAN, NAN, e.pos[2])
+            self._hold_target = (NAN, NAN, pos[2])
         if state != NavState.OFFBOARD:
             self._yaw_sp = e.euler()[2]
         self.nav_state = state
@@ -562,7 +567,8 @@ class Autopilot:
             vel = [c * vel[0] - s * vel[1], s * vel[0] + c * vel[1], vel[2]]
             acc = [c * acc[0] - s * acc[1], s * acc[0] + c * acc[1], acc[2]]
         if frame in (MAV_FRAME_LOCAL_OFFSET_NED, MAV_FRAME_BODY_OFFSET_NED):
-            pos = [pos[i] + e.pos[i] for i in range(3)]
+            est_pos = e.pos
+            pos = [pos[i] + est_pos[i] for i in range(3)]
         traj = TrajectorySetpoint(
             position_ned_m=tuple(pos[i] if use_p[i] else NAN for i in range(3)),
             velocity_ned_mps=tuple(vel[i] if use_v[i] else NAN for i in range(3)),
@@ -643,7 +649,8 @@ class Autopilot:
         cfg = self.config
         hover = p.get("MPC_THR_HOVER")
         if self.landed_state in (LandedState.IN_AIR, LandedState.LANDING):
-            slow = abs(e.vel[2]) < cfg.landed_speed_mps and math.hypot(e.vel[0], e.vel[1]) < 2 * cfg.landed_speed_mps
+            vel = e.vel
+            slow = abs(vel[2]) < cfg.landed_speed_mps and math.hypot(vel[0], vel[1]) < 2 * cfg.landed_speed_mps
             low_thrust = self._att_sp.collective_thrust < cfg.landed_thrust_ratio * hover
             if slow and low_thrust:
                 self._landed_timer_s += cfg.position_loop_divider * self.dt_s
@@ -684,10 +691,11 @@ class Autopilot:
     def _inside_geofence(self) -> bool:
         # Predictive, like PX4's GF_PREDICT: the point where braking at MPC_ACC_HOR would stop.
         e = self.estimator
+        pos, vel = e.pos, e.vel
         acc = self.params.get("MPC_ACC_HOR")
-        t_stop = math.hypot(e.vel[0], e.vel[1]) / (2.0 * acc)
-        vz_up = min(0.0, e.vel[2])
-        p = (e.pos[0] + e.vel[0] * t_stop, e.pos[1] + e.vel[1] * t_stop, e.pos[2] + vz_up * abs(vz_up) / (2.0 * acc))
+        t_stop = math.hypot(vel[0], vel[1]) / (2.0 * acc)
+        vz_up = min(0.0, vel[2])
+        p = (pos[0] + vel[0] * t_stop, pos[1] + vel[1] * t_stop, pos[2] + vz_up * abs(vz_up) / (2.0 * acc))
         x, y, z = ned_to_mission(p)
         x0, x1, y0, y1, z1 = self._fence
         return bool(x0 <= x <= x1 and y0 <= y <= y1 and z <= z1)
@@ -787,18 +795,12 @@ class Autopilot:
             u = self.config.idle_thrust
             self.vehicle.set_rotor_commands((u, u, u, u))
             return
-        e = self.estimator
-        sp = self._att_sp
-        rates_sp = sp.body_rates_frd_radps
-        if rates_sp[0] == rates_sp[0] and rates_sp[1] == rates_sp[1] and rates_sp[2] == rates_sp[2]:
-            rate_sp = rates_sp
-        else:
-            ff = self._yaw_rate_ff if self.nav_state != NavState.OFFBOARD or \
-                self._offboard.attitude is None else 0.0
-            rate_sp = self._att_ctl.update(e.q, sp.quaternion_wxyz, ff)
+        # Attitude control (unless the setpoint gives all three body rates), rate control and mixer.
+        ff = self._yaw_rate_ff if self.nav_state != NavState.OFFBOARD or self._offboard.attitude is None else 0.0
         integrate = self.landed_state not in (LandedState.ON_GROUND, LandedState.TAKEOFF)
-        torque = self._rate_ctl.update(tuple(e.rates), rate_sp, self.dt_s, integrate)
-        self.vehicle.set_rotor_commands(mix(sp.collective_thrust, torque, self._mixer))
+        self._inner.update(self.estimator.attitude_and_rates, self._att_sp, ff, self.dt_s, integrate,
+                           self._rotor_cmd)
+        self.vehicle.set_rotor_commands(self._rotor_cmd)
 
     # ---------------------------------------------------------------------------------------------
     # Collision
@@ -850,36 +852,6 @@ class Autopilot:
 def _yaw_quaternion(yaw_rad: float) -> tuple[float, float, float, float]:
     """Level attitude heading `yaw_rad` (NED), as a (w, x, y, z) quaternion."""
     return (math.cos(0.5 * yaw_rad), 0.0, 0.0, math.sin(0.5 * yaw_rad))
-
-
-def _reset_vehicle_hovering(vehicle: QuadrotorVehicle, position_ned_m: list[float], yaw_rad: float,
-                            time_s: float) -> None:
-    """Put the same JSBSim instance level and motionless at a NED position, rotors at hover speed.
-
-    Reuses the instance (reset in about 12 us; creating one takes about 0.9 ms). The rotor forces are
-    set before the reset, whose run_ic() seeds JSBSim's multistep integrators with them (a zero-thrust
-    seed would make the first steps fall). Belongs with QuadrotorVehicle; kept here because the
-    vehicle module is not this change's to edit.
-    """
-    cfg = vehicle.config
-    hover = cfg.hover_thrust_fraction
-    omega = math.sqrt(hover) * cfg.rotor_max_speed_radps
-    vehicle._u[:] = [hover] * 4
-    vehicle._omega[:] = [omega] * 4
-    vehicle._apply_rotor_forces()
-    # The local frame is the tangent plane at lat = lon = 0, shifted by the vehicle's origin.
-    vehicle._origin_n, vehicle._origin_e = position_ned_m[0], position_ned_m[1]
-    fdm = vehicle._fdm
-    fdm["ic/lat-gc-deg"] = 0.0
-    fdm["ic/long-gc-deg"] = 0.0
-    fdm["ic/h-agl-ft"] = -position_ned_m[2] / FT_M
-    fdm["ic/psi-true-deg"] = math.degrees(yaw_rad)
-    for name in ("ic/u-fps", "ic/v-fps", "ic/w-fps", "ic/p-rad_sec", "ic/q-rad_sec", "ic/r-rad_sec",
-                 "ic/phi-deg", "ic/theta-deg"):
-        fdm[name] = 0.0
-    fdm.reset_to_initial_conditions(0)
-    vehicle.time_s = time_s
-    vehicle._read_state()
 
 
 def _wrap_pi(a: float) -> float:

@@ -13,7 +13,9 @@ tilt limit, vertical thrust priority with `MPC_THR_XY_MARG`), `ControlMath::body
 read from a `ParameterStore`; `docs/vehicle.md` lists the values tuned for this vehicle.
 
 All vectors are plain floats or tuples in NED / FRD; NaN in a setpoint component means "not
-controlled" as in PX4's trajectory_setpoint.
+controlled" as in PX4's trajectory_setpoint. What runs every physics step (attitude control, rate
+control, mixer) is compiled in `sim._fcu_kernels` (same arithmetic as the Python it replaced); position
+control (50 Hz) is Python.
 """
 
 from __future__ import annotations
@@ -21,6 +23,10 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import numpy as np
+from numpy.typing import NDArray
+
+from sim import _fcu_kernels as _k
 from sim.params import ParameterStore
 from sim.vehicle import STANDARD_GRAVITY_MPS2
 
@@ -62,10 +68,7 @@ def quat_mul(a: Quat, b: Quat) -> Quat:
     """Hamilton product a * b."""
     aw, ax, ay, az = a
     bw, bx, by, bz = b
-    return (aw * bw - ax * bx - ay * by - az * bz,
-            aw * bx + ax * bw + ay * bz - az * by,
-            aw * by - ax * bz + ay * bw + az * bx,
-            aw * bz + ax * by - ay * bx + az * bw)
+    return _k.quat_mul(float(aw), float(ax), float(ay), float(az), float(bw), float(bx), float(by), float(bz))
 
 
 def quat_inv(q: Quat) -> Quat:
@@ -76,23 +79,14 @@ def quat_inv(q: Quat) -> Quat:
 def quat_dcm_z(q: Quat) -> Vec3:
     """Third column of the rotation matrix: the body z axis expressed in NED."""
     w, x, y, z = q
-    return (2 * (w * y + x * z), 2 * (y * z - w * x), w * w - x * x - y * y + z * z)
+    return _k.quat_dcm_z(float(w), float(x), float(y), float(z))
 
 
 def quat_from_two_vectors(src: Vec3, dst: Vec3) -> Quat:
     """Shortest rotation taking unit vector `src` to unit vector `dst` (PX4 Quaternion(src, dst))."""
-    cx = src[1] * dst[2] - src[2] * dst[1]
-    cy = src[2] * dst[0] - src[0] * dst[2]
-    cz = src[0] * dst[1] - src[1] * dst[0]
-    dot = src[0] * dst[0] + src[1] * dst[1] + src[2] * dst[2]
-    if dot < -0.99999:
-        # Opposite vectors: rotate by pi about any axis orthogonal to src.
-        ax = (0.0, -src[2], src[1]) if abs(src[0]) < 0.9 else (-src[2], 0.0, src[0])
-        n = math.sqrt(ax[0] ** 2 + ax[1] ** 2 + ax[2] ** 2)
-        return (0.0, ax[0] / n, ax[1] / n, ax[2] / n)
-    w = 1.0 + dot
-    n = math.sqrt(w * w + cx * cx + cy * cy + cz * cz)
-    return (w / n, cx / n, cy / n, cz / n)
+    s0, s1, s2 = src
+    d0, d1, d2 = dst
+    return _k.quat_from_two_vectors(float(s0), float(s1), float(s2), float(d0), float(d1), float(d2), 2.0)
 
 
 def body_z_to_attitude(body_z: Vec3, yaw_rad: float) -> Quat:
@@ -291,6 +285,8 @@ class AttitudeControl:
     def __init__(self, params: ParameterStore) -> None:
         self.params = params
         self._revision = -1
+        self.kernel_gains = np.zeros(_k.ATT_SIZE)
+        """Gains as the compiled controller reads them (layout `sim._fcu_kernels.ATT_*`)."""
         self._load()
 
     def _load(self) -> None:
@@ -300,38 +296,24 @@ class AttitudeControl:
         self.yaw_w = _constrain(p.get("MC_YAW_WEIGHT"), 0.0, 1.0)
         self.rate_max = (math.radians(p.get("MC_ROLLRATE_MAX")), math.radians(p.get("MC_PITCHRATE_MAX")),
                          math.radians(p.get("MC_YAWRATE_MAX")))
+        g = self.kernel_gains
+        g[_k.ATT_GAIN:_k.ATT_GAIN + 3] = self.gain
+        g[_k.ATT_YAW_WEIGHT] = self.yaw_w
+        g[_k.ATT_RATE_MAX:_k.ATT_RATE_MAX + 3] = self.rate_max
+        g[_k.ATT_SQUARE_EXPONENT] = 2.0
+
+    def refresh(self) -> None:
+        """Re-read the gains if a parameter changed since the last call (cheap when none did)."""
+        if self.params.revision != self._revision:
+            self._load()
 
     def update(self, q: Quat, qd: Quat, yawspeed_ff_radps: float = 0.0) -> Vec3:
         """Body rate setpoint (FRD, rad/s) to turn attitude `q` into `qd`."""
-        if self.params.revision != self._revision:
-            self._load()
-        e_z = quat_dcm_z(q)
-        e_z_d = quat_dcm_z(qd)
-        qd_red = quat_from_two_vectors(e_z, e_z_d)
-        # Roll or pitch error of 180 deg: the full attitude is as good a reduced target as any.
-        flipped = abs(qd_red[1]) > 1.0 - 1e-5 or abs(qd_red[2]) > 1.0 - 1e-5
-        qd_red = qd if flipped else quat_mul(qd_red, q)
-        q_mix = quat_mul(quat_inv(qd_red), qd)
-        if q_mix[0] < 0.0:
-            q_mix = (-q_mix[0], -q_mix[1], -q_mix[2], -q_mix[3])
-        mw = _constrain(q_mix[0], -1.0, 1.0)
-        mz = _constrain(q_mix[3], -1.0, 1.0)
-        q_mix = (math.cos(self.yaw_w * math.acos(mw)), 0.0, 0.0, math.sin(self.yaw_w * math.asin(mz)))
-        qd_w = quat_mul(qd_red, q_mix)
-        qe = quat_mul(quat_inv(q), qd_w)
-        sign = 2.0 if qe[0] >= 0.0 else -2.0
-        eq = (sign * qe[1], sign * qe[2], sign * qe[3])
-        rates = [eq[i] * self.gain[i] for i in range(3)]
-        # Yaw rate feed-forward, expressed in the body frame (PX4 adds it along the world z axis).
-        if yawspeed_ff_radps == yawspeed_ff_radps and yawspeed_ff_radps != 0.0:
-            w, x, y, z = quat_inv(q)
-            # body = R^T (0, 0, 1)
-            zb = (2 * (x * z + w * y), 2 * (y * z - w * x), 1 - 2 * (x * x + y * y))
-            for i in range(3):
-                rates[i] += zb[i] * yawspeed_ff_radps
-        return (_constrain(rates[0], -self.rate_max[0], self.rate_max[0]),
-                _constrain(rates[1], -self.rate_max[1], self.rate_max[1]),
-                _constrain(rates[2], -self.rate_max[2], self.rate_max[2]))
+        self.refresh()
+        qw, qx, qy, qz = q
+        dw, dx, dy, dz = qd
+        return _k.attitude_rates(float(qw), float(qx), float(qy), float(qz), float(dw), float(dx), float(dy),
+                                 float(dz), float(yawspeed_ff_radps), self.kernel_gains)
 
 
 class RateControl:
@@ -341,9 +323,10 @@ class RateControl:
         self.params = params
         self._revision = -1
         self.dterm_cutoff_hz = dterm_cutoff_hz
-        self.integral = [0.0, 0.0, 0.0]
-        self._prev_rate: Vec3 | None = None
-        self._rate_dot = [0.0, 0.0, 0.0]
+        self.kernel_state = np.zeros(_k.RATE_STATE_SIZE)
+        """Integrators and derivative memory (layout `sim._fcu_kernels.RATE_*`); never write it."""
+        self.kernel_gains = np.zeros(_k.RG_SIZE)
+        """Gains as the compiled controller reads them (layout `sim._fcu_kernels.RG_*`)."""
         self._load()
 
     def _load(self) -> None:
@@ -354,32 +337,35 @@ class RateControl:
         self.ki = tuple(p.get(a + "_K") * p.get(a + "_I") for a, _ in axes)
         self.kd = tuple(p.get(a + "_K") * p.get(a + "_D") for a, _ in axes)
         self.int_lim = tuple(p.get(lim) for _, lim in axes)
+        g = self.kernel_gains
+        g[_k.RG_KP:_k.RG_KP + 3] = self.kp
+        g[_k.RG_KI:_k.RG_KI + 3] = self.ki
+        g[_k.RG_KD:_k.RG_KD + 3] = self.kd
+        g[_k.RG_INT_LIM:_k.RG_INT_LIM + 3] = self.int_lim
+        g[_k.RG_DTERM_CUTOFF_HZ] = self.dterm_cutoff_hz
+        g[_k.RG_SQUARE_EXPONENT] = 2.0
+
+    def refresh(self) -> None:
+        """Re-read the gains if a parameter changed since the last call (cheap when none did)."""
+        if self.params.revision != self._revision:
+            self._load()
+
+    @property
+    def integral(self) -> list[float]:
+        """The three rate integrators (normalised torque)."""
+        return self.kernel_state[_k.RATE_INTEGRAL:_k.RATE_INTEGRAL + 3].tolist()
 
     def reset(self) -> None:
         """Clear the integrators and derivative memory."""
-        self.integral = [0.0, 0.0, 0.0]
-        self._prev_rate = None
-        self._rate_dot = [0.0, 0.0, 0.0]
+        self.kernel_state[:] = 0.0
 
     def update(self, rate: Vec3, rate_sp: Vec3, dt_s: float, integrate: bool) -> Vec3:
         """Normalised torque (-1..1 per axis) from measured and desired body rates."""
-        if self.params.revision != self._revision:
-            self._load()
-        if self._prev_rate is not None:
-            k = dt_s / (dt_s + 1.0 / (2 * math.pi * self.dterm_cutoff_hz))
-            for i in range(3):
-                self._rate_dot[i] += ((rate[i] - self._prev_rate[i]) / dt_s - self._rate_dot[i]) * k
-        self._prev_rate = rate
-        out = [0.0, 0.0, 0.0]
-        for i in range(3):
-            e = rate_sp[i] - rate[i]
-            out[i] = self.kp[i] * e + self.integral[i] - self.kd[i] * self._rate_dot[i]
-            if integrate:
-                # PX4 reduces integration for large errors (i_factor) to limit windup in flips.
-                i_factor = max(0.0, 1.0 - (e / math.radians(400.0)) ** 2)
-                self.integral[i] = _constrain(self.integral[i] + i_factor * self.ki[i] * e * dt_s,
-                                              -self.int_lim[i], self.int_lim[i])
-        return (_constrain(out[0], -1.0, 1.0), _constrain(out[1], -1.0, 1.0), _constrain(out[2], -1.0, 1.0))
+        self.refresh()
+        r0, r1, r2 = rate
+        s0, s1, s2 = rate_sp
+        return _k.rate_control(self.kernel_state, self.kernel_gains, float(r0), float(r1), float(r2), float(s0),
+                               float(s1), float(s2), float(dt_s), bool(integrate))
 
 
 @dataclass(frozen=True)
@@ -390,39 +376,56 @@ class MixerConfig:
     idle_thrust: float = 0.0
     """Lower bound of each rotor's thrust fraction while armed (PX4 spins armed motors at idle)."""
 
+    def kernel_array(self) -> NDArray[np.float64]:
+        """The mixer settings as the compiled mixer reads them (layout `sim._fcu_kernels.MIX_*`)."""
+        m = np.zeros(_k.MIX_SIZE)
+        m[_k.MIX_TORQUE_SCALE] = self.torque_scale
+        m[_k.MIX_IDLE_THRUST] = self.idle_thrust
+        return m
+
 
 def mix(thrust: float, torque: Vec3, config: MixerConfig) -> list[float]:
     """Quad X mixer with roll/pitch priority over yaw and collective shift to stay within limits.
 
     Rotor i: u_i = thrust + s (-y_i roll + x_i pitch + spin_i yaw), signs from the rotor layout
-    (written out per rotor: this runs every physics step).
+    (`sim._fcu_kernels.mix_rotors`, compiled: it runs every physics step).
     """
-    s = config.torque_scale
-    r, p, y = torque[0] * s, torque[1] * s, torque[2] * s
-    # Roll/pitch part per rotor (layout: 0 FR, 1 RL, 2 FL, 3 RR) and yaw part (spin +,+,-,-).
-    rp = [-r + p, r - p, r + p, -r - p]
-    lo_lim, hi_lim = config.idle_thrust, 1.0
-    t = thrust
-    rp_hi, rp_lo = max(rp), min(rp)
-    span = rp_hi - rp_lo
-    if span > hi_lim - lo_lim:
-        k = (hi_lim - lo_lim) / span
-        rp = [v * k for v in rp]
-        rp_hi, rp_lo = rp_hi * k, rp_lo * k
-    if t + rp_hi > hi_lim:
-        t = hi_lim - rp_hi
-    elif t + rp_lo < lo_lim:
-        t = lo_lim - rp_lo
-    # Yaw within what is left: rotors 0, 1 get +y, rotors 2, 3 get -y.
-    if y != 0.0:
-        if y > 0.0:
-            up_room = hi_lim - t - max(rp[0], rp[1])
-            dn_room = t + min(rp[2], rp[3]) - lo_lim
-        else:
-            up_room = hi_lim - t - max(rp[2], rp[3])
-            dn_room = t + min(rp[0], rp[1]) - lo_lim
-        lim = max(0.0, min(up_room, dn_room))
-        if abs(y) > lim:
-            y = lim if y > 0.0 else -lim
-    u = [t + rp[0] + y, t + rp[1] + y, t + rp[2] - y, t + rp[3] - y]
-    return [lo_lim if v < lo_lim else (hi_lim if v > hi_lim else v) for v in u]
+    u = np.empty(4)
+    r, p, y = torque
+    _k.mix_rotors(float(thrust), float(r), float(p), float(y), config.kernel_array(), u)
+    return u.tolist()
+
+
+class InnerLoop:
+    """Attitude control, rate control and mixer of one vehicle, run as one compiled call per physics step.
+
+    Same arithmetic as `attitude.update` (skipped when the setpoint gives all three body rates), then
+    `rate.update`, then `mix`; the controllers keep their state and gains (and `reset()`).
+    """
+
+    def __init__(self, attitude: AttitudeControl, rate: RateControl, mixer: MixerConfig) -> None:
+        self.attitude = attitude
+        self.rate = rate
+        self.mixer = mixer
+        self._mixer_array = mixer.kernel_array()
+        self._sp: AttitudeSetpoint | None = None
+        self._sp_array = np.zeros(_k.ASP_SIZE)
+
+    def update(self, q_rates: NDArray[np.float64], sp: AttitudeSetpoint, yawspeed_ff_radps: float, dt_s: float,
+               integrate: bool, out: NDArray[np.float64]) -> None:
+        """Rotor thrust fractions (float64[4] `out`) for setpoint `sp` from the estimate `q_rates`.
+
+        q_rates: float64[7] (qw, qx, qy, qz, p, q, r), e.g. `StateEstimator.attitude_and_rates`;
+        `yawspeed_ff_radps` is added as a yaw rate along the world z axis (NaN or 0: none).
+        """
+        self.attitude.refresh()
+        self.rate.refresh()
+        if sp is not self._sp:  # a new setpoint arrives at 50 Hz at most: convert it once
+            a = self._sp_array
+            a[_k.ASP_QW:_k.ASP_QZ + 1] = sp.quaternion_wxyz
+            a[_k.ASP_THRUST] = sp.collective_thrust
+            a[_k.ASP_RATES:_k.ASP_RATES + 3] = sp.body_rates_frd_radps
+            self._sp = sp
+        _k.attitude_rate_mix(q_rates, self._sp_array, float(yawspeed_ff_radps), self.attitude.kernel_gains,
+                             self.rate.kernel_state, self.rate.kernel_gains, self._mixer_array, float(dt_s),
+                             bool(integrate), out)

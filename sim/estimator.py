@@ -11,6 +11,8 @@ Choice (cheap, and close to what a flight controller's filter delivers):
   axis, `SensorNoise.attitude_error_std_rad` / `heading_error_std_rad`), standing in for EKF2's attitude
   error; angular velocity is the gyro minus the filter's bias estimate, which follows the gyro's true
   bias with a 20 s lag (EKF2 learns gyro bias on a similar time scale).
+* The per-step arithmetic is compiled (`sim._fcu_kernels.estimator_step`); GPS fusion (10 Hz) and the
+  attitude error process (50 Hz) stay Python.
 * Validity as PX4's: position and velocity are valid once the filter has fused GPS for
   `valid_after_fix_s`, and invalid again if no fix arrives for `gps_timeout_s`.
 """
@@ -23,8 +25,9 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from sim import _fcu_kernels as _k
 from sim.sensors import SensorNoise, SensorSuite
-from sim.vehicle import STANDARD_GRAVITY_MPS2, QuadrotorVehicle
+from sim.vehicle import QuadrotorVehicle
 
 
 @dataclass(frozen=True)
@@ -75,7 +78,12 @@ def quaternion_to_euler(w: float, x: float, y: float, z: float) -> tuple[float, 
 
 
 class StateEstimator:
-    """Runs once per physics step after the sensors; see the module docstring for the model."""
+    """Runs once per physics step after the sensors; see the module docstring for the model.
+
+    The per-step arithmetic (attitude, gyro bias, prediction) is compiled (`sim._fcu_kernels`); the
+    estimate lives in `kernel_state` (layout `EST_*` there) and is read through `pos`, `vel`, `acc`, `q`,
+    `rates`, `euler()` and `snapshot()`.
+    """
 
     def __init__(self, vehicle: QuadrotorVehicle, sensors: SensorSuite, noise: SensorNoise,
                  config: EstimatorConfig | None = None) -> None:
@@ -85,22 +93,51 @@ class StateEstimator:
         self.config = config or EstimatorConfig()
         self._rng = sensors.estimator_rng
         self._dt = vehicle.dt_s
+        self.kernel_state = np.zeros(_k.EST_SIZE)
+        """The estimate and its error model's state (layout `sim._fcu_kernels.EST_*`); never write it."""
+        self.kernel_state[_k.EST_QW] = 1.0
+        self.attitude_and_rates = self.kernel_state[_k.EST_QW:_k.EST_RATES + 3]
+        """Live view of (qw, qx, qy, qz, p, q, r): what the inner loop's kernel reads."""
+        params = np.zeros(_k.EP_SIZE)
+        params[_k.EP_DT_S] = self._dt
+        params[_k.EP_BIAS_ALPHA] = self._dt / self.config.gyro_bias_time_s
+        params[_k.EP_ACC_K] = self._dt / (self.config.acceleration_filter_time_s + self._dt)
+        self._kernel_params = params
         n = noise
         e = self._rng.standard_normal(3)
-        self._att_err = [n.attitude_error_std_rad * e[0], n.attitude_error_std_rad * e[1],
-                         n.heading_error_std_rad * e[2]]
-        self._gyro_bias_est = [0.0, 0.0, 0.0]
+        self.kernel_state[_k.EST_ATT_ERR:_k.EST_ATT_ERR + 3] = (
+            n.attitude_error_std_rad * e[0], n.attitude_error_std_rad * e[1], n.heading_error_std_rad * e[2])
         self._step = 0
         self.initialised = False
         self._init_time_s = 0.0
         self._last_fix_s = -math.inf
-        self.pos = [0.0, 0.0, 0.0]
-        self.vel = [0.0, 0.0, 0.0]
-        self.acc = [0.0, 0.0, 0.0]
-        self.q = (1.0, 0.0, 0.0, 0.0)
-        self.rates = [0.0, 0.0, 0.0]
         self.time_s = vehicle.time_s
-        self._update_attitude()
+        self._run_kernel(predict=False)
+
+    @property
+    def pos(self) -> list[float]:
+        """Estimated position, NED, m."""
+        return self.kernel_state[_k.EST_POS:_k.EST_POS + 3].tolist()
+
+    @property
+    def vel(self) -> list[float]:
+        """Estimated velocity, NED, m/s."""
+        return self.kernel_state[_k.EST_VEL:_k.EST_VEL + 3].tolist()
+
+    @property
+    def acc(self) -> list[float]:
+        """Estimated (low-passed) acceleration, NED, m/s^2."""
+        return self.kernel_state[_k.EST_ACC:_k.EST_ACC + 3].tolist()
+
+    @property
+    def q(self) -> tuple[float, float, float, float]:
+        """Estimated attitude quaternion (w, x, y, z), body FRD -> NED."""
+        return tuple(self.kernel_state[_k.EST_QW:_k.EST_QZ + 1].tolist())
+
+    @property
+    def rates(self) -> list[float]:
+        """Estimated body rates, FRD, rad/s (gyro minus the bias estimate)."""
+        return self.kernel_state[_k.EST_RATES:_k.EST_RATES + 3].tolist()
 
     # ------------------------------------------------------------------------------------------------
     def update(self) -> None:
@@ -110,10 +147,25 @@ class StateEstimator:
         self.time_s = self.sensors.time_s
         if self._step % cfg.attitude_error_period_steps == 0:
             self._advance_attitude_error()
-        self._update_attitude()
-        self._predict()
+        self._run_kernel(predict=True)
         if self.sensors.gps_updated:
             self._fuse_gps()
+
+    def start_converged(self) -> None:
+        """Start from the sensors' newest GPS fix as if fusing had begun `valid_after_fix_s` ago.
+
+        For a vehicle that has been flying for a while (`Autopilot.reset_airborne`): position and
+        velocity come from the fix, as the first fix initialises them, and are valid at once.
+        Raises RuntimeError if the estimator already runs or the sensors have no fix yet.
+        """
+        if self.initialised:
+            raise RuntimeError("StateEstimator.start_converged: the estimator is already initialised; "
+                               "call it on a new estimator")
+        if self.sensors.gps is None:
+            raise RuntimeError("StateEstimator.start_converged: the sensors have no GPS fix yet; take one first "
+                               "(SensorSuite.sample_gps_now)")
+        self._fuse_gps()
+        self._init_time_s = self.time_s - self.config.valid_after_fix_s
 
     def _advance_attitude_error(self) -> None:
         n = self.noise
@@ -122,59 +174,34 @@ class StateEstimator:
         k = math.sqrt(1.0 - phi * phi)
         z = self._rng.standard_normal(3)
         stds = (n.attitude_error_std_rad, n.attitude_error_std_rad, n.heading_error_std_rad)
+        err = self.kernel_state
         for i in range(3):
-            self._att_err[i] = self._att_err[i] * phi + stds[i] * k * z[i]
+            j = _k.EST_ATT_ERR + i
+            err[j] = err[j] * phi + stds[i] * k * z[i]
 
-    def _update_attitude(self) -> None:
-        tw, tx, ty, tz = self.vehicle.quaternion_wxyz()
-        # Small rotation of the error angles, applied in the body frame: q_est = q_true * dq.
-        ex, ey, ez = (0.5 * a for a in self._att_err)
-        norm = 1.0 / math.sqrt(1.0 + ex * ex + ey * ey + ez * ez)
-        dw, dx, dy, dz = norm, ex * norm, ey * norm, ez * norm
-        self.q = (tw * dw - tx * dx - ty * dy - tz * dz,
-                  tw * dx + tx * dw + ty * dz - tz * dy,
-                  tw * dy - tx * dz + ty * dw + tz * dx,
-                  tw * dz + tx * dy - ty * dx + tz * dw)
-        g = self.sensors.gyro
-        a = self._dt / self.config.gyro_bias_time_s
-        true_bias = self.sensors.gyro_bias
-        be = self._gyro_bias_est
-        for i in range(3):
-            be[i] += (true_bias[i] - be[i]) * a
-        self.rates = [g[0] - be[0], g[1] - be[1], g[2] - be[2]]
-
-    def _predict(self) -> None:
-        w, x, y, z = self.q
-        fx, fy, fz = self.sensors.accel
-        ax = (1 - 2 * (y * y + z * z)) * fx + 2 * (x * y - w * z) * fy + 2 * (x * z + w * y) * fz
-        ay = 2 * (x * y + w * z) * fx + (1 - 2 * (x * x + z * z)) * fy + 2 * (y * z - w * x) * fz
-        az = 2 * (x * z - w * y) * fx + 2 * (y * z + w * x) * fy + (1 - 2 * (x * x + y * y)) * fz
-        az += STANDARD_GRAVITY_MPS2
-        acc_in = (ax, ay, az)
-        k = self._dt / (self.config.acceleration_filter_time_s + self._dt)
-        dt = self._dt
-        for i in range(3):
-            self.acc[i] += (acc_in[i] - self.acc[i]) * k
-            if self.initialised:
-                self.pos[i] += self.vel[i] * dt + 0.5 * acc_in[i] * dt * dt
-                self.vel[i] += acc_in[i] * dt
+    def _run_kernel(self, predict: bool) -> None:
+        """Attitude and rates from the truth and the gyro; with `predict`, the position/velocity prediction."""
+        _k.estimator_step(self.kernel_state, self._kernel_params, self.vehicle.kernel_state,
+                          self.sensors.kernel_state, predict, self.initialised)
 
     def _fuse_gps(self) -> None:
         gps = self.sensors.gps
         assert gps is not None
+        x = self.kernel_state
         if not self.initialised:
-            self.pos = [float(c) for c in gps.position_ned_m]
-            self.vel = [float(c) for c in gps.velocity_ned_mps]
+            x[_k.EST_POS:_k.EST_POS + 3] = [float(c) for c in gps.position_ned_m]
+            x[_k.EST_VEL:_k.EST_VEL + 3] = [float(c) for c in gps.velocity_ned_mps]
             self.initialised = True
             self._init_time_s = self.time_s
             self._last_fix_s = self.time_s
             return
         cfg = self.config
         for i in range(3):
-            ep = float(gps.position_ned_m[i]) - self.pos[i]
-            ev = float(gps.velocity_ned_mps[i]) - self.vel[i]
-            self.pos[i] += cfg.position_gain * ep
-            self.vel[i] += cfg.velocity_gain * ev + cfg.position_to_velocity_gain * ep
+            p, v = _k.EST_POS + i, _k.EST_VEL + i
+            ep = float(gps.position_ned_m[i]) - x.item(p)
+            ev = float(gps.velocity_ned_mps[i]) - x.item(v)
+            x[p] = x.item(p) + cfg.position_gain * ep
+            x[v] = x.item(v) + (cfg.velocity_gain * ev + cfg.position_to_velocity_gain * ep)
         self._last_fix_s = self.time_s
 
     # ------------------------------------------------------------------------------------------------
@@ -196,14 +223,15 @@ class StateEstimator:
     def snapshot(self) -> VehicleEstimate:
         """The estimate now, as a frozen object."""
         gps = self.sensors.gps
+        x = self.kernel_state
         return VehicleEstimate(
             time_s=self.time_s,
-            position_ned_m=np.array(self.pos),
-            velocity_ned_mps=np.array(self.vel),
-            acceleration_ned_mps2=np.array(self.acc),
-            quaternion_wxyz=np.array(self.q),
+            position_ned_m=x[_k.EST_POS:_k.EST_POS + 3].copy(),
+            velocity_ned_mps=x[_k.EST_VEL:_k.EST_VEL + 3].copy(),
+            acceleration_ned_mps2=x[_k.EST_ACC:_k.EST_ACC + 3].copy(),
+            quaternion_wxyz=x[_k.EST_QW:_k.EST_QZ + 1].copy(),
             euler_rad=np.array(self.euler()),
-            angular_velocity_frd_radps=np.array(self.rates),
+            angular_velocity_frd_radps=x[_k.EST_RATES:_k.EST_RATES + 3].copy(),
             position_valid=self.position_valid,
             velocity_valid=self.velocity_valid,
             eph_m=gps.eph_m if gps is not None else math.inf,

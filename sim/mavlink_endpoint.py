@@ -22,7 +22,7 @@ import struct
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field, fields
 from enum import IntEnum
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 from pymavlink.dialects.v20 import common as mavlink2
 
@@ -328,6 +328,86 @@ class LinkCounters:
         return {f.name: getattr(self, f.name) for f in fields(self)}
 
 
+# ---------------------------------------------------------------------------------------------------
+# Fast framing of the high-rate streams
+# ---------------------------------------------------------------------------------------------------
+
+_V2_HEADER = struct.Struct("<BBBBBBBHB")
+_V2_CRC = struct.Struct("<H")
+# pymavlink's own CRC-16/MCRF4XX function (fastcrc's C code when installed, as pymavlink uses it).
+_MCRF4XX: Callable[[bytes, int], int] | None = getattr(mavlink2, "mcrf4xx", None)
+
+
+class FramePacker:
+    """Unsigned MAVLink 2 frames of one message type, built from field values without a message object.
+
+    The same bytes as pymavlink's `MAVLink_message.pack` (its payload struct, trailing-zero truncation,
+    header, CRC with CRC_EXTRA; tests/test_frame_packer.py compares them), at about a quarter of the cost:
+    pymavlink builds a message object, a header object and a bytearray per frame. For the streams sent
+    at 30-100 Hz; anything signed goes through pymavlink (`MavlinkLink.send` decides).
+    """
+
+    def __init__(self, msg_cls: type[MAVMessage]) -> None:
+        if list(msg_cls.fieldnames) != list(msg_cls.ordered_fieldnames):
+            raise ValueError(f"{msg_cls.msgname}: its wire order differs from its field order; FramePacker "
+                             f"takes field values in wire order, use pymavlink's pack for this message")
+        self.msg_cls = msg_cls
+        self.msg_id = int(msg_cls.id)
+        self._payload = msg_cls.unpacker
+        self._crc_extra = bytes([msg_cls.crc_extra])
+        self._array_fields = tuple(i for i, n in enumerate(msg_cls.array_lengths) if n)
+
+    def message(self, values: Sequence[Any]) -> MAVMessage:
+        """The pymavlink message of these field values (for signing, logging)."""
+        return self.msg_cls(*values)
+
+    def frame(self, values: Sequence[Any], seq: int, system_id: int, component_id: int) -> bytes:
+        """The unsigned MAVLink 2 frame of these field values (in the message's field order)."""
+        if self._array_fields:
+            flat: list[Any] = []
+            for i, v in enumerate(values):
+                if i in self._array_fields:
+                    flat.extend(v)
+                else:
+                    flat.append(v)
+            values = flat
+        payload = self._payload.pack(*values)
+        n = len(payload)
+        while n > 1 and payload[n - 1] == 0:  # MAVLink 2 drops trailing zero bytes of the payload
+            n -= 1
+        if n < len(payload):
+            payload = payload[:n]
+        body = _V2_HEADER.pack(mavlink2.PROTOCOL_MARKER_V2, n, 0, 0, seq, system_id, component_id,
+                               self.msg_id & 0xFFFF, self.msg_id >> 16)[1:] + payload
+        if _MCRF4XX is not None:
+            crc = _MCRF4XX(self._crc_extra, _MCRF4XX(body, 0xFFFF))
+        else:
+            x25 = mavlink2.x25crc(body)
+            x25.accumulate(self._crc_extra)
+            crc = x25.crc
+        return b"\xfd" + body + _V2_CRC.pack(crc)
+
+
+class FieldValues(NamedTuple):
+    """A message given as its field values, for `MavlinkLink.send` to frame with a `FramePacker`.
+
+    (A NamedTuple: one is built per streamed message, and a frozen dataclass costs a microsecond.)
+    """
+
+    packer: FramePacker
+    values: tuple[Any, ...]
+
+    def get_type(self) -> str:
+        """The message name (as MAVMessage.get_type)."""
+        return str(self.packer.msg_cls.msgname)
+
+
+_PACKERS = {m.id: FramePacker(m) for m in (
+    mavlink2.MAVLink_attitude_message, mavlink2.MAVLink_attitude_quaternion_message,
+    mavlink2.MAVLink_highres_imu_message, mavlink2.MAVLink_global_position_int_message,
+    mavlink2.MAVLink_local_position_ned_message, mavlink2.MAVLink_timesync_message)}
+
+
 # At most this many datagrams are read per socket per wake, so that a flood cannot starve the simulation.
 MAX_DATAGRAMS_PER_WAKE = 256
 MAX_DATAGRAM_BYTES = 65535
@@ -372,16 +452,23 @@ class MavlinkLink:
         """The socket's descriptor, for select()."""
         return self.sock.fileno()
 
-    def send(self, msg: MAVMessage) -> None:
+    def send(self, msg: MAVMessage | FieldValues) -> None:
         """Pack and send one message to the client (or the default remote until a client is known)."""
+        enc = self._encoder
         try:
-            buf = msg.pack(self._encoder)
+            if type(msg) is FieldValues:
+                if enc.signing.sign_outgoing:  # signing is pymavlink's: let it build the frame
+                    buf = msg.packer.message(msg.values).pack(enc)
+                else:
+                    buf = msg.packer.frame(msg.values, enc.seq, enc.srcSystem, enc.srcComponent)
+            else:
+                buf = msg.pack(enc)
         except (struct.error, TypeError, ValueError, OverflowError) as exc:
             # A value that does not fit its field is a bug in a builder; count it and say which.
             self.counters.tx_errors += 1
             log.error("link %s: cannot pack %s: %s", self.config.name, msg.get_type(), exc)
             return
-        self._encoder.seq = (self._encoder.seq + 1) % 256
+        enc.seq = (enc.seq + 1) % 256
         try:
             self.sock.sendto(buf, self.remote_address)
             self.counters.tx_messages += 1
@@ -535,6 +622,10 @@ def _time_us(time_s: float) -> int:
     return max(0, round(time_s * 1e6))
 
 
+_NO_REPR_OFFSET_Q = (0.0, 0.0, 0.0, 0.0)
+"""ATTITUDE_QUATERNION.repr_offset_q of a vehicle without a rotated estimator frame (pymavlink's default)."""
+
+
 def _f(value: float) -> float:
     """A float field; NaN stays NaN (MAVLink's "unknown")."""
     return float(value)
@@ -572,7 +663,7 @@ class MavlinkEndpoint:
         except OSError:
             self.close()
             raise
-        self._builders: dict[int, Callable[[MavlinkLink], MAVMessage | None]] = {
+        self._builders: dict[int, Callable[[MavlinkLink], MAVMessage | FieldValues | None]] = {
             M.MAVLINK_MSG_ID_HEARTBEAT: self._build_heartbeat,
             M.MAVLINK_MSG_ID_SYS_STATUS: self._build_sys_status,
             M.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: self._build_extended_sys_state,
@@ -759,7 +850,7 @@ class MavlinkEndpoint:
             round(home.lat_deg * 1e7), round(home.lon_deg * 1e7), round(home.alt_m * 1000.0),
             0.0, 0.0, 0.0, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, _time_us(ap.time_s))
 
-    def _build_global_position_int(self, link: MavlinkLink) -> MAVMessage | None:
+    def _build_global_position_int(self, link: MavlinkLink) -> FieldValues | None:
         est = self._estimate()
         if not est.position_valid:
             return None
@@ -767,41 +858,40 @@ class MavlinkEndpoint:
         geo = self._estimate_geodetic()
         vel = est.velocity_ned_mps
         yaw_deg = math.degrees(float(est.euler_rad[2])) % 360.0
-        return link.encoder.global_position_int_encode(
+        return FieldValues(_PACKERS[M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT], (
             _time_ms(est.time_s), round(geo.lat_deg * 1e7), round(geo.lon_deg * 1e7),
             round(geo.alt_m * 1000.0), round(-float(pos[2]) * 1000.0),
             _clamp_int(vel[0] * 100.0, -32767, 32767), _clamp_int(vel[1] * 100.0, -32767, 32767),
-            _clamp_int(vel[2] * 100.0, -32767, 32767), round(yaw_deg * 100.0) % 36000)
+            _clamp_int(vel[2] * 100.0, -32767, 32767), round(yaw_deg * 100.0) % 36000))
 
-    def _build_local_position_ned(self, link: MavlinkLink) -> MAVMessage | None:
+    def _build_local_position_ned(self, link: MavlinkLink) -> FieldValues | None:
         est = self._estimate()
         if not est.position_valid:
             return None
-        p, v = est.position_ned_m, est.velocity_ned_mps
-        return link.encoder.local_position_ned_encode(_time_ms(est.time_s), _f(p[0]), _f(p[1]), _f(p[2]),
-                                                      _f(v[0]), _f(v[1]), _f(v[2]))
+        p, v = est.position_ned_m.tolist(), est.velocity_ned_mps.tolist()
+        return FieldValues(_PACKERS[M.MAVLINK_MSG_ID_LOCAL_POSITION_NED],
+                           (_time_ms(est.time_s), p[0], p[1], p[2], v[0], v[1], v[2]))
 
-    def _build_attitude(self, link: MavlinkLink) -> MAVMessage:
+    def _build_attitude(self, link: MavlinkLink) -> FieldValues:
         est = self._estimate()
-        e, w = est.euler_rad, est.angular_velocity_frd_radps
-        return link.encoder.attitude_encode(_time_ms(est.time_s), _f(e[0]), _f(e[1]), _f(e[2]),
-                                            _f(w[0]), _f(w[1]), _f(w[2]))
+        e, w = est.euler_rad.tolist(), est.angular_velocity_frd_radps.tolist()
+        return FieldValues(_PACKERS[M.MAVLINK_MSG_ID_ATTITUDE],
+                           (_time_ms(est.time_s), e[0], e[1], e[2], w[0], w[1], w[2]))
 
-    def _build_attitude_quaternion(self, link: MavlinkLink) -> MAVMessage:
+    def _build_attitude_quaternion(self, link: MavlinkLink) -> FieldValues:
         est = self._estimate()
-        q, w = est.quaternion_wxyz, est.angular_velocity_frd_radps
-        return link.encoder.attitude_quaternion_encode(_time_ms(est.time_s), _f(q[0]), _f(q[1]), _f(q[2]),
-                                                       _f(q[3]), _f(w[0]), _f(w[1]), _f(w[2]))
+        q, w = est.quaternion_wxyz.tolist(), est.angular_velocity_frd_radps.tolist()
+        return FieldValues(_PACKERS[M.MAVLINK_MSG_ID_ATTITUDE_QUATERNION],
+                           (_time_ms(est.time_s), q[0], q[1], q[2], q[3], w[0], w[1], w[2], _NO_REPR_OFFSET_Q))
 
-    def _build_highres_imu(self, link: MavlinkLink) -> MAVMessage:
+    def _build_highres_imu(self, link: MavlinkLink) -> FieldValues:
         imu = self.autopilot.imu
-        a, g, m = imu.accel_frd_mps2, imu.gyro_frd_radps, imu.mag_frd_gauss
+        a, g, m = imu.accel_frd_mps2.tolist(), imu.gyro_frd_radps.tolist(), imu.mag_frd_gauss.tolist()
         # fields_updated: accel, gyro, mag (bits 0-8), abs pressure, pressure altitude, temperature.
         updated = 0x1FF | 0x200 | 0x800 | 0x1000
-        return link.encoder.highres_imu_encode(
-            _time_us(imu.time_s), _f(a[0]), _f(a[1]), _f(a[2]), _f(g[0]), _f(g[1]), _f(g[2]),
-            _f(m[0]), _f(m[1]), _f(m[2]), _f(imu.pressure_hpa), 0.0, _f(imu.pressure_altitude_m),
-            _f(imu.temperature_degc), updated)
+        return FieldValues(_PACKERS[M.MAVLINK_MSG_ID_HIGHRES_IMU], (
+            _time_us(imu.time_s), a[0], a[1], a[2], g[0], g[1], g[2], m[0], m[1], m[2],
+            _f(imu.pressure_hpa), 0.0, _f(imu.pressure_altitude_m), _f(imu.temperature_degc), updated, 0))
 
     def _build_gps_raw_int(self, link: MavlinkLink) -> MAVMessage | None:
         gps = self.autopilot.gps
@@ -834,8 +924,8 @@ class MavlinkEndpoint:
         return link.encoder.autopilot_version_encode(
             ident.capabilities, ident.flight_sw_version, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0, 0, ident.uid)
 
-    def _build_timesync_request(self, link: MavlinkLink) -> MAVMessage:
-        return link.encoder.timesync_encode(0, _time_us(self.autopilot.time_s) * 1000)
+    def _build_timesync_request(self, link: MavlinkLink) -> FieldValues:
+        return FieldValues(_PACKERS[M.MAVLINK_MSG_ID_TIMESYNC], (0, _time_us(self.autopilot.time_s) * 1000))
 
     # -- incoming ------------------------------------------------------------------------------------
 

@@ -7,6 +7,7 @@ in `SensorNoise` (units in the names); `SensorNoise.none()` gives perfect sensor
 Randomness: one `numpy.random.SeedSequence(seed)` per `SensorSuite`, split into one Generator per
 sensor, so a seed makes every run bit-identical, and a sensor's noise does not depend on how often the
 others are sampled. The IMU draws its normals in blocks of one second (one numpy call instead of 250).
+The IMU and battery arithmetic of every physics step is compiled (`sim._fcu_kernels`).
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ from dataclasses import dataclass, fields
 import numpy as np
 from numpy.typing import NDArray
 
+from sim import _fcu_kernels as _k
 from sim.frames import GeodeticPoint, ned_to_geodetic
 from sim.vehicle import QuadrotorVehicle
 
@@ -144,7 +146,12 @@ def _gauss_markov(value: float, std: float, time_s: float, dt_s: float, normal: 
 
 
 class SensorSuite:
-    """All sensors of one vehicle; call `update()` once per physics step after the vehicle moved."""
+    """All sensors of one vehicle; call `update()` once per physics step after the vehicle moved.
+
+    The per-step IMU and battery arithmetic is in `sim._fcu_kernels`; their readings live in
+    `kernel_state` (layout `SENS_*` there) and are read through `accel`, `gyro`, `accel_bias`,
+    `gyro_bias` and `battery_current_a`.
+    """
 
     _IMU_BLOCK = 250
 
@@ -158,12 +165,22 @@ class SensorSuite:
         self._rng_imu, self._rng_mag, self._rng_baro, self._rng_gps, self._rng_est = (
             np.random.Generator(np.random.PCG64(c)) for c in children)
         self._dt = vehicle.dt_s
-        self._imu_normals: list[list[float]] = []
+        self._imu_normals = np.zeros((self._IMU_BLOCK, 12))
         self._imu_index = self._IMU_BLOCK
-        self.accel_bias = [0.0, 0.0, 0.0]
-        self.gyro_bias = [0.0, 0.0, 0.0]
-        self._baro_drift = self.noise.baro_drift_std_m * float(self._rng_baro.standard_normal())
+        self.kernel_state = np.zeros(_k.SENS_SIZE)
+        """IMU and battery readings (layout `sim._fcu_kernels.SENS_*`); read it, never write it."""
         n = self.noise
+        params = np.zeros(_k.SP_SIZE)
+        params[_k.SP_WALK_ACCEL] = n.accel_bias_walk_mps2_per_rts * math.sqrt(self._dt)
+        params[_k.SP_WALK_GYRO] = n.gyro_bias_walk_radps_per_rts * math.sqrt(self._dt)
+        params[_k.SP_WHITE_ACCEL] = n.accel_white_std_mps2
+        params[_k.SP_WHITE_GYRO] = n.gyro_white_std_radps
+        params[_k.SP_DT_S] = self._dt
+        params[_k.SP_IDLE_CURRENT_A] = self.config.idle_current_a
+        params[_k.SP_HOVER_CURRENT_A] = self.config.hover_current_a
+        params[_k.SP_HOVER_THRUST] = vehicle.config.hover_thrust_fraction
+        self._kernel_params = params
+        self._baro_drift = self.noise.baro_drift_std_m * float(self._rng_baro.standard_normal())
         d = self._rng_gps.standard_normal(3)
         self._gps_drift = [n.gps_position_drift_std_h_m * d[0], n.gps_position_drift_std_h_m * d[1],
                            n.gps_position_drift_std_v_m * d[2]]
@@ -174,11 +191,7 @@ class SensorSuite:
         self.gps: GpsSample | None = None
         self.gps_updated = False
         """True right after a step that produced a new GPS fix."""
-        self._consumed_ah = 0.0
-        self.battery_current_a = 0.0
         self.time_s = vehicle.time_s
-        self.accel = [0.0, 0.0, 0.0]
-        self.gyro = [0.0, 0.0, 0.0]
         self.mag = [0.0, 0.0, 0.0]
         self.pressure_hpa = 0.0
         self.pressure_altitude_m = 0.0
@@ -191,12 +204,42 @@ class SensorSuite:
         """The generator reserved for the estimator's own error model (same seed family)."""
         return self._rng_est
 
+    @property
+    def accel(self) -> list[float]:
+        """Newest accelerometer reading (specific force, body FRD), m/s^2."""
+        return self.kernel_state[_k.SENS_ACCEL:_k.SENS_ACCEL + 3].tolist()
+
+    @property
+    def gyro(self) -> list[float]:
+        """Newest gyro reading (body FRD), rad/s."""
+        return self.kernel_state[_k.SENS_GYRO:_k.SENS_GYRO + 3].tolist()
+
+    @property
+    def accel_bias(self) -> list[float]:
+        """The accelerometer's true bias now (it walks), m/s^2."""
+        return self.kernel_state[_k.SENS_ACCEL_BIAS:_k.SENS_ACCEL_BIAS + 3].tolist()
+
+    @property
+    def gyro_bias(self) -> list[float]:
+        """The gyro's true bias now (it walks), rad/s."""
+        return self.kernel_state[_k.SENS_GYRO_BIAS:_k.SENS_GYRO_BIAS + 3].tolist()
+
+    @property
+    def battery_current_a(self) -> float:
+        """Current drawn in the last step, A."""
+        return self.kernel_state.item(_k.SENS_BATTERY_CURRENT_A)
+
     # ------------------------------------------------------------------------------------------------
     def update(self, armed: bool) -> None:
         """Sample the sensors that are due at the vehicle's current time; `armed` drives the battery."""
         self._step += 1
         self.time_s = self.vehicle.time_s
-        self._sample_imu()
+        # IMU and battery in one compiled call (the battery is independent of the other sensors).
+        if self._imu_index >= self._IMU_BLOCK:
+            self._draw_imu_normals()
+        _k.sensors_step(self.kernel_state, self._kernel_params, self._imu_normals, self._imu_index,
+                        self.vehicle.kernel_state, self.vehicle.rotor_command_array, armed)
+        self._imu_index += 1
         if self._step % self._mag_period == 0:
             self._sample_mag()
         if self._step % self._baro_period == 0:
@@ -205,25 +248,27 @@ class SensorSuite:
         if self.time_s >= self.config.gps_first_fix_s and self._step % self._gps_period == 0:
             self._sample_gps()
             self.gps_updated = True
-        self._update_battery(armed)
+
+    def sample_gps_now(self) -> GpsSample:
+        """Take a GPS fix now, off the receiver's cadence (as if it had just arrived), and return it.
+
+        For starting a vehicle that has been flying for a while (`Autopilot.reset_airborne`); draws from
+        the GPS's own generator like any fix. `gps_updated` is left as it is.
+        """
+        self._sample_gps()
+        assert self.gps is not None
+        return self.gps
+
+    def _draw_imu_normals(self) -> None:
+        self._imu_normals = self._rng_imu.standard_normal((self._IMU_BLOCK, 12))
+        self._imu_index = 0
 
     def _sample_imu(self) -> None:
         if self._imu_index >= self._IMU_BLOCK:
-            self._imu_normals = self._rng_imu.standard_normal((self._IMU_BLOCK, 12)).tolist()
-            self._imu_index = 0
-        z = self._imu_normals[self._imu_index]
+            self._draw_imu_normals()
+        _k.imu_sample(self.kernel_state, self._kernel_params, self._imu_normals, self._imu_index,
+                      self.vehicle.kernel_state)
         self._imu_index += 1
-        n = self.noise
-        v = self.vehicle
-        walk_a = n.accel_bias_walk_mps2_per_rts * math.sqrt(self._dt)
-        walk_g = n.gyro_bias_walk_radps_per_rts * math.sqrt(self._dt)
-        ba, bg = self.accel_bias, self.gyro_bias
-        for i in range(3):
-            ba[i] += walk_a * z[6 + i]
-            bg[i] += walk_g * z[9 + i]
-        wa, wg = n.accel_white_std_mps2, n.gyro_white_std_radps
-        self.accel = [v.fx_mps2 + ba[0] + wa * z[0], v.fy_mps2 + ba[1] + wa * z[1], v.fz_mps2 + ba[2] + wa * z[2]]
-        self.gyro = [v.p_radps + bg[0] + wg * z[3], v.q_radps + bg[1] + wg * z[4], v.r_radps + bg[2] + wg * z[5]]
 
     def _sample_mag(self) -> None:
         w, x, y, z = self.vehicle.quaternion_wxyz()
@@ -266,24 +311,13 @@ class SensorSuite:
                              velocity_ned_mps=vel, eph_m=eph, epv_m=epv, fix_type=3,
                              satellites_visible=self.config.gps_satellites, position_ned_m=pos)
 
-    def _update_battery(self, armed: bool) -> None:
-        cfg = self.config
-        if armed:
-            u = self.vehicle.rotor_commands
-            hover = self.vehicle.config.hover_thrust_fraction
-            load = (sum(u) / (4.0 * hover)) if hover > 0 else 0.0
-            current = cfg.idle_current_a + cfg.hover_current_a * load ** 1.5
-        else:
-            current = cfg.idle_current_a
-        self.battery_current_a = current
-        self._consumed_ah += current * self._dt / 3600.0
-
     # ------------------------------------------------------------------------------------------------
     @property
     def imu(self) -> ImuSample:
         """The newest IMU-side readings as a sample object."""
-        return ImuSample(time_s=self.time_s, accel_frd_mps2=np.array(self.accel),
-                         gyro_frd_radps=np.array(self.gyro), mag_frd_gauss=np.array(self.mag),
+        ks = self.kernel_state
+        return ImuSample(time_s=self.time_s, accel_frd_mps2=ks[_k.SENS_ACCEL:_k.SENS_ACCEL + 3].copy(),
+                         gyro_frd_radps=ks[_k.SENS_GYRO:_k.SENS_GYRO + 3].copy(), mag_frd_gauss=np.array(self.mag),
                          pressure_hpa=self.pressure_hpa, temperature_degc=self.config.temperature_degc,
                          pressure_altitude_m=self.pressure_altitude_m)
 
@@ -291,7 +325,7 @@ class SensorSuite:
     def battery(self) -> BatteryState:
         """Battery voltage (linear in charge, minus a 0.02 ohm/cell sag), current and remaining charge."""
         cfg = self.config
-        remaining = max(0.0, 1.0 - self._consumed_ah / cfg.battery_capacity_ah)
+        remaining = max(0.0, 1.0 - self.kernel_state.item(_k.SENS_CONSUMED_AH) / cfg.battery_capacity_ah)
         cell_v = 3.5 + 0.7 * remaining - 0.02 * self.battery_current_a
         return BatteryState(voltage_v=cfg.battery_cells * cell_v, current_a=self.battery_current_a,
                             remaining_frac=remaining)

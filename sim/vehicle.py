@@ -24,13 +24,16 @@ import jsbsim
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from sim import _fcu_kernels as _k
+from sim._fcu_kernels import FT_M, LBF_N, ROTOR_SPIN, STANDARD_GRAVITY_MPS2
+
 MODELS_DIR = Path(__file__).resolve().parent / "models"
 AIRCRAFT_NAME = "snakefly_quad"
 PLANET_FILE = MODELS_DIR / "planet" / "local_sphere.xml"
 
-FT_M = 0.3048
-LBF_N = 4.4482216152605
-STANDARD_GRAVITY_MPS2 = 9.80665
+__all__ = ["AIRCRAFT_NAME", "FT_M", "LBF_N", "MODELS_DIR", "PLANET_FILE", "ROTOR_SPIN", "ROTOR_X_SIGN",
+           "ROTOR_Y_SIGN", "STANDARD_GRAVITY_MPS2", "QuadrotorVehicle", "VehicleConfig", "VehicleTruth",
+           "euler_to_quaternion"]
 
 
 @dataclass(frozen=True)
@@ -75,11 +78,11 @@ class VehicleConfig:
         return self.mass_kg * STANDARD_GRAVITY_MPS2 / (4.0 * self.rotor_max_thrust_n)
 
 
-# Rotor layout, PX4/AirSim quad X order: (x forward, y right) signs and spin direction.
-# Spin +1: rotor turns counter-clockwise seen from above, its drag torque yaws the body right (+z FRD).
+# Rotor layout, PX4/AirSim quad X order: (x forward, y right) signs and spin direction (ROTOR_SPIN, from
+# the rotor kernel). Spin +1: rotor turns counter-clockwise seen from above, its drag torque yaws the body
+# right (+z FRD).
 ROTOR_X_SIGN = (1.0, -1.0, 1.0, -1.0)
 ROTOR_Y_SIGN = (1.0, -1.0, -1.0, 1.0)
-ROTOR_SPIN = (1.0, 1.0, -1.0, -1.0)
 
 
 @dataclass(frozen=True)
@@ -106,21 +109,30 @@ class VehicleTruth:
 
 def euler_to_quaternion(roll: float, pitch: float, yaw: float) -> tuple[float, float, float, float]:
     """Quaternion (w, x, y, z) of ZYX Euler angles (body FRD -> NED)."""
-    cr, sr = math.cos(roll * 0.5), math.sin(roll * 0.5)
-    cp, sp = math.cos(pitch * 0.5), math.sin(pitch * 0.5)
-    cy, sy = math.cos(yaw * 0.5), math.sin(yaw * 0.5)
-    return (cr * cp * cy + sr * sp * sy, sr * cp * cy - cr * sp * sy,
-            cr * sp * cy + sr * cp * sy, cr * cp * sy - sr * sp * cy)
+    return _k.euler_to_quaternion(float(roll), float(pitch), float(yaw))
+
+
+_FLOAT64 = np.dtype(np.float64)
+
+# Initial conditions of a level, motionless start.
+_IC_ZERO_PROPS = ("ic/u-fps", "ic/v-fps", "ic/w-fps", "ic/p-rad_sec", "ic/q-rad_sec", "ic/r-rad_sec",
+                  "ic/phi-deg", "ic/theta-deg")
+
+
+def _state_value(index: int, doc: str) -> property:
+    """A read-only float accessor of one entry of `QuadrotorVehicle.kernel_state`."""
+    return property(lambda self: self.kernel_state.item(index), doc=doc)
 
 
 class QuadrotorVehicle:
     """One JSBSim instance of the quadrotor with its rotor model. Not thread-safe; one per simulation.
 
     Use: `set_rotor_commands(u)` (thrust fractions 0..1), then `step()`; read `truth` or the fast
-    scalar accessors below.
+    scalar accessors below (`px_m`, `vx_mps`, `roll_rad`, `p_radps`, `fx_mps2`, ...). The per-step
+    arithmetic is in `sim._fcu_kernels`; the truth lives in `kernel_state` (layout `VEH_*` there).
     """
 
-    # Properties read every step, in this order (see _read_state).
+    # Properties read every step, in this order (the arguments of _fcu_kernels.vehicle_state_from_jsbsim).
     _STATE_PROPS = (
         "position/h-sl-ft", "position/ecef-y-ft", "position/ecef-z-ft",
         "velocities/v-north-fps", "velocities/v-east-fps", "velocities/v-down-fps",
@@ -128,6 +140,9 @@ class QuadrotorVehicle:
         "velocities/p-rad_sec", "velocities/q-rad_sec", "velocities/r-rad_sec",
         "accelerations/a-pilot-x-ft_sec2", "accelerations/a-pilot-y-ft_sec2", "accelerations/a-pilot-z-ft_sec2",
     )
+    _CONTACT_COUNT = 9
+    _CONTACT_CHECK_MARGIN_M = 0.05
+    """`on_ground` reads the contacts only when the lowest contact point could be this close to the floor."""
 
     def __init__(self, config: VehicleConfig | None = None, start_ned_m: ArrayLike = (0.0, 0.0, 0.0),
                  yaw_rad: float = 0.0) -> None:
@@ -161,31 +176,51 @@ class QuadrotorVehicle:
         fdm["ic/terrain-elevation-ft"] = 0.0
         fdm["ic/h-agl-ft"] = height_m / FT_M
         fdm["ic/psi-true-deg"] = math.degrees(yaw_rad)
-        for name in ("ic/u-fps", "ic/v-fps", "ic/w-fps", "ic/p-rad_sec", "ic/q-rad_sec", "ic/r-rad_sec",
-                     "ic/phi-deg", "ic/theta-deg"):
+        for name in _IC_ZERO_PROPS:
             fdm[name] = 0.0
+        self._fdm = fdm
         pm = fdm.get_property_manager()
         self._force_nodes = [pm.get_node(f"external_reactions/rotor{i}/magnitude") for i in range(4)]
         self._yaw_node = pm.get_node("external_reactions/rotor_yaw/magnitude-lbsft")
         self._state_nodes = [pm.get_node(p) for p in self._STATE_PROPS]
         if any(n is None for n in (*self._force_nodes, self._yaw_node, *self._state_nodes)):
             raise RuntimeError("JSBSim model lacks an expected property; check snakefly_quad.xml")
-        self._wow_nodes = [pm.get_node(f"contact/unit[{i}]/WOW") for i in range(9)]
+        self._wow_nodes = [pm.get_node(f"contact/unit[{i}]/WOW") for i in range(self._CONTACT_COUNT)]
         if any(n is None for n in self._wow_nodes):
             raise RuntimeError("JSBSim model lacks the 9 contact points; check snakefly_quad.xml")
-        self._fdm = fdm
+        # Bound methods, called every step (cached property nodes: no name lookups at run time).
+        self._set_force = [n.set_double_value for n in (*self._force_nodes, self._yaw_node)]
+        self._get_state = [n.get_double_value for n in self._state_nodes]
+        self._wow = [n.get_double_value for n in self._wow_nodes]
+        self._contact_radius_m = self._contact_points_radius_m(pm)
 
+        cfg = self.config
+        self._alpha = 1.0 - math.exp(-cfg.dt_s / cfg.motor_time_constant_s)
+        self._k_t = cfg.rotor_max_thrust_n / (cfg.rotor_max_speed_radps ** 2)
+        self._q_per_t = cfg.torque_to_thrust_m
         # Rotor state. Forces are set before run_ic(): JSBSim's multistep integrators keep the
         # derivatives of the first step, so they must see the real (zero) thrust from the start.
-        self._u = [0.0, 0.0, 0.0, 0.0]
-        self._omega = [0.0, 0.0, 0.0, 0.0]
-        self._alpha = 1.0 - math.exp(-self.config.dt_s / self.config.motor_time_constant_s)
+        self._u = np.zeros(4)
+        self._omega = np.zeros(4)
+        self._forces = np.zeros(_k.ROTOR_FORCES_SIZE)
+        self.kernel_state = np.zeros(_k.VEH_SIZE)
+        """The truth (layout `sim._fcu_kernels.VEH_*`), rewritten every step; read it, never write it."""
         self._apply_rotor_forces()
         if not fdm.run_ic():
             raise RuntimeError("JSBSim run_ic() failed")
         self.time_s = 0.0
-        self._s = [0.0] * len(self._STATE_PROPS)
         self._read_state()
+
+    def _contact_points_radius_m(self, pm: jsbsim.FGPropertyManager) -> float:
+        """Largest distance of a contact point from the CG (what bounds when `on_ground` can be true)."""
+        inch_m = 0.0254
+        cg = [pm.get_node(f"inertia/cg-{a}-in").get_double_value() for a in "xyz"]
+        radius = 0.0
+        for i in range(self._CONTACT_COUNT):
+            d = [pm.get_node(f"contact/unit[{i}]/{a}-position").get_double_value() - c
+                 for a, c in zip("xyz", cg, strict=True)]
+            radius = max(radius, math.sqrt(sum(c * c for c in d)) * inch_m)
+        return radius
 
     # ------------------------------------------------------------------------------------------------
     @property
@@ -195,6 +230,9 @@ class QuadrotorVehicle:
 
     def set_rotor_commands(self, commands: ArrayLike) -> None:
         """Commanded thrust fraction (0..1) of rotors 0..3; values are clipped, NaN counts as 0."""
+        if type(commands) is np.ndarray and commands.dtype is _FLOAT64 and commands.shape == (4,):
+            _k.clip_rotor_commands(commands, self._u)  # the autopilot's inner loop, every step
+            return
         u = self._u
         for i, c in enumerate(commands):
             c = float(c)
@@ -202,51 +240,87 @@ class QuadrotorVehicle:
 
     def step(self) -> None:
         """Advance rotors and rigid body by one `dt_s`."""
-        cfg = self.config
-        w_max = cfg.rotor_max_speed_radps
-        a = self._alpha
-        for i in range(4):
-            # Commanded speed for a thrust fraction: T/T_max = (omega / omega_max)^2.
-            w_cmd = math.sqrt(self._u[i]) * w_max
-            self._omega[i] += (w_cmd - self._omega[i]) * a
-        self._apply_rotor_forces()
+        _k.rotor_step(self._u, self._omega, self._forces, self._alpha, self.config.rotor_max_speed_radps,
+                      self._k_t, self._q_per_t)
+        f0, f1, f2, f3, yaw = self._forces.tolist()
+        s0, s1, s2, s3, s_yaw = self._set_force
+        s0(f0)
+        s1(f1)
+        s2(f2)
+        s3(f3)
+        s_yaw(yaw)
         self._fdm.run()
-        self.time_s += cfg.dt_s
+        self.time_s += self.config.dt_s
+        self._read_state()
+
+    def reset_hovering(self, position_ned_m: ArrayLike, yaw_rad: float, time_s: float) -> None:
+        """Put this JSBSim instance level and motionless at a NED position, rotors at hover speed.
+
+        Reuses the instance (a reset takes about 12 us; creating one about 0.9 ms). The rotor forces are
+        set before the reset, whose run_ic() seeds JSBSim's multistep integrators with them (a
+        zero-thrust seed would make the first steps fall). The clock is set to `time_s`.
+        Raises ValueError for a position that is not three finite numbers above the floor.
+        """
+        p = [float(c) for c in position_ned_m]
+        if len(p) != 3 or not all(math.isfinite(c) for c in p) or not math.isfinite(yaw_rad):
+            raise ValueError(f"reset_hovering: position_ned_m = {position_ned_m!r}, yaw_rad = {yaw_rad!r}: give "
+                             f"three finite numbers (north, east, down, m) and a finite heading")
+        if -p[2] < self.config.rest_height_m:
+            raise ValueError(f"reset_hovering: down = {p[2]} m is below the resting height "
+                             f"{self.config.rest_height_m} m above the floor; start higher")
+        cfg = self.config
+        hover = cfg.hover_thrust_fraction
+        self._u[:] = hover
+        self._omega[:] = math.sqrt(hover) * cfg.rotor_max_speed_radps
+        self._apply_rotor_forces()
+        # The local frame is the tangent plane at lat = lon = 0, shifted by the vehicle's origin.
+        self._origin_n, self._origin_e = p[0], p[1]
+        fdm = self._fdm
+        fdm["ic/lat-gc-deg"] = 0.0
+        fdm["ic/long-gc-deg"] = 0.0
+        fdm["ic/h-agl-ft"] = -p[2] / FT_M
+        fdm["ic/psi-true-deg"] = math.degrees(yaw_rad)
+        for name in _IC_ZERO_PROPS:
+            fdm[name] = 0.0
+        fdm.reset_to_initial_conditions(0)
+        self.time_s = float(time_s)
         self._read_state()
 
     def _apply_rotor_forces(self) -> None:
-        cfg = self.config
-        k_t = cfg.rotor_max_thrust_n / (cfg.rotor_max_speed_radps ** 2)
-        q_per_t = cfg.torque_to_thrust_m
-        yaw_nm = 0.0
-        for i in range(4):
-            thrust_n = k_t * self._omega[i] * self._omega[i]
-            self._force_nodes[i].set_double_value(thrust_n / LBF_N)
-            yaw_nm += ROTOR_SPIN[i] * q_per_t * thrust_n
-        self._yaw_node.set_double_value(yaw_nm / (LBF_N * FT_M))
+        _k.rotor_forces(self._omega, self._forces, self._k_t, self._q_per_t)
+        for set_force, value in zip(self._set_force, self._forces.tolist(), strict=True):
+            set_force(value)
 
     def _read_state(self) -> None:
-        s = self._s
-        for i, node in enumerate(self._state_nodes):
-            s[i] = node.get_double_value()
-        self.px_m = self._origin_n + s[2] * FT_M
-        self.py_m = self._origin_e + s[1] * FT_M
-        self.pz_m = -s[0] * FT_M
-        self.vx_mps, self.vy_mps, self.vz_mps = s[3] * FT_M, s[4] * FT_M, s[5] * FT_M
-        self.roll_rad, self.pitch_rad = s[6], s[7]
-        self.yaw_rad = s[8] - 2.0 * math.pi if s[8] > math.pi else s[8]  # JSBSim gives psi in [0, 2 pi)
-        self.p_radps, self.q_radps, self.r_radps = s[9], s[10], s[11]
-        self.fx_mps2, self.fy_mps2, self.fz_mps2 = s[12] * FT_M, s[13] * FT_M, s[14] * FT_M
+        _k.vehicle_state_from_jsbsim(self.kernel_state, self._origin_n, self._origin_e,
+                                     *[get() for get in self._get_state])
 
     # ------------------------------------------------------------------------------------------------
+    px_m = _state_value(_k.VEH_PX, "True north position, m (local NED, home at the mission origin).")
+    py_m = _state_value(_k.VEH_PY, "True east position, m.")
+    pz_m = _state_value(_k.VEH_PZ, "True down position, m (minus the height above the floor).")
+    vx_mps = _state_value(_k.VEH_VX, "True north velocity, m/s.")
+    vy_mps = _state_value(_k.VEH_VY, "True east velocity, m/s.")
+    vz_mps = _state_value(_k.VEH_VZ, "True down velocity, m/s.")
+    roll_rad = _state_value(_k.VEH_ROLL, "True roll, rad.")
+    pitch_rad = _state_value(_k.VEH_PITCH, "True pitch, rad.")
+    yaw_rad = _state_value(_k.VEH_YAW, "True yaw (heading from north), rad in (-pi, pi].")
+    p_radps = _state_value(_k.VEH_P, "True body roll rate (FRD), rad/s.")
+    q_radps = _state_value(_k.VEH_Q, "True body pitch rate, rad/s.")
+    r_radps = _state_value(_k.VEH_R, "True body yaw rate, rad/s.")
+    fx_mps2 = _state_value(_k.VEH_FX, "True specific force along body x (what an accelerometer feels), m/s^2.")
+    fy_mps2 = _state_value(_k.VEH_FY, "True specific force along body y, m/s^2.")
+    fz_mps2 = _state_value(_k.VEH_FZ, "True specific force along body z (-g resting level), m/s^2.")
+
     def quaternion_wxyz(self) -> tuple[float, float, float, float]:
         """True attitude as a quaternion (w, x, y, z), body FRD -> NED."""
-        return euler_to_quaternion(self.roll_rad, self.pitch_rad, self.yaw_rad)
+        return tuple(self.kernel_state[_k.VEH_QW:_k.VEH_QZ + 1].tolist())
 
     def acceleration_ned(self) -> tuple[float, float, float]:
         """True acceleration in NED (specific force rotated to NED plus gravity)."""
-        w, x, y, z = self.quaternion_wxyz()
-        fx, fy, fz = self.fx_mps2, self.fy_mps2, self.fz_mps2
+        s = self.kernel_state.tolist()
+        w, x, y, z = s[_k.VEH_QW:_k.VEH_QZ + 1]
+        fx, fy, fz = s[_k.VEH_FX:_k.VEH_FZ + 1]
         ax = (1 - 2 * (y * y + z * z)) * fx + 2 * (x * y - w * z) * fy + 2 * (x * z + w * y) * fz
         ay = 2 * (x * y + w * z) * fx + (1 - 2 * (x * x + z * z)) * fy + 2 * (y * z - w * x) * fz
         az = 2 * (x * z - w * y) * fx + 2 * (y * z + w * x) * fy + (1 - 2 * (x * x + y * y)) * fz
@@ -254,32 +328,42 @@ class QuadrotorVehicle:
 
     def on_ground(self) -> bool:
         """True while any contact point (leg, rotor tip, top) touches the floor."""
-        return any(n.get_double_value() > 0.5 for n in self._wow_nodes)
+        # JSBSim decides contact from the state at the start of its last step: allow two steps of travel.
+        s = self.kernel_state
+        clearance_m = -s.item(_k.VEH_PZ) - self._contact_radius_m
+        if clearance_m > self._CONTACT_CHECK_MARGIN_M + 2.0 * self.config.dt_s * abs(s.item(_k.VEH_VZ)):
+            return False
+        return any(wow() > 0.5 for wow in self._wow)
 
     @property
     def rotor_commands(self) -> tuple[float, ...]:
         """The current commanded thrust fractions."""
-        return tuple(self._u)
+        return tuple(self._u.tolist())
+
+    @property
+    def rotor_command_array(self) -> NDArray[np.float64]:
+        """The commanded thrust fractions as the live float64[4] that the kernels read; do not write it."""
+        return self._u
 
     @property
     def rotor_speeds_radps(self) -> tuple[float, ...]:
         """The current rotor speeds (after the motor lag)."""
-        return tuple(self._omega)
+        return tuple(self._omega.tolist())
 
     @property
     def truth(self) -> VehicleTruth:
         """A snapshot of the ground truth now."""
-        q = self.quaternion_wxyz()
+        s = self.kernel_state
         return VehicleTruth(
             time_s=self.time_s,
-            position_ned_m=np.array([self.px_m, self.py_m, self.pz_m]),
-            velocity_ned_mps=np.array([self.vx_mps, self.vy_mps, self.vz_mps]),
+            position_ned_m=s[_k.VEH_PX:_k.VEH_PZ + 1].copy(),
+            velocity_ned_mps=s[_k.VEH_VX:_k.VEH_VZ + 1].copy(),
             acceleration_ned_mps2=np.array(self.acceleration_ned()),
-            quaternion_wxyz=np.array(q),
-            angular_velocity_frd_radps=np.array([self.p_radps, self.q_radps, self.r_radps]),
-            specific_force_frd_mps2=np.array([self.fx_mps2, self.fy_mps2, self.fz_mps2]),
-            rotor_commands=np.array(self._u),
-            rotor_speeds_radps=np.array(self._omega),
+            quaternion_wxyz=s[_k.VEH_QW:_k.VEH_QZ + 1].copy(),
+            angular_velocity_frd_radps=s[_k.VEH_P:_k.VEH_R + 1].copy(),
+            specific_force_frd_mps2=s[_k.VEH_FX:_k.VEH_FZ + 1].copy(),
+            rotor_commands=self._u.copy(),
+            rotor_speeds_radps=self._omega.copy(),
             on_ground=self.on_ground(),
-            euler_rad=np.array([self.roll_rad, self.pitch_rad, self.yaw_rad]),
+            euler_rad=s[_k.VEH_ROLL:_k.VEH_YAW + 1].copy(),
         )

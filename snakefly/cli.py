@@ -31,6 +31,13 @@ def build_parser() -> argparse.ArgumentParser:
     sitl.register(sub)
     policy_cli.register(sub)
     bridge_cli.register(sub)
+    # `evaluate` spans two layers: --pipeline env runs in the policy's env, --pipeline full through SITL,
+    # MAVLink and the bridge. Only this top level knows both.
+    evaluate = sub.choices["evaluate"]
+    bridge_cli.register_evaluate_full_options(evaluate)
+    env_evaluate = evaluate.get_default("func")
+    evaluate.set_defaults(func=lambda args: bridge_cli.evaluate_full_command(args)
+                          if args.pipeline == "full" else env_evaluate(args))
     return parser
 
 

@@ -165,7 +165,8 @@ def test_bad_inputs_exit_2_with_a_clear_message(tmp_path: Path, smoke_run: Path,
     assert "none.yaml" in err and "cannot read" in err
     assert not out.exists()  # nothing was created by a refused command
 
-    assert "not built yet" in _error(capsys, "evaluate", "--policy", smoke_run / "actor.snakefly", "--mission",
+    # This test drives policy/cli.py's parser alone; the full pipeline is routed by `snakefly evaluate`.
+    assert "needs the bridge" in _error(capsys, "evaluate", "--policy", smoke_run / "actor.snakefly", "--mission",
                                      "train", "--trials", "1", "--pipeline", "full")
     assert "no_such_actor" in _error(capsys, "evaluate", "--policy", "no_such_actor", "--mission", "train")
     assert "nowhere" in _error(capsys, "evaluate", "--policy", smoke_run / "actor.snakefly", "--mission",

@@ -1,0 +1,85 @@
+"""Full-pipeline evaluation: seeded trials, each a real SITL process + the bridge over UDP, in worker processes.
+
+The actor is the hand-built forward actor of tests/bundles.py on an open corridor with start jitter, so
+that every trial flies the whole checklist quickly and succeeds; a trial given one wall second cannot
+finish and must come back as hung, with its seed, and count in the denominator.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from bundles import write_constant_bundle, write_open_mission
+
+from bridge.evaluate_full import CSV_NAME, JSON_NAME, MARKDOWN_NAME, FullEvalConfig, evaluate_full, jittered_start
+from bridge.replay import replay_log
+from sim.mission import load_mission
+
+
+@pytest.fixture(scope="module")
+def setup(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path, Path]:
+    work = tmp_path_factory.mktemp("evaluate_full")
+    return work, write_open_mission(work), write_constant_bundle(work / "forward.snakefly", (0.75, 0.0))
+
+
+def test_four_trials_on_two_workers(setup: tuple[Path, Path, Path]) -> None:
+    work, mission_path, bundle = setup
+    out = work / "four"
+    evaluation = evaluate_full(bundle, [str(mission_path)], trials=4, seed=10, workers=2, out_dir=out,
+                               progress=False)
+    assert evaluation.workers == 2
+    rows = list(csv.DictReader((out / CSV_NAME).open()))
+    assert [int(r["seed"]) for r in rows] == [10, 11, 12, 13]
+    assert [r["outcome"] for r in rows] == ["arrived"] * 4, [(r["outcome"], r["reason"]) for r in rows]
+    mission = load_mission(mission_path)
+    starts = np.array([[float(r[k]) for k in ("start_x_m", "start_y_m", "start_z_m")] for r in rows])
+    assert len({tuple(s) for s in starts.round(6)}) == 4  # every seed its own start ...
+    assert np.all(np.abs(starts - np.asarray(mission.route.start)) <= np.asarray(mission.trials.start_jitter_m))
+    assert np.allclose(starts[1], jittered_start(mission, 11))  # ... drawn from the trial's seed
+    report = json.loads((out / JSON_NAME).read_text())
+    per = report["missions"][str(mission_path)]
+    # The bridge stops on its EKF's arrival at the goal ball's edge; success is judged on the truth, so a
+    # trial can arrive in the bridge's view and miss the ball by centimetres: the rate counts the truth.
+    successes = [r["success"] == "True" for r in rows]
+    assert sum(successes) >= 2
+    assert per["trials"] == 4 and per["success_rate"] == sum(successes) / 4 and per["hung"] == 0 and per["failed"] == 0
+    for key in ("success_ci95_low", "success_ci95_high", "collision_rate", "avg_acceleration_mps2",
+                "avg_curvature_per_m", "cac_percent", "path_length_m", "min_clearance_m", "outcomes"):
+        assert key in per
+    assert per["avg_acceleration_mps2_n"] == sum(successes)
+    assert "| trial | seed |" in (out / MARKDOWN_NAME).read_text()
+    # Each trial's logs are a real flight's: its truth log measured it, and it replays exactly.
+    log_dir = Path(rows[2]["log_dir"])
+    assert list(log_dir.glob("*.csv")) and (log_dir / "flight.tlog").stat().st_size > 0
+    replay = replay_log(log_dir)
+    assert replay.reproduced and replay.recorded_steps > 20
+
+
+def test_hung_trials_are_reported_and_counted(setup: tuple[Path, Path, Path]) -> None:
+    work, mission_path, bundle = setup
+    out = work / "hung"
+    evaluation = evaluate_full(bundle, [str(mission_path)], trials=2, seed=5, workers=2, out_dir=out,
+                               config=FullEvalConfig(trial_timeout_s=1.0, kill_grace_s=20.0), progress=False)
+    rows = list(csv.DictReader((out / CSV_NAME).open()))
+    assert [(int(r["seed"]), r["outcome"]) for r in rows] == [(5, "hung"), (6, "hung")]
+    assert all("wall-clock limit" in r["reason"] and r["log_dir"] for r in rows)
+    per = evaluation.per_mission[str(mission_path)]
+    assert per["trials"] == 2 and per["hung"] == 2 and per["success_rate"] == 0.0
+    assert per["success_ci95_high"] < 1.0  # the hung trials are in the denominator of the interval
+    assert all(r["wall_s"] < 15.0 for r in evaluation.rows)
+
+
+def test_bad_input_is_refused_before_any_trial(setup: tuple[Path, Path, Path]) -> None:
+    from sim.errors import UserInputError
+
+    work, mission_path, bundle = setup
+    with pytest.raises(UserInputError, match="no_such_mission"):
+        evaluate_full(bundle, ["no_such_mission"], trials=1, out_dir=work / "bad", progress=False)
+    with pytest.raises(UserInputError, match="workers"):
+        evaluate_full(bundle, [str(mission_path)], trials=1, workers=0, out_dir=work / "bad", progress=False)
+    with pytest.raises(UserInputError, match=r"nothing\.snakefly"):
+        evaluate_full(work / "nothing.snakefly", [str(mission_path)], trials=1, out_dir=work / "bad", progress=False)
