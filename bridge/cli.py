@@ -141,6 +141,10 @@ def make_untrained_bundle_file(path: Path, seed: int) -> Path:
     env["PYTHONPATH"] = os.pathsep.join(p for p in (str(root), env.get("PYTHONPATH", "")) if p)
     proc = subprocess.run([sys.executable, "-c", code, str(path), str(int(seed))], capture_output=True, text=True,
                           cwd=root, env=env, timeout=300)
+    if "No module named 'torch'" in proc.stderr:
+        raise UserInputError("no trained actor is shipped in this installation, and making an untrained one needs "
+                             "torch: pass --policy FILE.snakefly, or install the training extra "
+                             "(pip install '.[train]')")
     if proc.returncode != 0 or not path.is_file():
         raise RuntimeError(f"could not make the untrained actor bundle {path} (policy.export, exit code "
                            f"{proc.returncode}):\n{proc.stderr[-2000:]}")
@@ -297,9 +301,14 @@ def _prepare(args: argparse.Namespace, command: str) -> tuple[Mission, Path, Pol
         log_dir.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise UserInputError(f"--log-dir {log_dir}: cannot create it ({exc}); give a writable directory") from None
+    from policy.shipped import DEFAULT_ACTOR, shipped_names
+
     if args.policy is not None:
         bundle = load_policy(args.policy)
         policy_note = str(args.policy)
+    elif DEFAULT_ACTOR in shipped_names():
+        bundle = load_policy(DEFAULT_ACTOR)
+        policy_note = f"{DEFAULT_ACTOR} (shipped)"
     else:
         path = make_untrained_bundle_file(log_dir / UNTRAINED_BUNDLE_NAME, args.seed)
         bundle = ActorBundle.load(path)
@@ -428,9 +437,10 @@ def _fly(flight: MissionFlight) -> FlightResult | None:
 def _add_common(p: argparse.ArgumentParser, *, policy_required: bool) -> None:
     p.add_argument("--mission", required=True, metavar="NAME_OR_PATH",
                    help="bundled mission (train, ts1, ts2, ts3) or a mission YAML file")
-    p.add_argument("--policy", required=policy_required, default=None, metavar="FILE",
-                   help="actor bundle (.snakefly) written by `snakefly export`"
-                        + ("" if policy_required else "; default: an UNTRAINED actor made for the flight"))
+    p.add_argument("--policy", required=policy_required, default=None, metavar="NAME_OR_FILE",
+                   help="a shipped actor's name (w_smooth, ...) or an actor bundle (.snakefly) written by "
+                        "`snakefly export`" + ("" if policy_required else "; default: the shipped w_smooth (an "
+                                               "UNTRAINED actor made for the flight if none is shipped)"))
     p.add_argument("--camera", default=None, metavar="KEY=VALUE,...",
                    help="the depth camera when it differs from the bundle's, e.g. width_px=64,height_px=48 "
                         "(checked against the bundle's manifest before arming)")

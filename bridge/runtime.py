@@ -26,7 +26,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from policy.action import ActionConfig, VelocitySetpoint, action_to_setpoint
-from policy.bundle import BUNDLE_SUFFIX, ActorBundle, BundleError
+from policy.bundle import ActorBundle, BundleError
 from policy.observation import (
     DEPTH_KEY,
     TARGET_KEY,
@@ -48,17 +48,10 @@ manifest does not record it, so the runtime applies the env's rule."""
 
 
 def load_policy(name_or_path: str | Path) -> ActorBundle:
-    """Open an actor bundle file; a name that is not a file gets an error saying what to pass instead."""
-    path = Path(name_or_path)
-    if path.is_file():
-        return ActorBundle.load(path)
-    text = str(name_or_path)
-    if "/" not in text and not text.endswith(BUNDLE_SUFFIX):
-        raise BundleError(f"--policy {text!r}: there is no bundle file of that name and no shipped actor called "
-                          f"{text!r} in this installation; give the path of a {BUNDLE_SUFFIX} file written by "
-                          f"`snakefly export`, or leave --policy out to fly an untrained actor")
-    raise BundleError(f"--policy {text!r}: no such bundle file; give the path of a {BUNDLE_SUFFIX} file written "
-                      f"by `snakefly export`")
+    """Open an actor bundle: a shipped actor's name (`w_smooth`) or the path of a bundle file."""
+    from policy.shipped import resolve_actor  # standard library only
+
+    return ActorBundle.load(resolve_actor(name_or_path))
 
 
 def bundle_camera(bundle: ActorBundle) -> CameraConfig:

@@ -12,6 +12,8 @@ from pathlib import Path
 from sim.errors import UserInputError
 
 ACTORS_DIR = Path(__file__).resolve().parent / "actors"
+DEFAULT_ACTOR = "w_smooth"
+"""The actor `snakefly fly` and `snakefly bridge` fly when no --policy is given: the paper's full model."""
 BUNDLE_SUFFIX = ".snakefly"
 
 
