@@ -2,9 +2,12 @@
 
     python benchmarks/fuzz.py --target mission --count 100000 [--seed 1] [--timeout-s 1] [--out runs/fuzz]
 
-Targets: `mission` (sim.mission.parse_mission: only MissionError is allowed) and `mavlink-parser`
-(pymavlink's robust common-dialect parser as the endpoints use it: nothing may be raised). The SITL
-endpoint and the bridge link become targets through `sim.fuzz.UdpPingTarget` once they run standalone.
+Targets: `mission` (sim.mission.parse_mission: only MissionError is allowed), `mavlink-parser`
+(pymavlink's robust common-dialect parser as the endpoints use it: nothing may be raised),
+`sitl-endpoint` (a real SITL on free ports; each input goes to its offboard port, then a PING that must be
+answered: `sim.fuzz.SitlEndpointTarget`; afterwards the vehicle must not have moved more than 0.1 m nor be
+armed) and `bridge-link` (a real `bridge.link.MavlinkLink` on a free UDP port; each input, half of them
+re-addressed as the autopilot's, then a sentinel that `poll()` must hand back: `bridge.fuzz_target`).
 The first crashing and hanging inputs are saved under --out (one .bin with the input, one .txt with
 the traceback); replay one with `python -c "from sim.fuzz import mission_target; mission_target(open(P,'rb').read())"`.
 """
@@ -12,11 +15,14 @@ the traceback); replay one with `python -c "from sim.fuzz import mission_target;
 from __future__ import annotations
 
 import argparse
+import contextlib
+import logging
 import os
 import platform
 import sys
 import warnings
 from collections.abc import Callable, Iterator
+from contextlib import AbstractContextManager
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -24,22 +30,37 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from sim.fuzz import Target, frame_inputs, fuzz_target, mavlink_parser_target, mission_target, mission_texts
+from bridge.fuzz_target import BridgeLinkTarget, bridge_link_inputs
+from sim.fuzz import (
+    SitlEndpointTarget,
+    Target,
+    frame_inputs,
+    fuzz_target,
+    mavlink_parser_target,
+    mission_target,
+    mission_texts,
+)
 from sim.mission import MissionError
 
 
 @dataclass(frozen=True)
 class FuzzTargetSpec:
-    """A target, its input generator and the exceptions it may raise on bad input."""
+    """How to open a target, its input generator and the exceptions it may raise on bad input.
 
-    target: Target
+    `open_target` returns a context manager that yields the target (started SITL, bound link) and tears it
+    down; a target with an `after_run_problems()` method is asked after the run what it found wrong.
+    """
+
+    open_target: Callable[[], AbstractContextManager[Target]]
     inputs: Callable[[np.random.Generator, int], Iterator[bytes]]
     expected: tuple[type[BaseException], ...]
 
 
 TARGETS = {
-    "mission": FuzzTargetSpec(mission_target, mission_texts, (MissionError,)),
-    "mavlink-parser": FuzzTargetSpec(mavlink_parser_target, frame_inputs, ()),
+    "mission": FuzzTargetSpec(lambda: contextlib.nullcontext(mission_target), mission_texts, (MissionError,)),
+    "mavlink-parser": FuzzTargetSpec(lambda: contextlib.nullcontext(mavlink_parser_target), frame_inputs, ()),
+    "sitl-endpoint": FuzzTargetSpec(SitlEndpointTarget, frame_inputs, ()),
+    "bridge-link": FuzzTargetSpec(BridgeLinkTarget, bridge_link_inputs, ()),
 }
 
 
@@ -67,17 +88,29 @@ def main() -> int:
     p.add_argument("--out", type=Path, default=Path("runs/fuzz"), help="folder for crashing inputs")
     p.add_argument("--keep", type=int, default=5, help="findings saved per kind (default 5)")
     args = p.parse_args()
+    # The bridge-link target plays an autopilot that never acknowledges the link's commands: their
+    # time-out warnings are expected there and would bury the report.
+    logging.getLogger("bridge.link").setLevel(logging.ERROR)
     print(f"machine: {machine()}")
     print(f"seed {args.seed}, {args.count} inputs per target, limit {args.timeout_s} s per input")
     failed = False
     for name in args.target or sorted(TARGETS):
         spec = TARGETS[name]
-        with warnings.catch_warnings():
+        with warnings.catch_warnings(), spec.open_target() as target:
             warnings.simplefilter("ignore", RuntimeWarning)  # numpy overflow warnings from extreme values
-            report = fuzz_target(spec.target, spec.inputs(np.random.default_rng(args.seed), args.count),
+            report = fuzz_target(target, spec.inputs(np.random.default_rng(args.seed), args.count),
                                  timeout_s=args.timeout_s, expected=spec.expected, name=name,
                                  save_dir=args.out / name, max_saved=args.keep)
+            check = getattr(target, "after_run_problems", None)
+            problems = check() if check is not None else []
+            state = getattr(target, "vehicle_state", None)
+            vehicle = state() if state is not None else None
         print(report.summary())
+        if vehicle is not None:
+            print(f"  vehicle after the run: moved {vehicle[0]:.4f} m (ground truth), armed {vehicle[1]}")
+        if problems:
+            print(f"  after the run: {'; '.join(problems)}")
+            failed = True
         print(f"  crashes {report.crashes} {report.error_types or ''}, hangs {report.hangs}, "
               f"{report.inputs_per_s:.0f} inputs/s over {report.elapsed_s:.1f} s")
         for f in report.findings:

@@ -31,12 +31,20 @@ from bridge.depth_source import RenderedDepthSource
 from bridge.link import ConnectionStringError, parse_connection_string
 from bridge.mission_log import MissionLog
 from bridge.runtime import PolicyRuntime, bundle_camera, load_policy
-from bridge.sequence import FlightResult, MissionFlight, PreflightError, QuietReporter, Reporter
+from bridge.sequence import (
+    BRIDGE_LINK_CONFIG,
+    FlightResult,
+    MissionFlight,
+    PreflightError,
+    QuietReporter,
+    Reporter,
+)
 from policy.bundle import ActorBundle
 from sim.errors import UserInputError
 from sim.frames import mission_to_ned
 from sim.mission import Mission, load_mission, resolve_mission_path
 from sim.render import CameraConfig
+from sim.signing import SigningSetup
 
 DEFAULT_RUNS_DIR = Path("runs")
 UNTRAINED_BUNDLE_NAME = "untrained_actor.snakefly"
@@ -293,8 +301,19 @@ def _print_summary(summary: dict[str, Any], reporter: Reporter, as_json: bool) -
 # ---------------------------------------------------------------------------------------------------
 
 
+def signing_setup(args: argparse.Namespace) -> SigningSetup | None:
+    """The `--signing-key` / `--signing-state-dir` options, checked (a bad key file is a UserInputError)."""
+    key, state_dir = getattr(args, "signing_key", None), getattr(args, "signing_state_dir", None)
+    if key is None:
+        return None
+    setup = SigningSetup(Path(key), None if state_dir is None else Path(state_dir))
+    setup.check()
+    return setup
+
+
 def _prepare(args: argparse.Namespace, command: str) -> tuple[Mission, Path, PolicyRuntime, str]:
     """Everything that can be wrong in the user's input, checked before any connection or arming."""
+    signing_setup(args)  # the key first: a wrong key file needs no mission or bundle to be reported
     mission = _load_mission(args.mission)
     log_dir = Path(args.log_dir) if args.log_dir is not None else default_log_dir(mission, command)
     try:
@@ -334,11 +353,13 @@ def _flight_meta(mission: Mission, runtime: PolicyRuntime, flight: MissionFlight
 
 
 def _build_flight(connection: str, mission: Mission, runtime: PolicyRuntime, log_dir: Path, reporter: Reporter,
-                  policy_note: str) -> tuple[MissionFlight, MissionLog]:
+                  policy_note: str, signing: SigningSetup | None = None) -> tuple[MissionFlight, MissionLog]:
     depth = RenderedDepthSource(mission, runtime.camera)
     mission_log = MissionLog(log_dir)
+    link_config = replace(BRIDGE_LINK_CONFIG, signing=signing)
     try:
-        flight = MissionFlight(connection, mission, runtime, depth, mission_log, reporter=reporter)
+        flight = MissionFlight(connection, mission, runtime, depth, mission_log, link_config=link_config,
+                               reporter=reporter)
     except ConnectionStringError as exc:
         mission_log.close()
         raise UserInputError(str(exc)) from None
@@ -367,7 +388,14 @@ def run_fly(args: argparse.Namespace) -> int:
                  "--speed", "max" if math.isinf(speed) else repr(speed),
                  "--seed", str(int(args.seed)), "--log", str(log_dir.resolve()), "--offboard-port", "0",
                  "--offboard-remote-port", str(port), "--no-gcs", *([] if args.no_lockstep else ["--lockstep"])]
-    flight, mission_log = _build_flight(f"udpin:127.0.0.1:{port}", mission, runtime, log_dir, reporter, policy_note)
+    signing = signing_setup(args)
+    if signing is not None:
+        sitl_args += ["--signing-key", str(signing.key_path.resolve())]
+        if signing.state_dir is not None:
+            sitl_args += ["--signing-state-dir", str(signing.state_dir.resolve())]
+        reporter.step(f"MAVLink signing on both sides with {signing.key_path}")
+    flight, mission_log = _build_flight(f"udpin:127.0.0.1:{port}", mission, runtime, log_dir, reporter, policy_note,
+                                        signing)
     wall_start = time.monotonic()
     sitl = None
     try:
@@ -409,7 +437,10 @@ def run_bridge(args: argparse.Namespace) -> int:
         raise UserInputError(f"--connect: {exc}") from None
     mission, log_dir, runtime, policy_note = _prepare(args, "bridge")
     reporter.step(f"policy: {policy_note}")
-    flight, mission_log = _build_flight(args.connect, mission, runtime, log_dir, reporter, policy_note)
+    signing = signing_setup(args)
+    if signing is not None:
+        reporter.step(f"MAVLink signing with {signing.key_path}")
+    flight, mission_log = _build_flight(args.connect, mission, runtime, log_dir, reporter, policy_note, signing)
     try:
         result = _fly(flight)
     finally:
@@ -448,6 +479,12 @@ def _add_common(p: argparse.ArgumentParser, *, policy_required: bool) -> None:
     p.add_argument("--json", action="store_true", help="print one JSON object at the end, nothing else")
     p.add_argument("--log-dir", default=None, metavar="DIR",
                    help="where the tlog, policy log (and truth log, plot) go (default runs/<command>/<mission>_<time>)")
+    p.add_argument("--signing-key", default=None, metavar="FILE",
+                   help="MAVLink 2 signing key (`snakefly keygen FILE`; the vehicle must have the same key): sign "
+                        "everything sent, reject unsigned and wrongly signed packets" +
+                        ("; fly gives it to the SITL too" if not policy_required else ""))
+    p.add_argument("--signing-state-dir", default=None, metavar="DIR",
+                   help="folder of the signing timestamp files (default: the key's folder)")
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:

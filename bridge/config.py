@@ -12,6 +12,8 @@ from types import MappingProxyType
 
 from pymavlink.dialects.v20 import common as mavlink2
 
+from sim.signing import SigningSetup
+
 # The messages the bridge needs and the rates it asks for with SET_MESSAGE_INTERVAL. The EKF predicts
 # with every HIGHRES_IMU and needs an attitude at about the same rate; the position sources are updates.
 _DEFAULT_MESSAGE_RATES_HZ: Mapping[int, float] = MappingProxyType({
@@ -66,6 +68,9 @@ class LinkConfig:
     """Bytes asked of the transport per read (one UDP datagram, or a chunk of a TCP/serial stream)."""
     max_reads_per_poll: int = 512
     """Reads per `poll()` at most, so a flood cannot hold the caller forever."""
+    signing: SigningSetup | None = None
+    """MAVLink 2 signing (`--signing-key`): sign everything sent, reject unsigned and wrongly signed packets.
+    The link's timestamp file is `signing.state_path(SIGNING_ROLE)`; None = no signing."""
 
     def __post_init__(self) -> None:
         for name in ("system_id", "component_id"):

@@ -41,8 +41,16 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from bridge.config import DEFAULT_LINK_CONFIG, LinkConfig
 from sim.frames import GeodeticPoint
+from sim.signing import RejectionLog, SigningPolicy, share_signing
 
 log = logging.getLogger(__name__)
+
+SIGNING_ROLE = "bridge"
+"""The role in the name of the bridge link's signing timestamp file (`SigningSetup.state_path`)."""
+SIGNING_LINK_ID = 0
+"""The bridge's signing link id: its one link, channel 0 (the signing guide's convention)."""
+_SIGNATURE_REJECTED_REASON = "Invalid signature"
+"""pymavlink's BAD_DATA reason for a packet its signing checks rejected."""
 
 M = mavlink2
 MAVMessage = mavlink2.MAVLink_message
@@ -443,6 +451,14 @@ class LinkCounters:
     rx_messages: int = 0
     rx_bad_data: int = 0
     rx_unknown: int = 0
+    rx_truncated: int = 0
+    """UDP datagrams that ended inside a frame (the rest of that frame is dropped with the datagram)."""
+    rx_unsigned_rejected: int = 0
+    """With signing: unsigned (or MAVLink 1) packets not on the allow-list."""
+    rx_bad_signature: int = 0
+    """With signing: packets signed with another key or altered after signing."""
+    rx_replay_rejected: int = 0
+    """With signing: packets whose timestamp is not newer than their stream's newest (replays)."""
     tx_messages: int = 0
     tx_errors: int = 0
     heartbeats_sent: int = 0
@@ -494,6 +510,18 @@ class MavlinkLink:
         self._mav = mavlink2.MAVLink(self._conn, config.system_id, config.component_id)
         self._parser = mavlink2.MAVLink(None, 0, 0)
         self._parser.robust_parsing = True
+        self._datagrams = self.spec.kind in ("udpin", "udpout")  # one recv = one whole datagram
+        self.signing: SigningPolicy | None = None
+        self._rejection_log: RejectionLog | None = None
+        if config.signing is not None:
+            try:
+                self.signing = config.signing.policy(SIGNING_ROLE, SIGNING_LINK_ID)
+                self.signing.apply(self._parser)
+            except BaseException:
+                self._conn.close()
+                raise
+            share_signing(self._parser, self._mav)
+            self._rejection_log = RejectionLog(log, str(self.spec), config.signing.reject_log_period_s)
         self.counters = LinkCounters()
         self.status = VehicleStatus()
         self.timesync = TimeSync(config)
@@ -539,6 +567,8 @@ class MavlinkLink:
         if not self._closed:
             self._closed = True
             self._conn.close()
+            if self.signing is not None:
+                self.signing.close()  # the signing guide: store the timestamp on shutdown
 
     def __enter__(self) -> MavlinkLink:
         return self
@@ -634,13 +664,32 @@ class MavlinkLink:
             out.extend(self._parse(bytes(data) if not isinstance(data, bytes) else data))
         return out
 
+    def _start_datagram(self) -> None:
+        """Forget a frame left unfinished by the previous datagram.
+
+        Frames never span UDP datagrams, so a datagram that ends inside a frame (garbage, or a header
+        claiming more bytes than came) must not swallow the start of the next one: the fuzzer found that a
+        stream parser kept across datagrams lost the next valid frame after about a third of hostile inputs.
+        TCP and serial are byte streams, where the parser's state must carry over.
+        """
+        parser = self._parser
+        if parser.buf_len() > 0:
+            self.counters.rx_truncated += 1
+        parser.buf = bytearray()
+        parser.buf_index = 0
+        parser.expected_length = mavlink2.HEADER_LEN_V1 + 2
+        parser.have_prefix_error = False
+
     def _parse(self, data: bytes) -> list[MAVMessage]:
+        if self._datagrams:
+            self._start_datagram()
         msgs = self._parser.parse_buffer(data) or []
         now = self._clock()
         good = []
         for msg in msgs:
             if msg.get_msgId() == M.MAVLINK_MSG_ID_BAD_DATA:
-                self.counters.rx_bad_data += 1
+                if self.signing is None or str(getattr(msg, "reason", "")) != _SIGNATURE_REJECTED_REASON:
+                    self.counters.rx_bad_data += 1  # (signing rejections are counted with their reason below)
                 continue
             if isinstance(msg, mavlink2.MAVLink_unknown):
                 self.counters.rx_unknown += 1
@@ -650,7 +699,18 @@ class MavlinkLink:
                 self._tlog(time.time_ns() // 1000, bytes(msg.get_msgbuf()))
             self._handle(msg, now)
             good.append(msg)
+        if self.signing is not None:
+            self._count_signing()
         return good
+
+    def _count_signing(self) -> None:
+        policy = self.signing.counters  # type: ignore[union-attr]
+        c = self.counters
+        if policy.rejected != c.rx_unsigned_rejected + c.rx_bad_signature + c.rx_replay_rejected:
+            c.rx_unsigned_rejected = policy.rejected_unsigned
+            c.rx_bad_signature = policy.rejected_bad_signature
+            c.rx_replay_rejected = policy.rejected_replay
+            self._rejection_log.update(policy, time.monotonic())  # type: ignore[union-attr]
 
     def _from_autopilot(self, msg: MAVMessage) -> bool:
         ap = self.autopilot
@@ -740,6 +800,10 @@ class MavlinkLink:
 
     def _service(self, now_s: float) -> None:
         cfg = self.config
+        if self.signing is not None:
+            # Sign with the clock's time, save the timestamp when due, report late rejections (all cheap).
+            self.signing.refresh()
+            self._rejection_log.update(self.signing.counters, time.monotonic())  # type: ignore[union-attr]
         if now_s - self._last_heartbeat_sent_s >= cfg.heartbeat_period_s:
             self._last_heartbeat_sent_s = now_s
             self._send_heartbeat()

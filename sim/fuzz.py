@@ -18,10 +18,13 @@ Generators (each takes a `numpy.random.Generator`, so a run is repeatable from i
 - `mutated_files`: byte-level mutations of example files: the hook for policy bundle files (a
   structure-aware bundle mutator belongs next to it once the bundle loader is a target).
 
-Targets: `mission_target` (the mission loader) and `mavlink_parser_target` (pymavlink's robust parser)
-now, fed by `mission_texts` and `frame_inputs`. Network endpoints plug in as `UdpPingTarget`: it sends
+Targets: `mission_target` (the mission loader) and `mavlink_parser_target` (pymavlink's robust parser),
+fed by `mission_texts` and `frame_inputs`. Network endpoints plug in as `UdpPingTarget`: it sends
 the input to the endpoint's UDP port, then a PING, and raises `EndpointUnresponsiveError` (a crash) unless
-the endpoint answers. Run everything with `benchmarks/fuzz.py`.
+the endpoint answers; `SitlEndpointTarget` does that against a real SITL it starts on free ports and
+reports whether the vehicle moved or armed. The bridge's link is `bridge.fuzz_target.BridgeLinkTarget`
+(`as_sender` re-addresses inputs so they reach handlers that only trust one sender). Run everything with
+`benchmarks/fuzz.py`.
 """
 
 from __future__ import annotations
@@ -312,7 +315,7 @@ def mutated_frames(rng: np.random.Generator, count: int) -> Iterator[bytes]:
         elif choice < 0.65 and payload:
             k = int(rng.integers(len(payload)))  # an extreme byte pattern (NaN, 0xFF.., 0x00..)
             pattern = (b"\xff\xff\xff\x7f", b"\x00\x00\xc0\x7f", b"\xff" * 8, b"\x00" * 8)[int(rng.integers(4))]
-            payload[k:k + len(pattern)] = pattern
+            payload[k:k + len(pattern)] = pattern[:len(payload) - k]  # overwrite only: a payload has <= 255 bytes
         elif choice < 0.8:
             new_len = int(rng.integers(0, 256))  # truncated (pymavlink zero-fills) or over-long payload
             payload = (payload + bytearray(rng.bytes(max(0, new_len - len(payload)))))[:new_len]
@@ -627,3 +630,94 @@ class UdpPingTarget:
     def close(self) -> None:
         """Close the socket."""
         self.sock.close()
+
+
+# ------------------------------------------------------------------------------------------ endpoint targets
+
+
+def as_sender(frame: bytes, system_id: int, component_id: int) -> bytes:
+    """The frame re-addressed as sent by (system_id, component_id), CRC repaired; other bytes unchanged.
+
+    Receivers act only on some senders (the bridge on the autopilot it discovered): re-addressed frames
+    reach those handlers. Inputs that are not MAVLink frames come back unchanged.
+    """
+    try:
+        header, _length, _msg_id = _frame_layout(frame)
+    except ValueError:
+        return frame
+    buf = bytearray(frame)
+    # v2 header: marker, len, incompat, compat, seq, SYS, COMP, id; v1: marker, len, seq, SYS, COMP, id.
+    at = 5 if header == MAVLINK2_HEADER_BYTES else 3
+    buf[at], buf[at + 1] = system_id & 0xFF, component_id & 0xFF
+    return repair_crc(bytes(buf))
+
+
+@dataclass(frozen=True)
+class SitlFuzzConfig:
+    """The SITL a `SitlEndpointTarget` starts: a bundled mission, real time, on free ports on 127.0.0.1."""
+
+    mission: str = "train"
+    seed: int = 0
+    speed: float = 1.0            # real time: the vehicle sits on the ground, the loop waits on its sockets
+    answer_timeout_s: float = 1.0
+
+
+class SitlEndpointTarget:
+    """The SITL's MAVLink endpoint (`sim.sitl.SitlServer`, the real one) behind a `UdpPingTarget`.
+
+    Each input goes to the offboard link's port, then a PING; no answer within the timeout is a crash
+    (`EndpointUnresponsiveError`). `vehicle_state()` tells whether the inputs moved or armed the vehicle.
+    A context manager: the SITL starts on enter and stops (re-raising any error of its loop) on exit.
+    """
+
+    def __init__(self, config: SitlFuzzConfig | None = None) -> None:
+        self.config = config or SitlFuzzConfig()
+        self.server: Any = None
+        self.ping: UdpPingTarget | None = None
+        self.start_position_ned_m: tuple[float, float, float] | None = None
+
+    def __enter__(self) -> SitlEndpointTarget:
+        from sim.sitl import SitlConfig, SitlServer  # late: JSBSim loads only for this target
+
+        cfg = self.config
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:  # a port nobody listens on until the
+            probe.bind(("127.0.0.1", 0))                                  # fuzzer speaks (then the SITL learns it)
+            remote = int(probe.getsockname()[1])
+        self.server = SitlServer(SitlConfig(mission=cfg.mission, speed=cfg.speed, seed=cfg.seed, offboard_local_port=0,
+                                            offboard_remote_port=remote, gcs_local_port=None)).start()
+        self.ping = UdpPingTarget(UdpPingConfig(("127.0.0.1", self.server.offboard_port), cfg.answer_timeout_s))
+        self.start_position_ned_m = self._position()
+        return self
+
+    def _position(self) -> tuple[float, float, float]:
+        p = self.server.runner.autopilot.truth.position_ned_m  # read-only, from the loop thread's last step
+        return float(p[0]), float(p[1]), float(p[2])
+
+    def __call__(self, data: bytes) -> None:
+        assert self.ping is not None, "use SitlEndpointTarget as a context manager"
+        self.ping(data)
+
+    def vehicle_state(self) -> tuple[float, bool]:
+        """(metres the vehicle moved since the start, whether it is armed) by the simulation's ground truth."""
+        assert self.start_position_ned_m is not None
+        return math.dist(self.start_position_ned_m, self._position()), bool(self.server.runner.autopilot.armed)
+
+    def counters(self) -> dict[str, int]:
+        """The endpoint's receive and send counters."""
+        return self.server.runner.endpoint.counters()
+
+    def after_run_problems(self, max_move_m: float = 0.1) -> list[str]:
+        """What is wrong with the vehicle after the run: moved more than `max_move_m`, armed."""
+        moved_m, armed = self.vehicle_state()
+        problems = []
+        if moved_m > max_move_m:
+            problems.append(f"the vehicle moved {moved_m:.3f} m (limit {max_move_m} m)")
+        if armed:
+            problems.append("the vehicle is armed")
+        return problems
+
+    def __exit__(self, *exc: object) -> None:
+        if self.ping is not None:
+            self.ping.close()
+        if self.server is not None:
+            self.server.stop()

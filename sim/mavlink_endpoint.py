@@ -19,6 +19,7 @@ import logging
 import math
 import socket
 import struct
+import time
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field, fields
 from enum import IntEnum
@@ -26,7 +27,9 @@ from typing import TYPE_CHECKING, Any, NamedTuple
 
 from pymavlink.dialects.v20 import common as mavlink2
 
+from sim.errors import UserInputError
 from sim.frames import ned_to_geodetic
+from sim.signing import RejectionLog, SigningPolicy, SigningSetup, share_signing
 
 if TYPE_CHECKING:  # the endpoint only duck-types the Autopilot; importing it would load JSBSim
     from sim.autopilot import Autopilot
@@ -320,6 +323,10 @@ class LinkCounters:
     rx_unknown_params: int = 0
     rx_ignored: int = 0           # valid messages the vehicle does not act on (client heartbeats, ...)
     rx_errors: int = 0            # socket errors and parser failures outside pymavlink's robust mode
+    # With signing on (--signing-key): packets rejected before any handler saw them.
+    rx_unsigned_rejected: int = 0  # unsigned (or MAVLink 1), not on the allow-list
+    rx_bad_signature: int = 0      # signed with another key, or altered after signing
+    rx_replay_rejected: int = 0    # a timestamp not newer than the stream's newest: a replayed or stale packet
     tx_messages: int = 0
     tx_errors: int = 0
 
@@ -408,15 +415,22 @@ _PACKERS = {m.id: FramePacker(m) for m in (
     mavlink2.MAVLink_local_position_ned_message, mavlink2.MAVLink_timesync_message)}
 
 
+# The reason pymavlink gives a packet that its signing checks rejected (robust parsing turns the error into BAD_DATA).
+_SIGNATURE_REJECTED_REASON = "Invalid signature"
+
 # At most this many datagrams are read per socket per wake, so that a flood cannot starve the simulation.
 MAX_DATAGRAMS_PER_WAKE = 256
 MAX_DATAGRAM_BYTES = 65535
 
 
 class MavlinkLink:
-    """A UDP socket with its own MAVLink encoder (sequence numbers), parser, schedule and counters."""
+    """A UDP socket with its own MAVLink encoder (sequence numbers), parser, schedule and counters.
 
-    def __init__(self, config: LinkConfig, identity: VehicleIdentity) -> None:
+    With a `SigningPolicy` the parser accepts only signed packets (the policy's allow-list aside) and
+    the encoder signs everything it sends, with the same signing state (`sim.signing.share_signing`).
+    """
+
+    def __init__(self, config: LinkConfig, identity: VehicleIdentity, signing: SigningPolicy | None = None) -> None:
         self.config = config
         self.counters = LinkCounters()
         self.scheduler = StreamScheduler(config.rates_hz)
@@ -437,6 +451,16 @@ class MavlinkLink:
         self._encoder = mavlink2.MAVLink(None, identity.system_id, identity.component_id)
         self._parser = mavlink2.MAVLink(None, 0, 0)
         self._parser.robust_parsing = True
+        self.signing = signing
+        self._rejection_log: RejectionLog | None = None
+        if signing is not None:
+            try:
+                signing.apply(self._parser)
+            except BaseException:
+                self.sock.close()
+                raise
+            share_signing(self._parser, self._encoder)
+            self._rejection_log = RejectionLog(log, config.name)
 
     @property
     def local_port(self) -> int:
@@ -520,7 +544,9 @@ class MavlinkLink:
             msg_id = msg.get_msgId()
             if msg_id == mavlink2.MAVLINK_MSG_ID_BAD_DATA:
                 reason = str(getattr(msg, "reason", ""))
-                if "CRC" in reason:
+                if reason == _SIGNATURE_REJECTED_REASON and self.signing is not None:
+                    pass  # counted by the policy, with its reason (below)
+                elif "CRC" in reason:
                     self.counters.rx_bad_crc += 1
                 else:
                     self.counters.rx_bad_data += 1
@@ -529,11 +555,31 @@ class MavlinkLink:
             else:
                 self.counters.rx_messages += 1
                 valid.append(msg)
+        if self.signing is not None:
+            self._count_signing()
         return valid
 
+    def _count_signing(self) -> None:
+        policy = self.signing.counters  # type: ignore[union-attr]
+        c = self.counters
+        if policy.rejected != c.rx_unsigned_rejected + c.rx_bad_signature + c.rx_replay_rejected:
+            c.rx_unsigned_rejected = policy.rejected_unsigned
+            c.rx_bad_signature = policy.rejected_bad_signature
+            c.rx_replay_rejected = policy.rejected_replay
+            self._rejection_log.update(policy, time.monotonic())  # type: ignore[union-attr]
+
+    def refresh_signing(self) -> None:
+        """Move the signing timestamp to the clock and save it when due (call about once a second)."""
+        if self.signing is not None:
+            self.signing.refresh()
+            # Rejections after the last log line of a burst are reported here, a second later at most.
+            self._rejection_log.update(self.signing.counters, time.monotonic())  # type: ignore[union-attr]
+
     def close(self) -> None:
-        """Close the socket."""
+        """Close the socket; with signing, save the timestamps (the signing guide: on shutdown)."""
         self.sock.close()
+        if self.signing is not None:
+            self.signing.close()
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -645,7 +691,8 @@ class MavlinkEndpoint:
     """
 
     def __init__(self, autopilot: Autopilot, links: Sequence[LinkConfig],
-                 identity: VehicleIdentity | None = None) -> None:
+                 identity: VehicleIdentity | None = None, signing: SigningSetup | None = None) -> None:
+        """`signing`: sign every link (link id = its index in `links`, state file per link name)."""
         if not links:
             raise ValueError("MavlinkEndpoint needs at least one LinkConfig")
         self.autopilot = autopilot
@@ -658,9 +705,10 @@ class MavlinkEndpoint:
         self._cached_geodetic: Any = None
         self.links: list[MavlinkLink] = []
         try:
-            for cfg in links:
-                self.links.append(MavlinkLink(cfg, self.identity))
-        except OSError:
+            for link_id, cfg in enumerate(links):
+                policy = signing.policy(cfg.name, link_id) if signing is not None else None
+                self.links.append(MavlinkLink(cfg, self.identity, policy))
+        except (OSError, UserInputError):
             self.close()
             raise
         self._builders: dict[int, Callable[[MavlinkLink], MAVMessage | FieldValues | None]] = {
@@ -734,8 +782,18 @@ class MavlinkEndpoint:
                 setattr(total, name, getattr(total, name) + value)
         return total.as_dict()
 
+    @property
+    def signing(self) -> bool:
+        """Whether the links sign and check signatures."""
+        return any(link.signing is not None for link in self.links)
+
+    def refresh_signing(self) -> None:
+        """Advance every link's signing timestamp to the clock and save it when due (about once a second)."""
+        for link in self.links:
+            link.refresh_signing()
+
     def close(self) -> None:
-        """Close every socket."""
+        """Close every socket (and save the signing timestamps)."""
         for link in self.links:
             link.close()
 

@@ -358,6 +358,79 @@ class SigningPolicy:
         return False
 
 
+# ------------------------------------------------------------------------------------------ one side's setup
+
+
+@dataclass(frozen=True)
+class SigningSetup:
+    """Signing as a program turns it on from the command line (`--signing-key FILE [--signing-state-dir DIR]`).
+
+    Every link gets its own `SigningPolicy` (pymavlink keeps one `signing` state per MAVLink object) and
+    its own timestamp file, named after the key and the link's role, in `state_dir` (default: the key's
+    folder): `vehicle.key.offboard.timestamp.json`, `vehicle.key.bridge.timestamp.json`. One file per link,
+    so that two links, or a SITL and a bridge sharing a key file on one machine, never overwrite each
+    other's state.
+    """
+
+    key_path: Path
+    state_dir: Path | None = None
+    reject_log_period_s: float = 1.0
+    """Rejected packets are logged at most once per this many seconds per link (a flood must not flood the log)."""
+
+    def state_path(self, role: str) -> Path:
+        """The timestamp file of the link with this role ("offboard", "gcs", "bridge")."""
+        folder = self.state_dir if self.state_dir is not None else Path(self.key_path).parent
+        return Path(folder) / f"{Path(self.key_path).name}.{role}{STATE_SUFFIX}"
+
+    def check(self) -> None:
+        """Raise `SigningError` now (before anything flies) if the key or the state folder cannot be used."""
+        load_key(self.key_path)
+        folder = self.state_dir if self.state_dir is not None else Path(self.key_path).parent
+        if not Path(folder).is_dir():
+            raise SigningError(f"{folder}: the signing-state folder does not exist; create it or give another "
+                               f"with --signing-state-dir")
+
+    def policy(self, role: str, link_id: int, sign_outgoing: bool = True) -> SigningPolicy:
+        """A new policy for one link (apply it to that link's parser)."""
+        return SigningPolicy.from_key_file(self.key_path, SigningConfig(link_id=link_id, sign_outgoing=sign_outgoing),
+                                           state_path=self.state_path(role))
+
+
+class RejectionLog:
+    """Logs a link's signing rejections at most once per period, with the counts since the last line."""
+
+    def __init__(self, logger: Any, link_name: str, period_s: float = 1.0) -> None:
+        self._log = logger
+        self._name = link_name
+        self._period_s = period_s
+        self._logged = SigningCounters()
+        self._last_log_monotonic = -float("inf")
+
+    def update(self, counters: SigningCounters, monotonic_s: float) -> None:
+        """Call after parsing; logs a WARNING if there are new rejections and the period has passed."""
+        if counters.rejected == self._logged.rejected or monotonic_s - self._last_log_monotonic < self._period_s:
+            return
+        old = self._logged
+        self._log.warning("link %s: MAVLink signing rejected %d unsigned, %d badly signed, %d replayed packet(s) "
+                          "since the last report (totals %d / %d / %d)", self._name,
+                          counters.rejected_unsigned - old.rejected_unsigned,
+                          counters.rejected_bad_signature - old.rejected_bad_signature,
+                          counters.rejected_replay - old.rejected_replay, counters.rejected_unsigned,
+                          counters.rejected_bad_signature, counters.rejected_replay)
+        self._logged = SigningCounters(**asdict(counters))
+        self._last_log_monotonic = monotonic_s
+
+
+def share_signing(parser: mavlink2.MAVLink, encoder: mavlink2.MAVLink) -> None:
+    """Make `encoder` sign with the state of `parser` (after `SigningPolicy.apply(parser)`).
+
+    pymavlink signs in `MAVLink_message.pack(mav)` with `mav.signing` and checks in `parser.decode` with
+    `parser.signing`. A link that parses with one MAVLink object and encodes with another must give both the
+    same `signing` object: one key, one outgoing timestamp (the one the policy persists), one set of streams.
+    """
+    encoder.signing = parser.signing
+
+
 def allow_list(names: Iterable[str]) -> frozenset[int]:
     """Message ids of the given message names (e.g. ["RADIO_STATUS"]), with a clear error for a typo."""
     ids = set()

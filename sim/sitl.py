@@ -43,8 +43,12 @@ from sim.mavlink_endpoint import (
     MavlinkLink,
     px4_sitl_links,
 )
+from sim.signing import SigningSetup
 
 log = logging.getLogger(__name__)
+
+# How often (wall seconds) the links' signing timestamps follow the clock and are saved when due.
+SIGNING_REFRESH_PERIOD_S = 1.0
 
 # In --speed max the sockets are polled every this many physics steps (20 ms simulated at 250 Hz, well
 # under a millisecond of wall time): one select() per step would cost a tenth of the loop.
@@ -108,6 +112,10 @@ class SitlConfig:
     max_lag_s: float = 0.25
     """Real-time modes: when the simulation falls this far behind the wall clock it drops the lag
     (counted in `RunStats.overruns`) instead of racing to catch up."""
+    signing_key: Path | None = None
+    """MAVLink 2 signing key file (`snakefly keygen`); None = no signing, as PX4's default."""
+    signing_state_dir: Path | None = None
+    """Where the per-link signing timestamp files live; None = beside the key."""
 
     def __post_init__(self) -> None:
         if not (self.speed > 0.0) or math.isnan(self.speed):
@@ -210,11 +218,19 @@ class SitlRunner:
                                offboard_remote_port=config.offboard_remote_port,
                                gcs_local_port=config.gcs_local_port, gcs_remote_port=config.gcs_remote_port,
                                bind_host=config.bind_host, remote_host=config.remote_host)
+        signing = (SigningSetup(Path(config.signing_key), None if config.signing_state_dir is None
+                                else Path(config.signing_state_dir)) if config.signing_key is not None else None)
         try:
-            self.endpoint = MavlinkEndpoint(self.autopilot, links)
+            if signing is not None:
+                signing.check()
+            self.endpoint = MavlinkEndpoint(self.autopilot, links, signing=signing)
         except OSError as exc:
             self._close_truth_log()
             raise UserInputError(str(exc.strerror or exc)) from None
+        except UserInputError:
+            self._close_truth_log()
+            raise
+        self._next_signing_refresh_s = time.monotonic() + SIGNING_REFRESH_PERIOD_S
         self.stats = RunStats()
         self._stop = threading.Event()
         self._wake_r, self._wake_w = socket.socketpair()
@@ -318,6 +334,10 @@ class SitlRunner:
 
     def _serve(self, timeout_s: float) -> None:
         """Wait up to `timeout_s` for traffic and handle whatever arrived."""
+        now = time.monotonic()
+        if now >= self._next_signing_refresh_s:
+            self._next_signing_refresh_s = now + SIGNING_REFRESH_PERIOD_S
+            self.endpoint.refresh_signing()
         try:
             readable, _, _ = select.select(self._fds, [], [], max(0.0, timeout_s))
         except InterruptedError:
@@ -587,6 +607,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="host the links send to until a client speaks (default 127.0.0.1)")
     p.add_argument("--duration", type=float, default=None, metavar="S",
                    help="stop after this many simulated seconds (default: run until Ctrl-C)")
+    p.add_argument("--signing-key", type=Path, default=None, metavar="FILE",
+                   help="MAVLink 2 signing key (make one with `snakefly keygen FILE`): every link signs what it "
+                        "sends and rejects unsigned and wrongly signed packets (docs/reliability.md)")
+    p.add_argument("--signing-state-dir", type=Path, default=None, metavar="DIR",
+                   help="folder of the signing timestamp files, one per link (default: the key's folder)")
 
 
 def config_from_args(args: argparse.Namespace) -> SitlConfig:
@@ -599,7 +624,8 @@ def config_from_args(args: argparse.Namespace) -> SitlConfig:
         params=dict(args.param), log_dir=args.log, lockstep=lockstep,
         offboard_local_port=args.offboard_port, offboard_remote_port=args.offboard_remote_port,
         gcs_local_port=None if args.no_gcs else args.gcs_port, gcs_remote_port=args.gcs_remote_port,
-        bind_host=args.bind, remote_host=args.remote_host, duration_s=args.duration)
+        bind_host=args.bind, remote_host=args.remote_host, duration_s=args.duration,
+        signing_key=args.signing_key, signing_state_dir=args.signing_state_dir)
 
 
 CLI_DESCRIPTION = ("Run the JSBSim quadrotor with its PX4-like autopilot behind PX4 SITL's two MAVLink links "
@@ -630,8 +656,9 @@ def run_command(args: argparse.Namespace) -> int:
         speed = "max" if math.isinf(config.speed) else f"{config.speed:g}x"
         lock = (f", lockstep every {config.lockstep.period_s:g} s (timeout {config.lockstep.timeout_s:g} s)"
                 if config.lockstep else "")
+        signing = f", MAVLink signing with {config.signing_key}" if config.signing_key is not None else ""
         print(f"snakefly sitl: mission {config.mission}, speed {speed}, seed {config.seed}, "
-              f"noise {config.noise_scale:g}{lock}")
+              f"noise {config.noise_scale:g}{lock}{signing}")
         for line in runner.describe():
             print(line)
         if runner.truth_log_path is not None:
