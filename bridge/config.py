@@ -189,8 +189,10 @@ class SafetyConfig:
     max_acceleration_mps2: float = 6.0
     """Rate limit of the commanded velocity: |v_k - v_{k-1}| <= this * dt. Above PX4's MPC_ACC_HOR_MAX
     (5 m/s^2), which the vehicle applies anyway, so it changes only what the vehicle could not follow."""
-    corridor_half_width_m: float = 5.0
-    """Distance from the route segment beyond which the vehicle is out of its corridor -> HOLD."""
+    corridor_half_width_m: float = 6.5
+    """Distance from the route segment beyond which the vehicle is out of its corridor -> HOLD. The actors
+    train in 15 m wide scenes whose only limit is the vehicle's geofence (the container less 1 m), so a
+    detour may take them 6.5 m off the route; a narrower corridor would stop flights the actor handles."""
     max_consecutive_bad_actions: int = 3
     """NaN or out-of-range actions in a row before the bridge gives up and commands HOLD (each -> zero velocity)."""
     land_after_abort: bool = True
