@@ -137,6 +137,10 @@ def default_log_dir(mission: Mission, command: str) -> Path:
     return path
 
 
+UNTRAINED_POLICY = "untrained"
+"""`--policy untrained`: fly an actor with random weights made for the flight (exercises the pipeline)."""
+
+
 def make_untrained_bundle_file(path: Path, seed: int) -> Path:
     """An untrained actor bundle (random weights) made by `policy.export` in a child process.
 
@@ -322,17 +326,18 @@ def _prepare(args: argparse.Namespace, command: str) -> tuple[Mission, Path, Pol
         raise UserInputError(f"--log-dir {log_dir}: cannot create it ({exc}); give a writable directory") from None
     from policy.shipped import DEFAULT_ACTOR, shipped_names
 
-    if args.policy is not None:
+    if args.policy is not None and args.policy != UNTRAINED_POLICY:
         bundle = load_policy(args.policy)
         policy_note = str(args.policy)
-    elif DEFAULT_ACTOR in shipped_names():
+    elif args.policy is None and DEFAULT_ACTOR in shipped_names():
         bundle = load_policy(DEFAULT_ACTOR)
         policy_note = f"{DEFAULT_ACTOR} (shipped)"
     else:
         path = make_untrained_bundle_file(log_dir / UNTRAINED_BUNDLE_NAME, args.seed)
         bundle = ActorBundle.load(path)
-        policy_note = (f"UNTRAINED actor (random weights, made for this flight: {path}); no trained actor is "
-                       f"shipped yet: pass --policy FILE.snakefly for a trained one")
+        why = "as asked" if args.policy == UNTRAINED_POLICY else "no trained actor is shipped in this installation"
+        policy_note = (f"UNTRAINED actor (random weights, made for this flight: {path}; {why}); pass --policy "
+                       f"w_smooth or --policy FILE.snakefly for a trained one")
     camera = bundle_camera(bundle)
     if args.camera:
         camera = parse_camera_overrides(args.camera, camera)
@@ -470,8 +475,8 @@ def _add_common(p: argparse.ArgumentParser, *, policy_required: bool) -> None:
                    help="bundled mission (train, ts1, ts2, ts3) or a mission YAML file")
     p.add_argument("--policy", required=policy_required, default=None, metavar="NAME_OR_FILE",
                    help="a shipped actor's name (w_smooth, ...) or an actor bundle (.snakefly) written by "
-                        "`snakefly export`" + ("" if policy_required else "; default: the shipped w_smooth (an "
-                                               "UNTRAINED actor made for the flight if none is shipped)"))
+                        "`snakefly export`, or 'untrained' (random weights, made for the flight)"
+                        + ("" if policy_required else "; default: the shipped w_smooth"))
     p.add_argument("--camera", default=None, metavar="KEY=VALUE,...",
                    help="the depth camera when it differs from the bundle's, e.g. width_px=64,height_px=48 "
                         "(checked against the bundle's manifest before arming)")

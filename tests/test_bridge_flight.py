@@ -4,7 +4,7 @@ Nothing is mocked: the SITL is `python -m sim.sitl` (JSBSim, the PX4-like autopi
 bridge is `bridge.cli` in-process or as its own process, and the actors are real ONNX models run by
 onnxruntime. The actors here are tiny hand-built ONNX graphs (onnx.helper) with a real bundle manifest:
 a constant action (fly forward), NaN, so that each path is exercised on purpose; the untrained actor of
-`policy.export` is flown by `snakefly fly` without --policy in `test_fly_default_untrained_policy`.
+`policy.export` is flown by `snakefly fly --policy untrained` in `test_fly_untrained_policy`.
 """
 
 from __future__ import annotations
@@ -228,9 +228,18 @@ def test_fly_untrained_actor_into_obstacles(tmp_path: Path) -> None:
     assert summary["avg_acceleration_mps2"] is not None
 
 
-def test_fly_default_untrained_policy(tmp_path: Path, open_mission: Path) -> None:
-    """Without --policy, `fly` makes an untrained actor, says so, and flies it through the whole pipeline."""
-    code, out, err = run_cli("fly", "--mission", str(open_mission), "--log-dir", str(tmp_path))
+def test_fly_default_is_the_shipped_actor(tmp_path: Path, open_mission: Path) -> None:
+    """Without --policy, `fly` flies the shipped w_smooth and says so."""
+    code, summary, err = fly_json("--mission", str(open_mission), "--log-dir", str(tmp_path))
+    assert code in (0, 1), err[-3000:]
+    assert summary["untrained_policy"] is False and summary["policy"] == "w_smooth (shipped)"
+    assert summary["bridge"]["steps"] > 0 and summary["bridge"]["disarmed"]
+
+
+def test_fly_untrained_policy(tmp_path: Path, open_mission: Path) -> None:
+    """`--policy untrained` makes an untrained actor, says so, and flies it through the whole pipeline."""
+    code, out, err = run_cli("fly", "--mission", str(open_mission), "--policy", "untrained", "--log-dir",
+                             str(tmp_path))
     assert code in (0, 1), err[-3000:]
     assert "UNTRAINED" in out
     summary = json.loads((tmp_path / cli.SUMMARY_NAME).read_text())
