@@ -41,6 +41,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from bridge.config import DEFAULT_LINK_CONFIG, LinkConfig
 from sim.frames import GeodeticPoint
+from sim.px4_modes import px4_mode_parts
 from sim.signing import RejectionLog, SigningPolicy, share_signing
 
 log = logging.getLogger(__name__)
@@ -202,16 +203,6 @@ PX4_MAIN_OFFBOARD = 6
 PX4_SUB_AUTO_TAKEOFF = 2
 PX4_SUB_AUTO_LOITER = 3
 PX4_SUB_AUTO_LAND = 6
-
-
-def px4_custom_mode(main_mode: int, sub_mode: int = 0) -> int:
-    """HEARTBEAT.custom_mode of a PX4 main/sub mode (main in bits 16-23, sub in bits 24-31)."""
-    return ((int(main_mode) & 0xFF) << 16) | ((int(sub_mode) & 0xFF) << 24)
-
-
-def px4_mode_parts(custom_mode: int) -> tuple[int, int]:
-    """(main, sub) of a PX4 HEARTBEAT.custom_mode."""
-    return (int(custom_mode) >> 16) & 0xFF, (int(custom_mode) >> 24) & 0xFF
 
 
 def px4_mode_name(custom_mode: int) -> str:

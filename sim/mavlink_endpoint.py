@@ -29,6 +29,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from sim.errors import UserInputError
 from sim.frames import ned_to_geodetic
+from sim.px4_modes import px4_custom_mode, px4_mode_parts
 from sim.signing import RejectionLog, SigningPolicy, SigningSetup, share_signing
 
 if TYPE_CHECKING:  # the endpoint only duck-types the Autopilot; importing it would load JSBSim
@@ -64,16 +65,6 @@ class Px4AutoSubMode(IntEnum):
     MISSION = 4
     RTL = 5
     LAND = 6
-
-
-def px4_custom_mode(main_mode: int, sub_mode: int = 0) -> int:
-    """HEARTBEAT.custom_mode of a PX4 main/sub mode: main in bits 16-23, sub in bits 24-31."""
-    return ((int(main_mode) & 0xFF) << 16) | ((int(sub_mode) & 0xFF) << 24)
-
-
-def px4_mode_from_custom(custom_mode: int) -> tuple[int, int]:
-    """(main, sub) of a PX4 custom_mode word; inverse of `px4_custom_mode`."""
-    return (int(custom_mode) >> 16) & 0xFF, (int(custom_mode) >> 24) & 0xFF
 
 
 def px4_base_mode(main_mode: int, armed: bool) -> int:
@@ -1105,7 +1096,7 @@ class MavlinkEndpoint:
         if not self._targets_us(int(msg.target_system)):
             link.counters.rx_other_target += 1
             return
-        main, sub = px4_mode_from_custom(int(msg.custom_mode))
+        main, sub = px4_mode_parts(int(msg.custom_mode))
         result = self._set_mode(float(msg.base_mode), float(main), float(sub))
         if result != M.MAV_RESULT_ACCEPTED:
             link.counters.rx_rejected_commands += 1

@@ -18,18 +18,15 @@ import time
 from pathlib import Path
 
 import numpy as np
-import onnx
 import pytest
-from onnx import TensorProto, helper
+from bundles import write_constant_bundle
 
 from bridge import cli
 from bridge.mission_log import frame_source, read_policy_log, read_tlog
-from policy.bundle import CameraSpec, DeploymentSpec, build_manifest, write_bundle
 from sim.faultproxy import Direction, FaultProxy, FaultProxyConfig
 from sim.truth_log import read_truth_log
 
 ROOT = Path(__file__).resolve().parent.parent
-TEST_CAMERA = CameraSpec(width_px=32, height_px=24, hfov_deg=90.0, max_range_m=20.0, depth_kind="planar")
 
 # An obstacle-free corridor: flying straight forward reaches the goal.
 OPEN_MISSION_YAML = """\
@@ -40,38 +37,6 @@ route: {start: [2.0, 0.0, 3.0], goal: [12.0, 0.0, 3.0], goal_radius_m: 1.0}
 obstacles: []
 trials: {count: 1, time_limit_s: 30.0}
 """
-
-
-def write_constant_bundle(path: str | Path, action: tuple[float, float], *, camera: CameraSpec = TEST_CAMERA,
-                          stack_k: int = 4, policy_rate_hz: float = 10.0) -> Path:
-    """A bundle whose actor always answers `action` (NaN allowed): action = 0 * velocity + constant.
-
-    The graph reads the velocity input so that the output depends on the batch like a real actor's;
-    depth and target are declared inputs of the manifest's shapes (onnxruntime checks them).
-    """
-    batch = "batch"
-    inputs = [
-        helper.make_tensor_value_info("depth", TensorProto.UINT8, [batch, stack_k, camera.height_px, camera.width_px]),
-        helper.make_tensor_value_info("velocity", TensorProto.FLOAT, [batch, 2]),
-        helper.make_tensor_value_info("target", TensorProto.FLOAT, [batch, 2]),
-    ]
-    output = helper.make_tensor_value_info("action", TensorProto.FLOAT, [batch, 2])
-    zero = helper.make_tensor("zero", TensorProto.FLOAT, [], [0.0])
-    const = helper.make_tensor("const", TensorProto.FLOAT, [1, 2], [float(action[0]), float(action[1])])
-    nodes = [helper.make_node("Mul", ["velocity", "zero"], ["scaled"]),
-             helper.make_node("Add", ["scaled", "const"], ["action"])]
-    graph = helper.make_graph(nodes, "constant_actor", inputs, [output], initializer=[zero, const])
-    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
-    model.ir_version = 8
-    onnx.checker.check_model(model)
-    onnx_bytes = model.SerializeToString()
-    deployment = DeploymentSpec(camera=camera, depth_mode="shallow", shallow_truncate_m=3.0, depth_full_scale_m=3.0,
-                                target_encoding="unit_vector", speed_limit_mps=2.0, policy_rate_hz=policy_rate_hz)
-    manifest = build_manifest(deployment, stack_k=stack_k, velocity_dim=2, target_dim=2, velocity_scale_mps=2.0,
-                              target_scale=1.0, onnx_bytes=onnx_bytes, onnx_opset=17,
-                              versions={"snakefly": "test"},
-                              training={"untrained": True, "note": f"test actor: constant action {action}"})
-    return write_bundle(path, onnx_bytes, manifest)
 
 
 def run_cli(*argv: str) -> tuple[int, str, str]:

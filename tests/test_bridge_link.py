@@ -34,9 +34,9 @@ from bridge.link import (
     RestartDetector,
     TimeSync,
     parse_connection_string,
-    px4_custom_mode,
     px4_mode_name,
 )
+from sim.px4_modes import px4_custom_mode
 
 M = mavlink2
 

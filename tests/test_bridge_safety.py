@@ -14,10 +14,10 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from bridge.config import SafetyConfig
 from bridge.ekf import EkfHealth
-from bridge.link import px4_custom_mode
 from bridge.safety import ActionGuard, Corridor, VehicleMonitor, VelocityLimiter, Watchdog
 from sim.frames import mission_to_ned
 from sim.mission import Route
+from sim.px4_modes import px4_custom_mode
 from sim.route import RouteFrame
 
 HEALTHY = EkfHealth(True, False, (), 0.0, 0, 0.01)

@@ -27,7 +27,7 @@ from sim.mavlink_endpoint import (
     encode_param_value,
     px4_base_mode,
     px4_custom_mode,
-    px4_mode_from_custom,
+    px4_mode_parts,
 )
 from sim.sitl import READY_LINE, LockstepConfig, SitlConfig, SitlProcess, SitlServer
 from sim.truth_log import read_truth_log
@@ -47,7 +47,7 @@ def test_px4_custom_mode_matches_px4_numbers() -> None:
     assert px4_custom_mode(Px4MainMode.AUTO, Px4AutoSubMode.LAND) == 0x06040000
     for main in Px4MainMode:
         for sub in (0, *Px4AutoSubMode):
-            assert px4_mode_from_custom(px4_custom_mode(main, sub)) == (int(main), int(sub))
+            assert px4_mode_parts(px4_custom_mode(main, sub)) == (int(main), int(sub))
 
 
 def test_px4_base_mode_flags() -> None:
