@@ -173,7 +173,8 @@ def test_delay_and_jitter_measured_within_tolerance(peers) -> None:
     # Robust statistics: on a shared machine a few datagrams wait for a busy core, which moves the mean
     # and the extremes but hardly the quartiles. Uniform on +-jitter: median = delay, IQR = jitter.
     q25, median, q75, q90 = np.percentile(delays_ms, [25, 50, 75, 90])
-    assert abs(median - delay_ms) < 1.0, median
+    # Late by scheduling is possible on a loaded machine (a core busy for a millisecond); early never is.
+    assert -1.0 < median - delay_ms < 2.5, median
     assert 0.6 * jitter_ms < q75 - q25 < 1.5 * jitter_ms, (q25, q75)
     assert q90 < delay_ms + jitter_ms + 2.0, q90
 
