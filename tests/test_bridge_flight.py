@@ -296,7 +296,11 @@ def test_bridge_killed_midflight_vehicle_fails_safe(tmp_path: Path, open_mission
         deadline = time.monotonic() + 45.0
         actor_steps = 0
         while actor_steps < 10:  # the actor has flown a second
-            assert time.monotonic() < deadline and proc.poll() is None, "the bridge never reached the actor phase"
+            if proc.poll() is not None or time.monotonic() > deadline:
+                stderr = proc.stderr.read().decode(errors="replace") if proc.poll() is not None else ""
+                summary = tmp_path / cli.SUMMARY_NAME
+                pytest.fail(f"the bridge never reached the actor phase (exit {proc.poll()}); stderr: {stderr[-3000:]}; "
+                            f"summary: {summary.read_text()[-2000:] if summary.exists() else None}")
             gcs.poll(0.05)
             log_file = tmp_path / "policy.jsonl"
             actor_steps = log_file.read_text().count('"kind":"step"') if log_file.exists() else 0
