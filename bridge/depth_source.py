@@ -95,6 +95,9 @@ class RenderedDepthSource:
     def __init__(self, mission: Mission, camera: CameraConfig | None = None) -> None:
         self._renderer = DepthRenderer(Scene.from_mission(mission), camera)
         self.mission = mission
+        # Render once now, before anything is armed: the first render of a fresh installation compiles the
+        # numba kernels (seconds), which must never happen mid-flight where the watchdog would see a stall.
+        self._renderer.render_mission(mission.route.start, 0.0)
 
     @property
     def camera(self) -> CameraConfig:
