@@ -42,7 +42,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 from bridge.config import DEFAULT_LINK_CONFIG, LinkConfig
 from sim.frames import GeodeticPoint
 from sim.px4_modes import px4_mode_parts
-from sim.signing import RejectionLog, SigningPolicy, share_signing
+from sim.signing import RejectionLog, SigningPolicy, share_signing, sync_rejection_counters
 
 log = logging.getLogger(__name__)
 
@@ -695,13 +695,7 @@ class MavlinkLink:
         return good
 
     def _count_signing(self) -> None:
-        policy = self.signing.counters  # type: ignore[union-attr]
-        c = self.counters
-        if policy.rejected != c.rx_unsigned_rejected + c.rx_bad_signature + c.rx_replay_rejected:
-            c.rx_unsigned_rejected = policy.rejected_unsigned
-            c.rx_bad_signature = policy.rejected_bad_signature
-            c.rx_replay_rejected = policy.rejected_replay
-            self._rejection_log.update(policy, time.monotonic())  # type: ignore[union-attr]
+        sync_rejection_counters(self.signing.counters, self.counters, self._rejection_log)  # type: ignore[union-attr]
 
     def _from_autopilot(self, msg: MAVMessage) -> bool:
         ap = self.autopilot

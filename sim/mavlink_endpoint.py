@@ -30,7 +30,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 from sim.errors import UserInputError
 from sim.frames import ned_to_geodetic
 from sim.px4_modes import px4_custom_mode, px4_mode_parts
-from sim.signing import RejectionLog, SigningPolicy, SigningSetup, share_signing
+from sim.signing import RejectionLog, SigningPolicy, SigningSetup, share_signing, sync_rejection_counters
 
 if TYPE_CHECKING:  # the endpoint only duck-types the Autopilot; importing it would load JSBSim
     from sim.autopilot import Autopilot
@@ -551,13 +551,7 @@ class MavlinkLink:
         return valid
 
     def _count_signing(self) -> None:
-        policy = self.signing.counters  # type: ignore[union-attr]
-        c = self.counters
-        if policy.rejected != c.rx_unsigned_rejected + c.rx_bad_signature + c.rx_replay_rejected:
-            c.rx_unsigned_rejected = policy.rejected_unsigned
-            c.rx_bad_signature = policy.rejected_bad_signature
-            c.rx_replay_rejected = policy.rejected_replay
-            self._rejection_log.update(policy, time.monotonic())  # type: ignore[union-attr]
+        sync_rejection_counters(self.signing.counters, self.counters, self._rejection_log)  # type: ignore[union-attr]
 
     def refresh_signing(self) -> None:
         """Move the signing timestamp to the clock and save it when due (call about once a second)."""

@@ -421,6 +421,17 @@ class RejectionLog:
         self._last_log_monotonic = monotonic_s
 
 
+def sync_rejection_counters(policy: SigningCounters, counters: Any, rejection_log: RejectionLog | None) -> None:
+    """Copy a policy's rejection counts into a link's counters (`rx_unsigned_rejected`, `rx_bad_signature`,
+    `rx_replay_rejected`) when they changed, and let the rejection log report them."""
+    if policy.rejected != counters.rx_unsigned_rejected + counters.rx_bad_signature + counters.rx_replay_rejected:
+        counters.rx_unsigned_rejected = policy.rejected_unsigned
+        counters.rx_bad_signature = policy.rejected_bad_signature
+        counters.rx_replay_rejected = policy.rejected_replay
+        if rejection_log is not None:
+            rejection_log.update(policy, time.monotonic())
+
+
 def share_signing(parser: mavlink2.MAVLink, encoder: mavlink2.MAVLink) -> None:
     """Make `encoder` sign with the state of `parser` (after `SigningPolicy.apply(parser)`).
 
