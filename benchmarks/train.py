@@ -43,6 +43,9 @@ CANDIDATES: dict[str, dict[str, object]] = {
     "b64_32x24": dict(batch_size=64),
     "flat_16x12": dict(depth_width_px=16, depth_height_px=12),
     "1thread_32x24": dict(update_threads=1),
+    "1thread_k6_32x12": dict(update_threads=1, stack_k=6, depth_height_px=12),
+    "1thread_k4_32x12": dict(update_threads=1, depth_height_px=12),
+    "1thread_k6_32x12_b64": dict(update_threads=1, stack_k=6, depth_height_px=12, batch_size=64),
 }
 
 

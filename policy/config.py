@@ -40,14 +40,15 @@ class RewardConfig:
     """Outer edge of the hard margin zone, metres from the nearest obstacle surface (sim.config)."""
     d_obs_floor_m: float = 0.05
     """d_obs is clamped to at least this in -C2/d_obs, so a touch or collision (d_obs <= 0) scores -C2/floor = -24."""
-    c3_collinearity_per_m: float = 5.0
-    """C3: weight of the collinearity defect (metres); a right-angle turn of 0.2 m steps costs about -0.59."""
-    c4_second_order_per_m: float = 5.0
-    """C4: weight of |p_{t-1} - 2 p_t + p_{t+1}| (metres); stopping from 2 m/s in one 0.1 s step costs -1."""
+    c3_collinearity_per_m: float = 20.0
+    """C3: weight of the collinearity defect (metres); a 30 deg turn between 0.2 m steps costs about -0.27."""
+    c4_second_order_per_m: float = 20.0
+    """C4: weight of |p_{t-1} - 2 p_t + p_{t+1}| (metres); 1 m/s^2 at 10 Hz costs -0.2 per step, on the scale of
+    R_towards, so jitter costs more than it gains (5 was too weak to matter: paths stayed rough)."""
     r_goal: float = 50.0
     """R_g: reward on arrival at the destination."""
-    r_collision: float = -50.0
-    """R_c: reward on collision (negative)."""
+    r_collision: float = -100.0
+    """R_c: reward on collision (negative); about the whole return of a flight, so no shortcut pays for a crash."""
     forward_per_m: float = 2.0
     """R_f forward weight: reward per metre of progress along the route (0.4 per step at 2 m/s, 10 Hz)."""
     deviation_per_m: float = 0.1
@@ -62,8 +63,8 @@ class RewardConfig:
     """Ablation: 'shallow' depth truncated at shallow_truncate_m, or the camera's full 'deep' depth."""
     target_encoding: TargetEncoding = "unit_vector"
     """Ablation: the state's and R_towards' target term: 'unit_vector' to the destination, or 'distance' to it."""
-    shallow_truncate_m: float = 3.0
-    """Shallow depth truncation, metres: twice d_soft, so the soft zone is seen a few steps before it is entered."""
+    shallow_truncate_m: float = 5.0
+    """Shallow depth truncation, metres: 2.5 s ahead at 2 m/s, time for a gentle detour (3 m forced sharp ones)."""
 
     def __post_init__(self) -> None:
         if not 0.0 < self.d_hard_m < self.d_soft_m:

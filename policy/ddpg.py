@@ -1,5 +1,11 @@
 """DDPG (Lillicrap et al., 2016) over the paper's LSTM actor-critic, CleanRL style, top to bottom.
 
+With TD3's three fixes (Fujimoto et al., 2018) as switches, on by default: clipped double Q
+(cfg.twin_critics), target policy smoothing (cfg.target_noise_sigma) and delayed actor updates
+(cfg.policy_frequency). Plain DDPG (all three off: twin_critics False, target_noise_sigma 0,
+policy_frequency 1) trained here with evaluation success swinging by 50 points between checkpoints
+(docs/training.md); the fixes target exactly the critic's overestimation behind such swings.
+
 One `DDPGAgent` holds the online and target networks, the two Adam optimizers, the exploration noise
 and the step counters; the training loop (the CLI) owns the env and the `ReplayBuffer` and calls:
 
@@ -69,7 +75,7 @@ class DDPGConfig:
     """Seed of the network initialisation (torch.manual_seed) and of the agent's numpy generator (noise)."""
     stack_k: int = 4
     """Depth frames per observation (oldest first); the LSTM runs over them each step."""
-    depth_height_px: int = 24
+    depth_height_px: int = 12
     """Depth image height, pixels (must equal the camera's height_px)."""
     depth_width_px: int = 32
     """Depth image width, pixels (must equal the camera's width_px)."""
@@ -107,6 +113,12 @@ class DDPGConfig:
     """Gradient updates per env step after learning_starts (may be fractional, e.g. 0.5)."""
     policy_frequency: int = 2
     """Actor and target updates happen on every policy_frequency-th critic update (CleanRL's delay)."""
+    twin_critics: bool = True
+    """TD3's clipped double Q: two critic heads on the shared feature, the TD target takes their minimum."""
+    target_noise_sigma: float = 0.2
+    """TD3's target policy smoothing: Gaussian noise (action units) on mu'(s') in the TD target; 0 turns it off."""
+    target_noise_clip: float = 0.5
+    """The target policy noise is clipped to +- this (action units)."""
     noise_kind: NoiseKind = "gaussian"
     """Exploration noise added to the actor's action: 'gaussian' (independent) or 'ou' (Ornstein-Uhlenbeck)."""
     noise_sigma_start: float = 0.3
@@ -140,7 +152,8 @@ class DDPGConfig:
             value = getattr(self, name)
             if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
                 raise ValueError(f"DDPGConfig.{name} = {value!r}: must be a finite number > 0")
-        for name in ("update_to_data", "noise_sigma_start", "noise_sigma_end", "ou_theta", "max_grad_norm"):
+        for name in ("update_to_data", "noise_sigma_start", "noise_sigma_end", "ou_theta", "max_grad_norm",
+                     "target_noise_sigma", "target_noise_clip"):
             value = getattr(self, name)
             if not (isinstance(value, int | float) and math.isfinite(value) and value >= 0):
                 raise ValueError(f"DDPGConfig.{name} = {value!r}: must be a finite number >= 0")
@@ -232,7 +245,8 @@ class DDPGAgent:
         critic_encoder = encoder()
         actor_encoder = critic_encoder if cfg.shared_encoder else encoder()
         self.actor = Actor(actor_encoder, ActorHead(**head_sizes))
-        self.critic = Critic(critic_encoder, CriticHead(**head_sizes))
+        self.critic = Critic(critic_encoder, CriticHead(**head_sizes),
+                             CriticHead(**head_sizes) if cfg.twin_critics else None)
         # One container for both, so that deepcopy keeps a shared encoder shared in the targets and
         # parameters() lists it once (the Polyak update walks both containers in step).
         self.online = nn.ModuleDict({"actor": self.actor, "critic": self.critic})
@@ -291,18 +305,15 @@ class DDPGAgent:
             next_velocity = torch.from_numpy(batch.next_velocity)
             next_target = torch.from_numpy(batch.next_target)
 
-            # TD target from the target networks: y = r + gamma (1 - terminated) Q'(s', mu'(s')).
-            with torch.no_grad():
-                next_depth = torch.from_numpy(batch.next_depth)
-                next_feature = self.target_critic.encoder(next_depth)
-                next_actor_feature = next_feature if cfg.shared_encoder else self.target_actor.encoder(next_depth)
-                next_action = self.target_actor.head(next_actor_feature, next_velocity, next_target)
-                next_q = self.target_critic.head(next_feature, next_velocity, next_target, next_action)
-                y = reward + cfg.gamma * not_done * next_q
+            next_depth = torch.from_numpy(batch.next_depth)
+            y = self.td_target(reward, not_done, next_depth, next_velocity, next_target)
 
             feature = self.critic.encoder(depth)
             q = self.critic.head(feature, velocity, target, action)
             critic_loss = nn.functional.mse_loss(q, y)
+            if cfg.twin_critics:
+                critic_loss = critic_loss + nn.functional.mse_loss(
+                    self.critic.twin_head(feature, velocity, target, action), y)
             self.critic_optimizer.zero_grad()
             critic_loss.backward()
             if cfg.max_grad_norm > 0:
@@ -325,6 +336,31 @@ class DDPGAgent:
                 info["actor_loss"] = float(actor_loss.detach())
         self.update_steps += 1
         return info
+
+    def td_target(self, reward: torch.Tensor, not_done: torch.Tensor, next_depth: torch.Tensor,
+                  next_velocity: torch.Tensor, next_target: torch.Tensor) -> torch.Tensor:
+        """y = r + gamma (1 - terminated) Q'(s', mu'(s') + eps), from the target networks, without gradient.
+
+        With twin critics Q' is the smaller of the two target heads; eps is the clipped target policy
+        noise (0 when target_noise_sigma is 0). Draws eps from the agent's generator when it is on.
+        """
+        cfg = self.cfg
+        with torch.no_grad():
+            next_feature = self.target_critic.encoder(next_depth)
+            next_actor_feature = next_feature if cfg.shared_encoder else self.target_actor.encoder(next_depth)
+            next_action = self.target_actor.head(next_actor_feature, next_velocity, next_target)
+            if cfg.target_noise_sigma > 0:
+                # TD3's target policy smoothing: Q' is read over a small neighbourhood of mu'(s'), so the
+                # actor cannot exploit a narrow peak of the critic. Drawn from the agent's numpy generator
+                # (torch's RNG is left to the initialisation), so a run stays repeatable.
+                smoothing = self.rng.normal(0.0, cfg.target_noise_sigma, tuple(next_action.shape))
+                smoothing = np.clip(smoothing, -cfg.target_noise_clip, cfg.target_noise_clip)
+                next_action = (next_action + torch.from_numpy(smoothing.astype(np.float32))).clamp(-1.0, 1.0)
+            next_q = self.target_critic.head(next_feature, next_velocity, next_target, next_action)
+            if self.target_critic.twin_head is not None:
+                next_q = torch.minimum(next_q, self.target_critic.twin_head(next_feature, next_velocity,
+                                                                            next_target, next_action))
+            return reward + cfg.gamma * not_done * next_q
 
     def _polyak_update(self) -> None:
         with torch.no_grad():

@@ -92,8 +92,8 @@ class EnvConfig:
     """Action scaling (speed limit), altitude hold and climb limit: policy.action, shared with the bridge."""
     stack_size: int = 4
     """k, the number of depth frames stacked in the observation (the paper's depth history)."""
-    camera: CameraConfig = field(default_factory=lambda: CameraConfig(width_px=32, height_px=24))
-    """The depth camera: 32x24 (90 deg hfov, 20 m range) by default, the update-cost-driven choice."""
+    camera: CameraConfig = field(default_factory=lambda: CameraConfig(width_px=32, height_px=12, hfov_deg=120.0))
+    """The depth camera: 32x12, 120 deg hfov, 20 m range by default (policy.train.TrainConfig says why)."""
     rewards: RewardConfig = field(default_factory=RewardConfig)
     """Reward constants and the paper's ablation switches (smoothness, depth mode, target encoding)."""
     sensor_noise: bool = True

@@ -117,12 +117,17 @@ class Actor(nn.Module):
 
 
 class Critic(nn.Module):
-    """Q(s, a): its own LSTM encoder (which the actor may share, see `policy.ddpg`) and a head."""
+    """Q(s, a): its own LSTM encoder (which the actor may share, see `policy.ddpg`) and a head.
 
-    def __init__(self, encoder: DepthLSTMEncoder, head: CriticHead) -> None:
+    `twin_head`, when given, is a second Q head on the same feature (TD3's clipped double Q: the TD
+    target takes the smaller of the two target Qs); `forward` and the actor's loss use `head` alone.
+    """
+
+    def __init__(self, encoder: DepthLSTMEncoder, head: CriticHead, twin_head: CriticHead | None = None) -> None:
         super().__init__()
         self.encoder = encoder
         self.head = head
+        self.twin_head = twin_head
 
     def forward(self, depth: torch.Tensor, velocity: torch.Tensor, target: torch.Tensor,
                 action: torch.Tensor) -> torch.Tensor:

@@ -79,6 +79,8 @@ class TrainConfig:
     """Paper model whose reward switches start the rewards section: w_smooth, wo_smooth, shallow_vec, ..."""
     steps: int = 300_000
     """Env steps to train for in total (counted across resumes; raise it with --resume to train longer)."""
+    wall_time_budget_s: float = 7200.0
+    """Training also ends (normally: checkpoint, export) once its wall clock, across resumes, reaches this; 0: none."""
     seed: int = 1
     """Seed of everything: network init and noise (DDPGConfig.seed), the env's episodes, the replay sampling."""
     eval_every_steps: int = 10_000
@@ -101,8 +103,10 @@ class TrainConfig:
     """Env: horizontal speed of a full-scale action (the networks divide the velocity by it too)."""
     camera_width_px: int = 32
     """Env: depth camera width, pixels (the network's input width)."""
-    camera_height_px: int = 24
-    """Env: depth camera height, pixels (the network's input height)."""
+    camera_height_px: int = 12
+    """Env: depth camera height, pixels (the network's input height; the scenes are flown at one altitude)."""
+    camera_hfov_deg: float = 120.0
+    """Env: depth camera horizontal field of view, degrees (wide, so an obstacle stays in view while passed)."""
     sensor_noise: bool = True
     """Env: sensor noise (and so estimation error) on, as the SITL flies."""
 
@@ -116,7 +120,11 @@ class TrainConfig:
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 0:
                 raise ValueError(f"TrainConfig.{name} = {value!r}: must be a whole number >= 0")
-        for name in ("policy_rate_hz", "speed_limit_mps"):
+        if not (isinstance(self.wall_time_budget_s, int | float) and not isinstance(self.wall_time_budget_s, bool)
+                and math.isfinite(self.wall_time_budget_s) and self.wall_time_budget_s >= 0):
+            raise ValueError(f"TrainConfig.wall_time_budget_s = {self.wall_time_budget_s!r}: must be a finite number "
+                             f"of seconds >= 0 (0: no budget)")
+        for name in ("policy_rate_hz", "speed_limit_mps", "camera_hfov_deg"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int | float) or not (math.isfinite(value)
                                                                                     and value > 0):
@@ -257,7 +265,8 @@ class RunConfig:
         t = self.train
         return EnvConfig(mission=mission if mission is not None else t.mission, policy_rate_hz=t.policy_rate_hz,
                          action=ActionConfig(speed_limit_mps=t.speed_limit_mps), stack_size=self.ddpg.stack_k,
-                         camera=CameraConfig(width_px=t.camera_width_px, height_px=t.camera_height_px),
+                         camera=CameraConfig(width_px=t.camera_width_px, height_px=t.camera_height_px,
+                                             hfov_deg=t.camera_hfov_deg),
                          rewards=self.rewards, sensor_noise=t.sensor_noise)
 
 
@@ -598,6 +607,7 @@ def train(run_dir: Path, run: RunConfig, resume: bool = False, command: Sequence
     session_start_wall = time.perf_counter()
     wall_at_start = state.wall_time_s
     stopped_early = False
+    budget_spent = False
 
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
@@ -608,6 +618,10 @@ def train(run_dir: Path, run: RunConfig, resume: bool = False, command: Sequence
         while agent.env_steps < cfg.steps:
             if stop.requested:
                 stopped_early = True
+                break
+            if (cfg.wall_time_budget_s and agent.env_steps % 20 == 0
+                    and wall_at_start + (time.perf_counter() - session_start_wall) >= cfg.wall_time_budget_s):
+                budget_spent = True
                 break
             t0 = time.perf_counter()
             action = agent.explore(obs)
@@ -707,7 +721,8 @@ def train(run_dir: Path, run: RunConfig, resume: bool = False, command: Sequence
     plot_curve(log.rows, list(eval_envs), paths.curve, f"{cfg.variant} on {cfg.mission}")
     which = "best" if paths.checkpoint("best").is_file() else "latest"
     bundle = export_run(run_dir, paths.bundle, which, run=run, command=command, state=state)
-    console.print(f"{'stopped early' if stopped_early else 'done'} at step {agent.env_steps} after "
+    ending = "stopped early" if stopped_early else ("wall-time budget spent" if budget_spent else "done")
+    console.print(f"{ending} at step {agent.env_steps} after "
                   f"{state.wall_time_s:.0f} s of training; exported the {which} actor"
                   f"{f' (step {state.best_step})' if which == 'best' else ''} to {bundle}")
     return TrainResult(run_dir=run_dir, steps=agent.env_steps, episodes=state.episodes, wall_time_s=state.wall_time_s,
@@ -715,22 +730,28 @@ def train(run_dir: Path, run: RunConfig, resume: bool = False, command: Sequence
                        stopped_early=stopped_early)
 
 
+RESUMABLE_FIELDS: tuple[str, ...] = ("train.steps", "train.wall_time_budget_s")
+"""Settings a resume may change: how long to train (both raise the run's end)."""
+
+
 def resume_config(run_dir: Path, overrides: Mapping[str, Any]) -> RunConfig:
-    """The config of a run to resume; settings given again must equal the run's, except train.steps."""
+    """The config of a run to resume; settings given again must equal the run's, except RESUMABLE_FIELDS."""
     run = load_run_config(run_dir)
     current = run.as_dict()
     changed = []
     for key, value in overrides.items():
         section, _, name = key.partition(".")
         have = current.get(section, {}).get(name)
-        if key != "train.steps" and (tuple(have) if isinstance(have, list) else have) != value:
+        if key not in RESUMABLE_FIELDS and (tuple(have) if isinstance(have, list) else have) != value:
             changed.append(f"{key} = {value!r} (the run has {have!r})")
     if changed:
         raise UserInputError(f"--resume continues {run_dir} with its own config.json; these settings cannot change "
-                             f"on resume: {'; '.join(changed)}; only --steps can: start a new run to change them")
-    if "train.steps" in overrides:
+                             f"on resume: {'; '.join(changed)}; only --steps and --wall-time-budget-s can: start a "
+                             f"new run to change them")
+    longer = {key.partition(".")[2]: overrides[key] for key in RESUMABLE_FIELDS if key in overrides}
+    if longer:
         try:
-            run = replace(run, train=replace(run.train, steps=int(overrides["train.steps"])))
+            run = replace(run, train=replace(run.train, **longer))
         except ValueError as exc:
             raise UserInputError(f"options: {exc}") from None
     return run

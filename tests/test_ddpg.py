@@ -108,6 +108,40 @@ def test_policy_frequency_delays_actor_and_targets() -> None:
     assert all(torch.equal(a, b) for a, b in zip(target, agent.target.parameters(), strict=True))
 
 
+def _td_inputs(cfg: DDPGConfig, rng: np.random.Generator) -> tuple[torch.Tensor, ...]:
+    batch, _ = toy_batch(cfg, cfg.batch_size, rng)
+    reward = torch.from_numpy(batch.reward)
+    not_done = torch.ones_like(reward)  # not terminal: the target networks' Q' enters y
+    return (reward, not_done, torch.from_numpy(batch.next_depth), torch.from_numpy(batch.next_velocity),
+            torch.from_numpy(batch.next_target))
+
+
+def test_td_target_takes_the_smaller_twin_q_and_smooths_reproducibly() -> None:
+    cfg = replace(TINY, twin_critics=True, target_noise_sigma=0.0, gamma=0.9)
+    agent = DDPGAgent(cfg)
+    reward, not_done, next_depth, next_velocity, next_target = _td_inputs(cfg, np.random.default_rng(3))
+    with torch.no_grad():
+        feature = agent.target_critic.encoder(next_depth)
+        mu = agent.target_actor.head(feature, next_velocity, next_target)
+        q1 = agent.target_critic.head(feature, next_velocity, next_target, mu)
+        q2 = agent.target_critic.twin_head(feature, next_velocity, next_target, mu)
+    assert not torch.equal(q1, q2)  # two independently initialised heads, so the min is not trivial
+    y = agent.td_target(reward, not_done, next_depth, next_velocity, next_target)
+    torch.testing.assert_close(y, reward + 0.9 * torch.minimum(q1, q2))
+    single = DDPGAgent(replace(cfg, twin_critics=False))
+    assert single.critic.twin_head is None
+    torch.testing.assert_close(single.td_target(reward, not_done, next_depth, next_velocity, next_target),
+                               reward + 0.9 * q1)
+
+    smoothed = replace(cfg, target_noise_sigma=0.3, target_noise_clip=0.2)
+    a, b = DDPGAgent(smoothed), DDPGAgent(smoothed)
+    inputs = (reward, not_done, next_depth, next_velocity, next_target)
+    y_a, y_b = a.td_target(*inputs), b.td_target(*inputs)
+    torch.testing.assert_close(y_a, y_b, rtol=0, atol=0)  # the same seed draws the same smoothing noise
+    assert not torch.equal(y_a, y)  # the noise moved the target action, so Q' changed
+    assert not torch.equal(a.td_target(*inputs), y_a)  # and each call draws anew
+
+
 def test_exploration_noise_schedule_and_kinds() -> None:
     cfg = replace(TINY, learning_starts=100, noise_sigma_start=0.4, noise_sigma_end=0.1, noise_decay_steps=1000)
     agent = DDPGAgent(cfg)

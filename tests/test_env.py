@@ -190,7 +190,7 @@ def test_observations_are_in_their_spaces_and_follow_the_estimate(train_env: Nav
     obs, _ = train_env.reset(seed=4)
     space = train_env.observation_space
     assert space.contains(obs)
-    assert obs["depth"].shape == (4, 24, 32) and obs["depth"].dtype == np.uint8
+    assert obs["depth"].shape == (4, 12, 32) and obs["depth"].dtype == np.uint8
     # A fresh stack holds the first frame k times.
     assert all(np.array_equal(obs["depth"][0], obs["depth"][i]) for i in range(4))
     for _ in range(15):  # sideways into open space, slowly forward: 1.5 s without reaching the first prism

@@ -59,7 +59,7 @@ def test_bundle_matches_the_torch_actor(exported: tuple[DDPGAgent, Path]) -> Non
     assert bundle.depth_shape == (3, 12, 16)
     assert m["inputs"]["depth"]["dtype"] == "uint8"
     assert m["camera"]["width_px"] == 16 and m["camera"]["hfov_deg"] == 90.0
-    assert m["depth"] == {"mode": "shallow", "truncate_m": 3.0, "uint8_full_scale_m": 3.0, "stack_k": 3}
+    assert m["depth"] == {"mode": "shallow", "truncate_m": 5.0, "uint8_full_scale_m": 5.0, "stack_k": 3}
     assert m["target"] == {"encoding": "unit_vector", "dim": 2}
     assert bundle.speed_limit_mps == 2.0 and bundle.policy_rate_hz == 10.0
     assert m["versions"]["torch"] == torch.__version__ and m["onnx"]["opset"] == 17

@@ -166,7 +166,7 @@ def test_ablation_switches() -> None:
     dist = _step(PAPER_VARIANTS["deep_dist"], "flying")
     assert dist.towards == pytest.approx(-0.05 * 8.0)
     assert PAPER_VARIANTS["deep_dist"].target_dim == 1 and PAPER_VARIANTS["w_smooth"].target_dim == 2
-    assert RewardConfig().depth_full_scale_m(20.0) == 3.0
+    assert RewardConfig().depth_full_scale_m(20.0) == 5.0
     assert PAPER_VARIANTS["deep_vec"].depth_full_scale_m(20.0) == 20.0
 
 

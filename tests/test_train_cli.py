@@ -95,7 +95,7 @@ def test_export_command_writes_a_loadable_bundle(smoke_run: Path, tmp_path: Path
     bundle = ActorBundle.load(out)
     assert bundle.manifest["training"]["checkpoint"] == "latest"
     assert bundle.manifest["training"]["env_steps"] == 300
-    assert bundle.depth_shape == (4, 24, 32)
+    assert bundle.depth_shape == (4, 12, 32)
 
 
 def test_evaluate_json_of_the_exported_bundle(smoke_run: Path, capsys: pytest.CaptureFixture[str]) -> None:
@@ -129,6 +129,21 @@ def test_resume_continues_the_step_counter_and_the_logs(smoke_run: Path, tmp_pat
     config = json.loads((run_dir / "config.json").read_text())
     assert config["sections"]["train"]["steps"] == 400  # the raised total; the resume is recorded too
     assert config["resumes"][-1]["steps"] == 400
+
+
+def test_wall_time_budget_ends_the_run_normally(smoke_run: Path, tmp_path: Path,
+                                                capsys: pytest.CaptureFixture[str]) -> None:
+    run_dir = tmp_path / "budget"
+    shutil.copytree(smoke_run, run_dir)
+    spent = json.loads((run_dir / "checkpoints" / "latest.json").read_text())["wall_time_s"]
+    assert spent > 0.0
+    capsys.readouterr()
+    # The smoke run's wall clock already exceeds this budget: the resumed run ends at once, exporting normally.
+    assert snakefly("train", "--mission", "train", "--out", run_dir, "--resume", "--steps", "400",
+                    "--wall-time-budget-s", str(spent / 2)) == 0
+    assert "wall-time budget spent at step 300" in capsys.readouterr().out
+    assert DDPGAgent.load(run_dir / "checkpoints" / "latest.pt").env_steps == 300
+    assert (run_dir / "actor.snakefly").is_file()
 
 
 def _error(capsys: pytest.CaptureFixture[str], *argv: str) -> str:
