@@ -20,6 +20,7 @@ def build_parser() -> argparse.ArgumentParser:
     from policy import cli as policy_cli
     from sim import cli as sim_cli
     from sim import sitl
+    from snakefly import reproduce
 
     parser = argparse.ArgumentParser(
         prog="snakefly",
@@ -38,6 +39,8 @@ def build_parser() -> argparse.ArgumentParser:
     env_evaluate = evaluate.get_default("func")
     evaluate.set_defaults(func=lambda args: bridge_cli.evaluate_full_command(args)
                           if args.pipeline == "full" else env_evaluate(args))
+    # `reproduce` trains (policy) and evaluates through the bridge: it lives at this top level too.
+    reproduce.register(sub)
     return parser
 
 
