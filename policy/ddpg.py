@@ -58,17 +58,17 @@ class DDPGConfig:
     load ~2; best round of 5 x 20 updates at batch 128, k = 4, LSTM(128), shared encoder unless said):
     flattened 64x48 frames 64 ms per update, 64x48 through the one-conv encoder 26 ms, flattened 32x24
     15-19 ms, 32x24 conv 12-17 ms (the same within the noise), 32x24 with separate actor and critic
-    LSTMs 26 ms, 32x24 on 1 thread 23 ms, LSTM(64) 9 ms, batch 64 10 ms, 16x12 9 ms. The update sets
-    the training time, and its cost follows the pixels the LSTM reads, so:
-    - 32x24 flattened frames: a quarter of 64x48's cost; at 90 deg hfov a 2.55 m prism 3 m away is
-      still ~13 px wide, and shallow depth only looks 3 m ahead. (64x48 through the conv encoder is the
-      next step up if 32x24 proves too coarse: about 1.5x the cost.)
+    LSTMs 26 ms, 32x24 on 1 thread 23-32 ms, 32x12 on 1 thread 18 ms, k = 6 at 32x12 on 1 thread 36 ms.
+    The update sets the training time, and its cost follows the pixels the LSTM reads and its steps, so:
+    - 32x12 flattened frames (the camera at 120 deg hfov): the scenes are flown at one altitude, so
+      rows matter less than columns; at 3.75 deg per column a 2.55 m prism 5 m away is still ~8 px wide.
+      Half of 32x24's cost on one thread.
+    - k = 4: the LSTM's recurrence is paid per frame (k = 6 doubled the update); the wide field of
+      view, not a longer history, keeps a passed obstacle in sight.
     - shared encoder: 45 % cheaper than separate LSTMs (see the module docstring).
-    - LSTM(128), batch 128: LSTM(64) or batch 64 would buy 1.6x more updates at a weaker fit; the
-      budget does not need them.
-    - update_to_data 1: at ~18 ms per update plus ~2 ms per env step and 0.6 ms per action, 2 hours
-      hold ~340-410k env steps and as many updates, several times what DDPG needs on tasks this size;
-      lower it (0.5: ~600k env steps) only if the env turns out slower.
+    - twin critics: a second small head on the shared feature, ~15 % on top.
+    - update_to_data 1: at ~20-30 ms per update plus ~2 ms per env step and ~1 ms per action, 2 hours
+      hold ~250-350k env steps and as many updates, more than DDPG needs on tasks this size.
     """
 
     seed: int = 1

@@ -59,6 +59,7 @@ from policy.evaluate import evaluate, summarize_trials
 from policy.export import deployment_spec, export_actor
 from policy.replay import ReplayBuffer
 from sim.errors import UserInputError
+from sim.machine import describe_machine
 from sim.mission import load_mission
 from sim.render import CameraConfig
 
@@ -356,19 +357,6 @@ def _versions() -> dict[str, str]:
             "numpy": np.__version__}
 
 
-def _machine() -> str:
-    cpu = platform.processor() or "unknown CPU"
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass  # not Linux: platform.processor() is what there is
-    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
-    return f"{cpu}, {cores} usable cores, {platform.system()} {platform.release()}"
-
-
 # ---- logging ----------------------------------------------------------------------------------------
 
 TRAIN_COLUMNS: tuple[str, ...] = (
@@ -561,7 +549,7 @@ def train(run_dir: Path, run: RunConfig, resume: bool = False, command: Sequence
     config_record = {
         "format": RUN_FORMAT, "version": RUN_FORMAT_VERSION, "sections": run.as_dict(),
         "env": asdict(run.env_config()), "eval_missions": eval_missions, "command": list(command),
-        "resumes": [], "versions": _versions(), "machine": _machine()}
+        "resumes": [], "versions": _versions(), "machine": describe_machine()}
     if resume:  # keep the command that started the run; record each resume (and a raised --steps) after it
         previous = json.loads(paths.config.read_text(encoding="utf-8"))
         config_record["command"] = previous.get("command", [])

@@ -56,6 +56,7 @@ from pathlib import Path
 from typing import Any
 
 from sim.errors import UserInputError
+from sim.machine import describe_machine
 
 TABLES: dict[str, tuple[str, ...]] = {"paper": ("table1", "table2"), "table1": ("table1",), "table2": ("table2",)}
 """What `snakefly reproduce TABLE` makes: both tables, or one."""
@@ -917,21 +918,6 @@ def results_markdown(results: Mapping[str, Any]) -> str:
 # ---------------------------------------------------------------------------------------------------
 # The run
 # ---------------------------------------------------------------------------------------------------
-
-
-def describe_machine() -> str:
-    """benchmarks.machine's one-line description (CPU, cores, memory, OS, Python, load) where it is importable."""
-    import importlib.util
-
-    # benchmarks/ is the repository's, not an installed package: load it from the checkout this module is in.
-    path = Path(__file__).resolve().parent.parent / "benchmarks" / "machine.py"
-    spec = importlib.util.spec_from_file_location("_snakefly_benchmarks_machine", path) if path.is_file() else None
-    if spec is None or spec.loader is None:  # an installed snakefly without the repository
-        return f"{platform.processor() or 'unknown CPU'}; {os.cpu_count()} logical cores; {platform.system()} " \
-               f"{platform.machine()}; Python {platform.python_version()}"
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return str(module.describe_machine())
 
 
 def versions() -> dict[str, str]:
