@@ -44,8 +44,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, default=0, metavar="S", help="trial i uses env seed S + i (default 0)")
     p.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
     p.add_argument("--pipeline", choices=PIPELINES, default="env",
-                   help="env: the Gymnasium env in process (default); full: SITL + bridge over MAVLink (not built "
-                        "yet)")
+                   help="env: the Gymnasium env in process (default); full: the SITL and the bridge over MAVLink "
+                        "(docs/replay.md)")
     p.set_defaults(func=_guarded(_cmd_evaluate))
 
     p = subparsers.add_parser("export", help="export a training run's actor to a bundle file",
