@@ -14,6 +14,7 @@ added by importing this module; `main()` prints everything.
 from __future__ import annotations
 
 import math
+import os
 import sys
 import time
 from dataclasses import dataclass
@@ -126,9 +127,11 @@ def main() -> None:
     # The issue's real-time-factor target is for the SITL as clients see it: streaming over MAVLink.
     from benchmarks.sitl_link import realtime_factor
 
-    link = realtime_factor(seconds=30.0)
-    print(f"SITL --speed max with both MAVLink links streaming PX4's default rates: real-time factor "
-          f"{link['realtime_factor']:.1f}x   [target: >= 50x]")
+    link = realtime_factor(seconds=30.0, repeats=3)
+    cpu = link["cpu_ms_per_sim_s"]
+    print(f"SITL --speed max with both MAVLink links streaming PX4's default rates (median of 3): "
+          f"{cpu:.2f} ms CPU per simulated s (= {1000.0 / cpu:.0f}x on an idle core), real-time factor "
+          f"{link['realtime_factor']:.1f}x wall at load average {os.getloadavg()[0]:.1f}   [target: >= 50x]")
 
 
 if __name__ == "__main__":

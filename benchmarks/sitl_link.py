@@ -6,13 +6,20 @@ profile, ATTITUDE 100 Hz, HIGHRES_IMU 50, GLOBAL_POSITION_INT 50, ...; ground-st
 normal profile). A separate process receives and counts the offboard link's datagrams, so the figure
 includes real sends to a real socket. The same flight without the endpoint is timed for comparison.
 Target (issue 3): real-time factor >= 50 on the project's 2-core machine.
+
+The machine is shared (training runs, other jobs), so the wall-clock real-time factor depends on its
+load. The load-independent figure is the CPU time the SITL loop's thread spends per simulated second
+(`time.thread_time`), printed first, with the real-time factor it would give on an idle core
+(1000 / CPU ms). Each figure is the median of `--repeats` runs.
 """
 
 from __future__ import annotations
 
 import argparse
 import math
+import os
 import socket
+import statistics
 import subprocess
 import sys
 import time
@@ -29,7 +36,7 @@ CLIMB_S = 4.0
 """Simulated seconds for the take-off climb before the measured hover."""
 
 _RECEIVER = r"""
-import socket, sys
+import socket, sys, time
 s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
 s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 22)
 s.bind(("127.0.0.1", 0))
@@ -45,8 +52,9 @@ try:
         n += 1
 except socket.timeout:
     pass
-print(n, flush=True)
+print(n, time.process_time(), flush=True)
 """
+"""Counts datagrams until 1.5 s of silence; prints their number and its own CPU seconds."""
 
 
 def _free_udp_port() -> int:
@@ -66,8 +74,8 @@ def _fly_to_hover(runner: SitlRunner) -> None:
     ap.run_for(CLIMB_S)
 
 
-def realtime_factor(seconds: float = 30.0, mission: str = "train") -> dict[str, float]:
-    """Fly `seconds` of simulated hover at --speed max with both links streaming; return the figures."""
+def _one_run(seconds: float, mission: str) -> dict[str, float]:
+    """One timed hover of `seconds` simulated at --speed max with both links streaming."""
     receiver = subprocess.Popen([sys.executable, "-c", _RECEIVER], stdout=subprocess.PIPE, text=True)
     try:
         assert receiver.stdout is not None
@@ -78,12 +86,14 @@ def realtime_factor(seconds: float = 30.0, mission: str = "train") -> dict[str, 
         runner = SitlRunner(config)
         try:
             _fly_to_hover(runner)
+            cpu0 = time.thread_time()
             stats = runner.run()
+            cpu_s = time.thread_time() - cpu0
             counters = runner.endpoint.counters()
-            offboard_sent = runner.endpoint.link("offboard").counters.tx_messages
+            offboard = runner.endpoint.link("offboard").counters
         finally:
             runner.close()
-        received = int(receiver.stdout.readline() or 0)
+        received_text, receiver_cpu_text = [*receiver.stdout.readline().split(), "0", "nan"][:2]
     finally:
         receiver.wait(10)
 
@@ -92,22 +102,38 @@ def realtime_factor(seconds: float = 30.0, mission: str = "train") -> dict[str, 
     alone.arm()
     alone.takeoff()
     alone.run_for(CLIMB_S)
-    t0 = time.perf_counter()
+    t0, cpu0 = time.perf_counter(), time.thread_time()
     alone.run_for(seconds)
+    alone_cpu_s = time.thread_time() - cpu0
     alone_wall_s = time.perf_counter() - t0
+    sim_s = stats.sim_time_s
     return {
-        "sim_s": stats.sim_time_s,
+        "sim_s": sim_s,
         "wall_s": stats.wall_time_s,
         "realtime_factor": stats.realtime_factor,
+        "cpu_ms_per_sim_s": 1000.0 * cpu_s / sim_s,
         "steps_per_wall_s": stats.steps / stats.wall_time_s,
         "tx_messages": float(counters["tx_messages"]),
-        "tx_per_sim_s": counters["tx_messages"] / stats.sim_time_s,
-        "offboard_tx_per_sim_s": offboard_sent / stats.sim_time_s,
-        "offboard_received": float(received),
-        "offboard_sent": float(offboard_sent),
+        "tx_per_sim_s": counters["tx_messages"] / sim_s,
+        "tx_datagrams_per_sim_s": counters["tx_datagrams"] / sim_s,
+        "offboard_tx_per_sim_s": offboard.tx_messages / sim_s,
+        "offboard_datagrams_per_sim_s": offboard.tx_datagrams / sim_s,
+        "offboard_received": float(received_text),
+        "offboard_sent": float(offboard.tx_datagrams),
+        "receiver_cpu_ms_per_sim_s": 1000.0 * float(receiver_cpu_text) / sim_s,
         "tx_errors": float(counters["tx_errors"]),
         "autopilot_alone_realtime_factor": seconds / alone_wall_s,
+        "autopilot_alone_cpu_ms_per_sim_s": 1000.0 * alone_cpu_s / seconds,
     }
+
+
+def realtime_factor(seconds: float = 30.0, mission: str = "train", repeats: int = 1) -> dict[str, float]:
+    """Fly `seconds` of simulated hover at --speed max with both links streaming, `repeats` times; return
+    the median of each figure (the counts are the same in every run)."""
+    if repeats < 1:
+        raise ValueError(f"repeats = {repeats}: give at least 1")
+    runs = [_one_run(seconds, mission) for _ in range(repeats)]
+    return {key: statistics.median(run[key] for run in runs) for key in runs[0]}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -115,17 +141,26 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seconds", type=float, default=30.0, help="simulated seconds to time (default 30)")
     parser.add_argument("--mission", default="train", help="mission name or file (default train)")
+    parser.add_argument("--repeats", type=int, default=3, help="runs; each figure is their median (default 3)")
     args = parser.parse_args(argv)
-    r = realtime_factor(args.seconds, args.mission)
-    print(f"machine: {describe_machine()}")
-    print(f"SITL --speed max, hover, both links streaming PX4 default rates, {r['sim_s']:.1f} s simulated:")
-    print(f"  real-time factor        {r['realtime_factor']:.1f}x   (target >= 50x)")
-    print(f"  wall time               {r['wall_s']:.2f} s, {r['steps_per_wall_s']:.0f} physics steps/s")
-    print(f"  messages sent           {r['tx_messages']:.0f} ({r['tx_per_sim_s']:.0f} per simulated s; "
-          f"offboard link {r['offboard_tx_per_sim_s']:.0f}/s), send errors {r['tx_errors']:.0f}")
-    print(f"  offboard link delivered {r['offboard_received']:.0f} of {r['offboard_sent']:.0f} datagrams "
-          f"to the receiver process")
-    print(f"  autopilot alone (no MAVLink): {r['autopilot_alone_realtime_factor']:.1f}x")
+    machine_before = describe_machine()
+    r = realtime_factor(args.seconds, args.mission, max(1, args.repeats))
+    print(f"machine: {machine_before}")
+    print(f"machine after the runs: load average {os.getloadavg()[0]:.1f}" if hasattr(os, "getloadavg") else "")
+    print(f"SITL --speed max, hover, both links streaming PX4 default rates, {r['sim_s']:.1f} s simulated, "
+          f"median of {max(1, args.repeats)} runs:")
+    cpu = r["cpu_ms_per_sim_s"]
+    print(f"  CPU time of the SITL loop  {cpu:.2f} ms per simulated s  (= {1000.0 / cpu:.1f}x on an idle core; "
+          f"load-independent; target <= 20 ms = 50x)")
+    print(f"  real-time factor (wall)    {r['realtime_factor']:.1f}x   (target >= 50x; depends on the load)")
+    print(f"  wall time                  {r['wall_s']:.2f} s, {r['steps_per_wall_s']:.0f} physics steps/s")
+    print(f"  messages sent              {r['tx_messages']:.0f} ({r['tx_per_sim_s']:.0f} per simulated s in "
+          f"{r['tx_datagrams_per_sim_s']:.0f} datagrams; offboard link {r['offboard_tx_per_sim_s']:.0f} messages "
+          f"in {r['offboard_datagrams_per_sim_s']:.0f} datagrams), send errors {r['tx_errors']:.0f}")
+    print(f"  offboard link delivered    {r['offboard_received']:.0f} of {r['offboard_sent']:.0f} datagrams "
+          f"to the receiver process (its CPU: {r['receiver_cpu_ms_per_sim_s']:.2f} ms per simulated s)")
+    print(f"  autopilot alone (no MAVLink): {r['autopilot_alone_cpu_ms_per_sim_s']:.2f} ms CPU per simulated s, "
+          f"{r['autopilot_alone_realtime_factor']:.1f}x wall")
     return 0
 
 

@@ -45,6 +45,7 @@ from sim.frames import mission_to_ned
 from sim.mission import Mission, load_mission, resolve_mission_path
 from sim.render import CameraConfig
 from sim.signing import SigningSetup
+from sim.timebase import parse_speed
 
 DEFAULT_RUNS_DIR = Path("runs")
 UNTRAINED_BUNDLE_NAME = "untrained_actor.snakefly"
@@ -112,18 +113,6 @@ def parse_camera_overrides(text: str, base: CameraConfig) -> CameraConfig:
 
 def _load_mission(name_or_path: str) -> Mission:
     return load_mission(name_or_path)  # MissionError is a UserInputError naming the file and the field
-
-
-def _speed(text: str) -> float:
-    if text.strip().lower() in ("max", "inf", "fast"):
-        return math.inf
-    try:
-        value = float(text)
-    except ValueError:
-        value = math.nan
-    if not (value > 0.0 and math.isfinite(value)):
-        raise argparse.ArgumentTypeError(f"expected a positive factor (1 = real time) or 'max', got {text!r}")
-    return value
 
 
 def default_log_dir(mission: Mission, command: str) -> Path:
@@ -499,7 +488,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                                             "MAVLink, print the flight's metrics, write the logs and a top-view "
                                             "plot. See docs/bridge.md.")
     _add_common(fly, policy_required=False)
-    fly.add_argument("--speed", type=_speed, default=math.inf, metavar="max|N",
+    fly.add_argument("--speed", type=parse_speed, default=math.inf, metavar="max|N",
                      help="SITL speed: max (default, with lockstep) or N times real time")
     fly.add_argument("--no-lockstep", action="store_true", help="let the SITL run without waiting for the bridge")
     fly.set_defaults(func=run_fly)

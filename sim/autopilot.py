@@ -16,6 +16,9 @@ PX4 behaviour reproduced (commander + navigator + flight tasks, simplified):
   entry needs a setpoint younger than COM_OF_LOSS_T; a stream gap of COM_OF_LOSS_T triggers
   COM_OBL_RC_ACT; bad setpoints (NaN, out of range, unsupported mask/frame) are refused and counted;
 * leaving the geofence (the mission container shrunk by `geofence_margin_m`) triggers GF_ACTION;
+* a failsafe action taken (offboard loss, geofence) sets `failsafe` until the user commands a mode or
+  the vehicle disarms (PX4's vehicle_status.failsafe; HEARTBEAT then reports MAV_STATE_CRITICAL);
+* DO_REPOSITION (`reposition`) in Hold glides the hold point to a new position, as PX4's navigator does;
 * touching an obstacle or wall (exact geometry, every physics step), or hitting the floor hard or on
   its side, crashes the vehicle: disarmed, "Crash detected" (MAV_SEVERITY_CRITICAL), logged.
 """
@@ -175,6 +178,23 @@ class AutopilotConfig:
     airborne_reset_time_s: float = 1.0
     """Time since boot at which `reset_airborne` puts the vehicle in the air: after the first GPS fix,
     as if it had taken off earlier, so that GPS fixes arrive at their normal cadence from the start."""
+    reposition_speed_mps: float = 5.0
+    """Horizontal speed of a DO_REPOSITION that gives none (PX4's MPC_XY_CRUISE default, 5 m/s)."""
+    reposition_brake_fraction: float = 0.5
+    """A reposition ramps up at MPC_ACC_HOR and brakes at this fraction of it (tuned: the goal is
+    overshot by under 0.2 m after a 5 m/s glide; PX4 shapes the same move with its jerk limit)."""
+
+
+@dataclass
+class _Reposition:
+    """A DO_REPOSITION under way: the hold point moves to `goal_ned_m`, ramping its speed at MPC_ACC_HOR."""
+
+    goal_ned_m: tuple[float, float, float]
+    speed_mps: float
+    """Horizontal cruise speed."""
+    horizontal_mps: float = 0.0
+    vertical_mps: float = 0.0
+    """Current speeds of the moving hold point (the trapezoid's state)."""
 
 
 @dataclass
@@ -248,6 +268,10 @@ class Autopilot:
         self._collision_ref = (0.0, 0.0, 0.0)
         self._was_on_ground = True
         self._last_descent_mps = 0.0
+        self.failsafe = False
+        """A failsafe action is in force (PX4's vehicle_status.failsafe): set when the offboard-loss or
+        geofence failsafe acts, cleared by the user's next mode command or by disarming."""
+        self._reposition: _Reposition | None = None
 
     def reset_airborne(self, position_ned_m: ArrayLike, yaw_rad: float, seed: int) -> None:
         """Start a new flight hovering at `position_ned_m`, heading `yaw_rad`: armed, in OFFBOARD, converged.
@@ -425,6 +449,7 @@ class Autopilot:
 
     def _do_disarm(self, text: str, severity: Severity = Severity.INFO) -> None:
         self.armed = False
+        self.failsafe = False
         self.vehicle.set_rotor_commands((0.0, 0.0, 0.0, 0.0))
         self._pos_ctl.reset()
         self._rate_ctl.reset()
@@ -444,6 +469,7 @@ class Autopilot:
         self._takeoff_target_z = -float(altitude_m)
         self._takeoff_xy = (pos[0], pos[1])
         self._enter(NavState.AUTO_TAKEOFF)
+        self.failsafe = False  # the user took over (PX4 clears a failsafe on a user mode change)
         return CommandResult.ACCEPTED
 
     def land(self) -> CommandResult:
@@ -451,6 +477,7 @@ class Autopilot:
         if self.crashed or not self.estimator.position_valid:
             return CommandResult.DENIED
         self._enter(NavState.AUTO_LAND)
+        self.failsafe = False
         return CommandResult.ACCEPTED
 
     def hold(self) -> CommandResult:
@@ -458,6 +485,7 @@ class Autopilot:
         if self.crashed or not self.estimator.position_valid:
             return CommandResult.DENIED
         self._enter(NavState.AUTO_LOITER)
+        self.failsafe = False
         return CommandResult.ACCEPTED
 
     def set_px4_mode(self, main_mode: int, sub_mode: int = 0) -> CommandResult:
@@ -474,6 +502,7 @@ class Autopilot:
         if target not in _IMPLEMENTED:
             return CommandResult.UNSUPPORTED
         if target == self.nav_state:
+            self.failsafe = False  # the user asks for the mode it is in: a take-over all the same
             return CommandResult.ACCEPTED
         if target == NavState.AUTO_TAKEOFF:
             return self.takeoff()
@@ -487,11 +516,114 @@ class Autopilot:
         elif not self.estimator.position_valid:
             return CommandResult.TEMPORARILY_REJECTED
         self._enter(target)
+        self.failsafe = False
         return CommandResult.ACCEPTED
+
+    def reposition(self, position_ned_m: tuple[float, float, float], yaw_rad: float = NAN,
+                   speed_mps: float = NAN, change_mode: bool = True) -> CommandResult:
+        """MAV_CMD_DO_REPOSITION as PX4 runs it: fly to `position_ned_m` and hold there.
+
+        `change_mode` (param2 bit MAV_DO_REPOSITION_FLAGS_CHANGE_MODE) switches to Hold first; without it
+        the command acts only in Hold (PX4's navigator runs the reposition in its loiter mode) and is
+        accepted without effect in other modes, as PX4's commander acknowledges it. NaN components keep
+        the current hold point's (all three NaN and no yaw: brake and hold here, PX4's pause). `yaw_rad`
+        NaN keeps the heading; `speed_mps` NaN or <= 0 is `reposition_speed_mps` (PX4's MPC_XY_CRUISE),
+        at most MPC_XY_VEL_MAX. Disarmed or on the ground nothing moves (PX4 ignores the target then).
+        A target outside the geofence, or too low to hover, is DENIED with a STATUSTEXT (PX4 acknowledges
+        and then ignores it with that text; the SITL tells the client).
+        """
+        try:
+            goal = [float(c) for c in position_ned_m]
+            yaw, speed = float(yaw_rad), float(speed_mps)
+        except (TypeError, ValueError):
+            return CommandResult.DENIED
+        if len(goal) != 3 or any(math.isinf(c) for c in goal) or math.isinf(yaw) or math.isinf(speed):
+            return CommandResult.DENIED
+        if self.crashed or not self.estimator.position_valid:
+            return CommandResult.TEMPORARILY_REJECTED
+        in_hold = self.nav_state == NavState.AUTO_LOITER
+        pause = all(c != c for c in goal) and yaw != yaw
+        flying = self.armed and self.landed_state != LandedState.ON_GROUND
+        if flying and not pause and (change_mode or in_hold):
+            # Check the target before anything changes: a DENIED command has no effect at all.
+            here = self._hold_target if in_hold and self._hold_target is not None else tuple(self.estimator.pos)
+            if not self._reposition_target_ok(tuple(g if g == g else float(h)
+                                                    for g, h in zip(goal, here, strict=True))):
+                return CommandResult.DENIED
+        if change_mode:
+            if not in_hold:
+                self._enter(NavState.AUTO_LOITER)
+            self.failsafe = False
+        elif not in_hold:
+            return CommandResult.ACCEPTED
+        if not flying:
+            return CommandResult.ACCEPTED
+        if pause:
+            self._enter(NavState.AUTO_LOITER)  # brake, hold where the vehicle stops
+            return CommandResult.ACCEPTED
+        here = self._hold_target if self._hold_target is not None else tuple(self.estimator.pos)
+        target = tuple(g if g == g else float(h) for g, h in zip(goal, here, strict=True))
+        if yaw == yaw:
+            self._yaw_sp = _wrap_pi(yaw)
+        cruise = speed if speed == speed and speed > 0.0 else self.config.reposition_speed_mps
+        cruise = min(cruise, self.params.get("MPC_XY_VEL_MAX"))
+        self._hold_target = (float(here[0]), float(here[1]), float(here[2]))
+        previous = self._reposition
+        self._reposition = _Reposition((target[0], target[1], target[2]), cruise)
+        if previous is not None:  # a new target while gliding: keep the hold point's speed, no jerk to 0
+            self._reposition.horizontal_mps = min(previous.horizontal_mps, cruise)
+            self._reposition.vertical_mps = previous.vertical_mps
+        return CommandResult.ACCEPTED
+
+    def _reposition_target_ok(self, target_ned_m: tuple[float, ...]) -> bool:
+        x, y, z = ned_to_mission(target_ned_m)
+        x0, x1, y0, y1, z1 = self._fence
+        z0 = self.vehicle.config.rest_height_m + self.vehicle.config.collision_radius_m
+        if not (x0 <= x <= x1 and y0 <= y <= y1 and z <= z1):
+            self._say(Severity.CRITICAL, "Reposition is outside geofence")
+            return False
+        if z < z0:
+            self._say(Severity.CRITICAL, f"Reposition denied: {z:.2f} m is below the lowest hover height {z0:.2f} m")
+            return False
+        return True
+
+    def _reposition_setpoint(self, dt_s: float) -> TrajectorySetpoint:
+        """Move the hold point one outer-loop period towards the reposition goal (trapezoidal speed:
+        ramp at MPC_ACC_HOR, cruise, brake to stop at the goal); the setpoint carries its velocity."""
+        rp = self._reposition
+        assert rp is not None and self._hold_target is not None
+        acc = self.params.get("MPC_ACC_HOR")
+        # Brake more gently than the ramp: the vehicle lags the moving point a little, and a hard stop of
+        # the point would make it overshoot the goal.
+        brake = self.config.reposition_brake_fraction * acc
+        hx, hy, hz = self._hold_target
+        gx, gy, gz = rp.goal_ned_m
+        dx, dy, dz = gx - hx, gy - hy, gz - hz
+        dist_xy = math.hypot(dx, dy)
+        v_xy = min(rp.speed_mps, rp.horizontal_mps + acc * dt_s, math.sqrt(2.0 * brake * dist_xy))
+        step_xy = min(dist_xy, v_xy * dt_s)
+        v_max_z = self.params.get("MPC_Z_V_AUTO_UP") if dz < 0 else self.params.get("MPC_Z_V_AUTO_DN")
+        v_z = min(v_max_z, rp.vertical_mps + acc * dt_s, math.sqrt(2.0 * brake * abs(dz)))
+        step_z = min(abs(dz), v_z * dt_s)
+        ux, uy = (dx / dist_xy, dy / dist_xy) if dist_xy > 0.0 else (0.0, 0.0)
+        uz = math.copysign(1.0, dz)
+        a_xy, a_z = (v_xy - rp.horizontal_mps) / dt_s, (v_z - rp.vertical_mps) / dt_s
+        self._hold_target = (hx + ux * step_xy, hy + uy * step_xy, hz + uz * step_z)
+        rp.horizontal_mps, rp.vertical_mps = v_xy, v_z
+        if step_xy >= dist_xy and step_z >= abs(dz):
+            self._hold_target = rp.goal_ned_m
+            self._reposition = None  # arrived: an ordinary hold from now on
+            return TrajectorySetpoint(position_ned_m=self._hold_target, yaw_rad=self._yaw_sp)
+        # Velocity and acceleration feed-forward of the moving point, so that the vehicle follows it
+        # instead of lagging and overshooting at the end.
+        return TrajectorySetpoint(position_ned_m=self._hold_target,
+                                  velocity_ned_mps=(ux * v_xy, uy * v_xy, uz * v_z),
+                                  acceleration_ned_mps2=(ux * a_xy, uy * a_xy, uz * a_z), yaw_rad=self._yaw_sp)
 
     def _enter(self, state: NavState) -> None:
         e = self.estimator
         pos = e.pos
+        self._reposition = None  # any mode change ends a reposition (a new one starts after it)
         if state in (NavState.AUTO_LOITER, NavState.POSCTL):
             # Brake at MPC_ACC_HOR, then hold where the vehicle stops (PX4's loiter / position mode).
             acc = self.params.get("MPC_ACC_HOR")
@@ -633,6 +765,7 @@ class Autopilot:
                 self._do_disarm("Failsafe: offboard loss, disarming", Severity.CRITICAL)
                 return
             self._enter(target)
+            self.failsafe = True
         # Geofence: the estimate leaving the container's inner fence.
         inside = self._inside_geofence()
         if self._inside_fence and not inside:
@@ -643,6 +776,8 @@ class Autopilot:
                 self._enter(NavState.AUTO_LOITER)
             elif action == 5 and self.nav_state != NavState.AUTO_LAND:
                 self._enter(NavState.AUTO_LAND)
+            if action in (2, 5):
+                self.failsafe = True
         self._inside_fence = inside
         # Land detector (PX4 land_detector, simplified: slow, low thrust, for a while).
         e = self.estimator
@@ -722,6 +857,8 @@ class Autopilot:
             if self.landed_state == LandedState.ON_GROUND:
                 return None
             assert self._hold_target is not None
+            if self._reposition is not None and state == NavState.AUTO_LOITER:
+                return self._reposition_setpoint(dt_s)
             if state == NavState.ALTCTL:
                 return TrajectorySetpoint(position_ned_m=(NAN, NAN, self._hold_target[2]),
                                           acceleration_ned_mps2=(0.0, 0.0, NAN), yaw_rad=self._yaw_sp)

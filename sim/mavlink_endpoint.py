@@ -28,7 +28,7 @@ from typing import TYPE_CHECKING, Any, NamedTuple
 from pymavlink.dialects.v20 import common as mavlink2
 
 from sim.errors import UserInputError
-from sim.frames import ned_to_geodetic
+from sim.frames import GeodeticPoint, geodetic_to_ned, ned_to_geodetic
 from sim.px4_modes import px4_custom_mode, px4_mode_parts
 from sim.signing import RejectionLog, SigningPolicy, SigningSetup, share_signing, sync_rejection_counters
 
@@ -102,9 +102,12 @@ class VehicleIdentity:
     # The PX4 release whose behaviour the SITL follows; clients (QGroundControl) show it.
     flight_sw_version: int = px4_version_word(1, 15, 0)
     uid: int = 0x534E414B45464C59  # "SNAKEFLY": a fixed UID, so tools recognise the same vehicle
-    # Only what the endpoint implements. No MISSION_INT / MISSION_FLOAT: there is no mission protocol
-    # (MISSION_REQUEST_LIST is answered with an empty list so that ground stations stop asking).
+    # Only what the endpoint implements. MISSION_INT: the mission protocol is spoken in its int form, to
+    # the minimum (the stored plan is always empty: a download gets MISSION_COUNT 0, an upload MISSION_ACK
+    # UNSUPPORTED); MAVSDK refuses any mission transfer, even that download, without this bit. No
+    # MISSION_FLOAT (the deprecated MISSION_ITEM form), no FTP.
     capabilities: int = (mavlink2.MAV_PROTOCOL_CAPABILITY_MAVLINK2
+                         | mavlink2.MAV_PROTOCOL_CAPABILITY_MISSION_INT
                          | mavlink2.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
                          | mavlink2.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE
                          | mavlink2.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
@@ -271,6 +274,12 @@ class LinkConfig:
     bind_host: str = "127.0.0.1"
     remote_host: str = "127.0.0.1"
     rates_hz: Mapping[int, float] = field(default_factory=lambda: dict(ONBOARD_RATES_HZ))
+    coalesce_datagrams: bool = False
+    """Queue outgoing frames and send them several to a datagram when `MavlinkLink.flush()` is called (or
+    the datagram is full) instead of one datagram per frame as PX4 does. Same frames in the same order:
+    MAVLink over UDP allows several frames per datagram and clients parse them all (pymavlink's mavudp
+    buffers the whole datagram, MAVSDK's MavlinkReceiver loops over it). For --speed max, where each
+    sendto and each wake-up of the receiving process costs the simulation time."""
 
 
 # PX4 SITL's ports (ROMFS px4-rc.mavlink): what MAVSDK, MAVProxy and QGroundControl expect by default.
@@ -284,16 +293,17 @@ def px4_sitl_links(*, offboard_local_port: int = PX4_OFFBOARD_LOCAL_PORT,
                    offboard_remote_port: int = PX4_OFFBOARD_REMOTE_PORT,
                    gcs_local_port: int | None = PX4_GCS_LOCAL_PORT,
                    gcs_remote_port: int = PX4_GCS_REMOTE_PORT,
-                   bind_host: str = "127.0.0.1", remote_host: str = "127.0.0.1") -> list[LinkConfig]:
+                   bind_host: str = "127.0.0.1", remote_host: str = "127.0.0.1",
+                   coalesce_datagrams: bool = False) -> list[LinkConfig]:
     """The two links PX4 SITL opens: offboard API (onboard rates) and ground station (normal rates).
 
-    `gcs_local_port=None` leaves the ground-station link out.
+    `gcs_local_port=None` leaves the ground-station link out; `coalesce_datagrams` see LinkConfig.
     """
     links = [LinkConfig("offboard", offboard_local_port, offboard_remote_port, bind_host, remote_host,
-                        dict(ONBOARD_RATES_HZ))]
+                        dict(ONBOARD_RATES_HZ), coalesce_datagrams)]
     if gcs_local_port is not None:
         links.append(LinkConfig("gcs", gcs_local_port, gcs_remote_port, bind_host, remote_host,
-                                dict(NORMAL_RATES_HZ)))
+                                dict(NORMAL_RATES_HZ), coalesce_datagrams))
     return links
 
 
@@ -319,7 +329,8 @@ class LinkCounters:
     rx_bad_signature: int = 0      # signed with another key, or altered after signing
     rx_replay_rejected: int = 0    # a timestamp not newer than the stream's newest: a replayed or stale packet
     tx_messages: int = 0
-    tx_errors: int = 0
+    tx_datagrams: int = 0         # equal to tx_messages unless the link coalesces frames (LinkConfig)
+    tx_errors: int = 0            # messages that could not be packed or sent
 
     def as_dict(self) -> dict[str, int]:
         """Counters by name."""
@@ -331,6 +342,7 @@ class LinkCounters:
 # ---------------------------------------------------------------------------------------------------
 
 _V2_HEADER = struct.Struct("<BBBBBBBHB")
+_V2_LEN_FLAGS_SEQ = struct.Struct("<BBBB")  # the header bytes after the marker that change per frame
 _V2_CRC = struct.Struct("<H")
 # pymavlink's own CRC-16/MCRF4XX function (fastcrc's C code when installed, as pymavlink uses it).
 _MCRF4XX: Callable[[bytes, int], int] | None = getattr(mavlink2, "mcrf4xx", None)
@@ -354,6 +366,8 @@ class FramePacker:
         self._payload = msg_cls.unpacker
         self._crc_extra = bytes([msg_cls.crc_extra])
         self._array_fields = tuple(i for i, n in enumerate(msg_cls.array_lengths) if n)
+        # The header bytes after the sequence number (system, component, 24-bit id) per sender.
+        self._header_tails: dict[tuple[int, int], bytes] = {}
 
     def message(self, values: Sequence[Any]) -> MAVMessage:
         """The pymavlink message of these field values (for signing, logging)."""
@@ -370,13 +384,14 @@ class FramePacker:
                     flat.append(v)
             values = flat
         payload = self._payload.pack(*values)
-        n = len(payload)
-        while n > 1 and payload[n - 1] == 0:  # MAVLink 2 drops trailing zero bytes of the payload
-            n -= 1
-        if n < len(payload):
-            payload = payload[:n]
-        body = _V2_HEADER.pack(mavlink2.PROTOCOL_MARKER_V2, n, 0, 0, seq, system_id, component_id,
-                               self.msg_id & 0xFFFF, self.msg_id >> 16)[1:] + payload
+        # MAVLink 2 drops trailing zero bytes of the payload, keeping at least one byte.
+        payload = payload.rstrip(b"\x00") or payload[:1]
+        tail = self._header_tails.get((system_id, component_id))
+        if tail is None:
+            tail = _V2_HEADER.pack(mavlink2.PROTOCOL_MARKER_V2, 0, 0, 0, 0, system_id, component_id,
+                                   self.msg_id & 0xFFFF, self.msg_id >> 16)[5:]
+            self._header_tails[(system_id, component_id)] = tail
+        body = _V2_LEN_FLAGS_SEQ.pack(len(payload), 0, 0, seq) + tail + payload
         if _MCRF4XX is not None:
             crc = _MCRF4XX(self._crc_extra, _MCRF4XX(body, 0xFFFF))
         else:
@@ -412,6 +427,9 @@ _SIGNATURE_REJECTED_REASON = "Invalid signature"
 # At most this many datagrams are read per socket per wake, so that a flood cannot starve the simulation.
 MAX_DATAGRAMS_PER_WAKE = 256
 MAX_DATAGRAM_BYTES = 65535
+# A coalesced datagram stays within the UDP payload of one 1500-byte Ethernet frame (1500 - 20 IP - 8 UDP),
+# so that it is never fragmented on a real network (--bind 0.0.0.0).
+COALESCED_DATAGRAM_MAX_BYTES = 1472
 
 
 class MavlinkLink:
@@ -430,6 +448,9 @@ class MavlinkLink:
         self.client_system_id: int | None = None
         self.client_stamp_us = -1  # newest simulated-time stamp from the client (lockstep)
         self.last_gps_sent_s = -math.inf
+        self._coalesce = bool(config.coalesce_datagrams)
+        self._outbox: list[bytes] = []  # frames queued for the next datagram (coalescing links only)
+        self._outbox_bytes = 0
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         try:
             self.sock.bind((config.bind_host, int(config.local_port)))
@@ -484,11 +505,30 @@ class MavlinkLink:
             log.error("link %s: cannot pack %s: %s", self.config.name, msg.get_type(), exc)
             return
         enc.seq = (enc.seq + 1) % 256
+        if self._coalesce:
+            if self._outbox_bytes + len(buf) > COALESCED_DATAGRAM_MAX_BYTES:
+                self.flush()
+            self._outbox.append(buf)
+            self._outbox_bytes += len(buf)
+            return
+        self._sendto(buf, 1)
+
+    def flush(self) -> None:
+        """Send the queued frames in one datagram (a coalescing link; otherwise nothing is queued)."""
+        if not self._outbox:
+            return
+        frames = self._outbox
+        self._outbox = []
+        self._outbox_bytes = 0
+        self._sendto(frames[0] if len(frames) == 1 else b"".join(frames), len(frames))
+
+    def _sendto(self, data: bytes, n_messages: int) -> None:
         try:
-            self.sock.sendto(buf, self.remote_address)
-            self.counters.tx_messages += 1
+            self.sock.sendto(data, self.remote_address)
+            self.counters.tx_messages += n_messages
+            self.counters.tx_datagrams += 1
         except OSError as exc:
-            self.counters.tx_errors += 1
+            self.counters.tx_errors += n_messages
             log.debug("link %s: sendto %s failed: %s", self.config.name, self.remote_address, exc)
 
     def receive(self) -> list[tuple[MAVMessage, tuple[str, int]]]:
@@ -561,7 +601,8 @@ class MavlinkLink:
             self._rejection_log.update(self.signing.counters, time.monotonic())  # type: ignore[union-attr]
 
     def close(self) -> None:
-        """Close the socket; with signing, save the timestamps (the signing guide: on shutdown)."""
+        """Send what is queued, close the socket; with signing, save the timestamps (on shutdown)."""
+        self.flush()
         self.sock.close()
         if self.signing is not None:
             self.signing.close()
@@ -588,6 +629,10 @@ _GLOBAL_FRAMES_AMSL = (M.MAV_FRAME_GLOBAL, M.MAV_FRAME_GLOBAL_INT)
 _GLOBAL_FRAMES_RELATIVE = (M.MAV_FRAME_GLOBAL_RELATIVE_ALT, M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT)
 
 UINT16_UNKNOWN = 0xFFFF
+# COMMAND_INT x/y: both INT32_MAX means "not set" (PX4 turns them into NaN); 0x7ff80000 is a float NaN's
+# bits sent by mistake, which PX4 answers with FAILED.
+COMMAND_INT_UNSET_XY = float(0x7FFFFFFF)
+COMMAND_INT_NAN_XY = float(0x7FF80000)
 INT16_UNKNOWN = 0x7FFF
 STATUSTEXT_CHUNK_CHARS = 50
 
@@ -717,6 +762,7 @@ class MavlinkEndpoint:
             M.MAV_CMD_NAV_LAND: self._cmd_land,
             M.MAV_CMD_DO_SET_MODE: self._cmd_set_mode,
             M.MAV_CMD_NAV_LOITER_UNLIM: self._cmd_hold,
+            M.MAV_CMD_DO_REPOSITION: self._cmd_reposition,
             M.MAV_CMD_REQUEST_MESSAGE: self._cmd_request_message,
             M.MAV_CMD_SET_MESSAGE_INTERVAL: self._cmd_set_message_interval,
             M.MAV_CMD_GET_MESSAGE_INTERVAL: self._cmd_get_message_interval,
@@ -735,6 +781,7 @@ class MavlinkEndpoint:
             M.MAVLINK_MSG_ID_PING: self._on_ping,
             M.MAVLINK_MSG_ID_MISSION_REQUEST_LIST: self._on_mission_request_list,
             M.MAVLINK_MSG_ID_MISSION_COUNT: self._on_mission_count,
+            M.MAVLINK_MSG_ID_MISSION_CLEAR_ALL: self._on_mission_clear_all,
             M.MAVLINK_MSG_ID_HEARTBEAT: self._on_ignored,
             # PX4 ignores the legacy stream request (it has SET_MESSAGE_INTERVAL); MAVProxy still sends it.
             M.MAVLINK_MSG_ID_REQUEST_DATA_STREAM: self._on_ignored,
@@ -777,6 +824,11 @@ class MavlinkEndpoint:
         for link in self.links:
             link.refresh_signing()
 
+    def flush(self) -> None:
+        """Send every coalescing link's queued frames (the runner calls it before it waits or polls)."""
+        for link in self.links:
+            link.flush()
+
     def close(self) -> None:
         """Close every socket (and save the signing timestamps)."""
         for link in self.links:
@@ -793,6 +845,16 @@ class MavlinkEndpoint:
                 msg = self._builders[msg_id](link)
                 if msg is not None:
                     link.send(msg)
+            for severity, text in texts:
+                for msg in self._statustext_messages(link, severity, text):
+                    link.send(msg)
+
+    def publish_status_texts(self) -> None:
+        """Send the STATUSTEXTs queued since the last publish at once (the runner calls it after handling
+        received messages, so that a command's text goes out with its COMMAND_ACK even while simulated
+        time stands still in a lockstep hold)."""
+        texts = self.autopilot.pop_status_texts()
+        for link in self.links:
             for severity, text in texts:
                 for msg in self._statustext_messages(link, severity, text):
                     link.send(msg)
@@ -847,11 +909,13 @@ class MavlinkEndpoint:
         return int(nav.px4_main_mode), int(nav.px4_sub_mode)
 
     def _system_status(self) -> int:
-        # CRITICAL (failsafe active) needs a failsafe flag from the Autopilot, which it does not expose yet.
+        # PX4's HEARTBEAT: armed -> CRITICAL while a failsafe is active, else ACTIVE; disarmed -> STANDBY.
         ap = self.autopilot
         if ap.crashed:
             return M.MAV_STATE_EMERGENCY
-        return M.MAV_STATE_ACTIVE if ap.armed else M.MAV_STATE_STANDBY
+        if not ap.armed:
+            return M.MAV_STATE_STANDBY
+        return M.MAV_STATE_CRITICAL if ap.failsafe else M.MAV_STATE_ACTIVE
 
     def _build_heartbeat(self, link: MavlinkLink) -> MAVMessage:
         main, sub = self._main_sub_mode()
@@ -1036,6 +1100,29 @@ class MavlinkEndpoint:
     def _cmd_hold(self, args: CommandArgs, link: MavlinkLink) -> _Outcome:
         return _Outcome(int(self.autopilot.hold()))
 
+    def _cmd_reposition(self, args: CommandArgs, link: MavlinkLink) -> _Outcome:
+        # PX4: p1 ground speed (<= 0: default), p2 MAV_DO_REPOSITION_FLAGS (bit 0: switch to Hold), p4 yaw in
+        # radians (what PX4's navigator uses and MAVSDK sends), p5/p6 latitude/longitude, p7 altitude
+        # (AMSL; COMMAND_INT: by its frame). NaN (COMMAND_INT: x = y = INT32_MAX) keeps that coordinate.
+        if args.is_int and args.frame not in _GLOBAL_FRAMES_AMSL + _GLOBAL_FRAMES_RELATIVE:
+            return _Outcome(M.MAV_RESULT_UNSUPPORTED)  # a global position is what the command carries
+        lat, lon = args.param5, args.param6
+        if args.is_int:
+            if lat == lon == COMMAND_INT_NAN_XY:
+                return _Outcome(M.MAV_RESULT_FAILED)  # a float NaN sent as int32, as PX4 answers it
+            lat, lon = (math.nan, math.nan) if lat == lon == COMMAND_INT_UNSET_XY else (lat * 1e-7, lon * 1e-7)
+        move = math.isfinite(lat) and math.isfinite(lon)  # PX4: otherwise the position does not change
+        if move and not (abs(lat) <= 90.0 and abs(lon) <= 180.0):
+            return _Outcome(M.MAV_RESULT_DENIED)
+        home = self.autopilot.home
+        rel_alt = args.altitude_above_home_m(home.alt_m)  # None: NaN, keep the altitude
+        north = east = math.nan
+        if move:
+            north, east, _ = (float(c) for c in geodetic_to_ned(GeodeticPoint(lat, lon, home.alt_m), home))
+        down = math.nan if rel_alt is None else -rel_alt
+        change_mode = math.isfinite(args.param2) and bool(int(args.param2) & M.MAV_DO_REPOSITION_FLAGS_CHANGE_MODE)
+        return _Outcome(int(self.autopilot.reposition((north, east, down), args.param4, args.param1, change_mode)))
+
     def _set_mode(self, base_mode: float, main: float, sub: float) -> int:
         if not (math.isfinite(base_mode) and math.isfinite(main) and math.isfinite(sub)):
             return M.MAV_RESULT_DENIED
@@ -1154,9 +1241,22 @@ class MavlinkEndpoint:
         if not self._targets_us(int(msg.target_system), int(msg.target_component)):
             link.counters.rx_other_target += 1
             return
-        link.counters.rx_rejected_commands += 1
+        # An upload. No mission storage: refused honestly (UNSUPPORTED), so the client does not wait for
+        # MISSION_REQUEST_INTs that never come. Uploading an empty plan (count 0, how MAVLink clears one)
+        # is what the vehicle already holds: accepted.
+        result = M.MAV_MISSION_ACCEPTED if int(msg.count) == 0 else M.MAV_MISSION_UNSUPPORTED
+        if result != M.MAV_MISSION_ACCEPTED:
+            link.counters.rx_rejected_commands += 1
+        link.send(link.encoder.mission_ack_encode(msg.get_srcSystem(), msg.get_srcComponent(), result,
+                                                  int(getattr(msg, "mission_type", 0))))
+
+    def _on_mission_clear_all(self, msg: MAVMessage, link: MavlinkLink) -> None:
+        if not self._targets_us(int(msg.target_system), int(msg.target_component)):
+            link.counters.rx_other_target += 1
+            return
+        # Clearing the (always empty) plan succeeds; QGroundControl waits for this ACK.
         link.send(link.encoder.mission_ack_encode(msg.get_srcSystem(), msg.get_srcComponent(),
-                                                  M.MAV_MISSION_UNSUPPORTED, int(getattr(msg, "mission_type", 0))))
+                                                  M.MAV_MISSION_ACCEPTED, int(getattr(msg, "mission_type", 0))))
 
     # -- parameters ----------------------------------------------------------------------------------
 

@@ -7,13 +7,16 @@ directly with another API and no `mavsdk_server`.) The SITL runs in real time: M
 wall-clock timeouts.
 
 The flight: connect, wait for health (global position, home position, armable), check the parameter
-protocol (MIS_TAKEOFF_ALT, the INT32 COM_OBL_RC_ACT), arm, take off, start offboard, fly 1 m/s north,
-stop offboard (hold), land and see the vehicle disarm by itself.
+protocol (MIS_TAKEOFF_ALT, the INT32 COM_OBL_RC_ACT) and the mission-protocol minimum (an empty plan
+downloads, an upload is refused as UNSUPPORTED), arm, take off, start offboard, fly 1 m/s north, stop
+offboard (hold), `action.goto_location` 3 m east (MAV_CMD_DO_REPOSITION), land and see the vehicle
+disarm by itself.
 """
 
 from __future__ import annotations
 
 import asyncio
+import math
 import warnings
 from pathlib import Path
 from typing import Any
@@ -21,6 +24,7 @@ from typing import Any
 import pytest
 from sitl_fixtures import free_tcp_port, free_udp_port, write_empty_mission
 
+from sim.frames import GeodeticPoint, ned_to_geodetic
 from sim.sitl import SitlProcess
 from sim.truth_log import read_truth_log
 
@@ -29,12 +33,15 @@ with warnings.catch_warnings():
     warnings.simplefilter("ignore", FutureWarning)
     # A test requirement (pip install 'mavsdk>=3.17,<4'): missing, this test fails instead of skipping.
     from mavsdk import System
+    from mavsdk.mission_raw import MissionItem, MissionRawError, MissionRawResult
     from mavsdk.offboard import VelocityNedYaw
     from mavsdk.telemetry import FlightMode
 
 FLIGHT_TIMEOUT_S = 90.0
 CRUISE_NORTH_MPS = 1.0
 CRUISE_S = 4.0
+GOTO_EAST_M = 3.0
+MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, MAV_CMD_NAV_WAYPOINT = 6, 16
 
 
 async def _first(stream: Any, predicate: Any, timeout_s: float, what: str) -> Any:
@@ -62,6 +69,15 @@ async def _fly(drone: System, sitl_remote_port: int) -> dict[str, float]:
     assert await drone.param.get_param_float("MIS_TAKEOFF_ALT") == pytest.approx(3.0)
     assert await drone.param.get_param_int("COM_OBL_RC_ACT") == 5
 
+    # Mission protocol minimum: the (empty) plan downloads; an upload is refused at once, not timed out.
+    home = await _first(drone.telemetry.home(), lambda _: True, 5, "home")
+    assert await drone.mission_raw.download_mission() == []
+    waypoint = MissionItem(0, MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, MAV_CMD_NAV_WAYPOINT, 1, 1, 0.0, 0.0, 0.0,
+                           math.nan, round(home.latitude_deg * 1e7), round(home.longitude_deg * 1e7), 3.0, 0)
+    with pytest.raises(MissionRawError) as refused:
+        await drone.mission_raw.upload_mission([waypoint])
+    upload_result = refused.value._result.result
+
     await drone.action.arm()
     await drone.action.takeoff()
     await _first(drone.telemetry.position(), lambda p: p.relative_altitude_m > 2.7, 20, "take-off altitude")
@@ -79,6 +95,19 @@ async def _fly(drone: System, sitl_remote_port: int) -> dict[str, float]:
     await drone.offboard.stop()
     await _first(drone.telemetry.flight_mode(), lambda m: m == FlightMode.HOLD, 5, "HOLD after offboard")
 
+    # action.goto_location sends MAV_CMD_DO_REPOSITION: 3 m east at the same altitude, then hold there.
+    here = await _first(drone.telemetry.position_velocity_ned(), lambda _: True, 5, "position")
+    target_ned = (here.position.north_m, here.position.east_m + GOTO_EAST_M, here.position.down_m)
+    target = ned_to_geodetic(target_ned, GeodeticPoint(home.latitude_deg, home.longitude_deg, home.absolute_altitude_m))
+    await drone.action.goto_location(target.lat_deg, target.lon_deg, target.alt_m, 0.0)
+
+    def arrived(pv: Any) -> bool:
+        p = pv.position
+        return math.dist((p.north_m, p.east_m, p.down_m), target_ned) < 0.3 and abs(pv.velocity.east_m_s) < 0.2
+
+    await _first(drone.telemetry.position_velocity_ned(), arrived, 15, "goto_location target")
+    goto_mode = await _first(drone.telemetry.flight_mode(), lambda _: True, 5, "flight mode")
+
     await drone.action.land()
     await _first(drone.telemetry.in_air(), lambda in_air: not in_air, 30, "touchdown")
     await _first(drone.telemetry.armed(), lambda armed: not armed, 15, "auto-disarm")
@@ -87,6 +116,8 @@ async def _fly(drone: System, sitl_remote_port: int) -> dict[str, float]:
         "moved_east_m": cruise.position.east_m - start.position.east_m,
         "cruise_vn_mps": cruise.velocity.north_m_s,
         "altitude_m": -cruise.position.down_m,
+        "upload_result": upload_result,
+        "goto_mode": goto_mode,
     }
 
 
@@ -112,6 +143,8 @@ def test_stock_mavsdk_flies_the_sitl_command_line(tmp_path: Path) -> None:
     assert abs(result["moved_east_m"]) < 0.5, result
     assert result["cruise_vn_mps"] == pytest.approx(CRUISE_NORTH_MPS, abs=0.25), result
     assert result["altitude_m"] == pytest.approx(3.0, abs=0.5), result
+    assert result["upload_result"] == MissionRawResult.Result.UNSUPPORTED, result
+    assert result["goto_mode"] == FlightMode.HOLD, result
     # The command line closed a complete ground-truth log of the flight.
     (log_path,) = log_dir.glob("*.csv")
     truth = read_truth_log(log_path)

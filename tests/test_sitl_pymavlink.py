@@ -169,10 +169,12 @@ def test_pymavlink_script_flies_arm_takeoff_offboard_land(mission_path: Path) ->
                         M.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED,
                         M.MAV_PROTOCOL_CAPABILITY_COMMAND_INT):
                 assert ver.capabilities & cap
-            assert not ver.capabilities & M.MAV_PROTOCOL_CAPABILITY_MISSION_INT  # not implemented: not claimed
+            # The mission protocol is spoken in its int form only (an empty plan; tests/test_sitl_mission_protocol.py);
+            # no float form, no FTP: not implemented, not claimed.
+            assert ver.capabilities & M.MAV_PROTOCOL_CAPABILITY_MISSION_INT
+            assert not ver.capabilities & (M.MAV_PROTOCOL_CAPABILITY_MISSION_FLOAT | M.MAV_PROTOCOL_CAPABILITY_FTP)
             # Unsupported commands are answered, never ignored.
-            assert c.command(M.MAV_CMD_DO_REPOSITION, -1, 1, 0, math.nan, 47.0, 8.0, 500.0) == \
-                M.MAV_RESULT_UNSUPPORTED
+            assert c.command(M.MAV_CMD_NAV_RETURN_TO_LAUNCH) == M.MAV_RESULT_UNSUPPORTED  # no RTL mode
             assert c.command(M.MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN, 1) == M.MAV_RESULT_UNSUPPORTED
             # Message intervals.
             assert c.command(M.MAV_CMD_GET_MESSAGE_INTERVAL, M.MAVLINK_MSG_ID_ATTITUDE) == MAV_RESULT_ACCEPTED
@@ -303,6 +305,7 @@ def test_offboard_loss_failsafe_leaves_offboard_in_time_and_holds(mission_path: 
 
             c.lockstep_advance(c.sim_time_s + 2.0, stream)
             t_last = last_setpoint_s["t"]
+            assert c.latest["HEARTBEAT"].system_status == M.MAV_STATE_ACTIVE  # armed, no failsafe
             # The stream stops; the client keeps answering the lockstep boundaries (alive but silent).
             switch_s = None
             track: list[tuple[float, tuple[float, float, float]]] = []
@@ -314,9 +317,16 @@ def test_offboard_loss_failsafe_leaves_offboard_in_time_and_holds(mission_path: 
                 track.append((t_s, c.position_ned()))
 
             c.lockstep_advance(t_last + 8.0, watch)
+            # PX4 reports an active failsafe as MAV_STATE_CRITICAL, until the user takes over.
+            failsafe_status = c.latest["HEARTBEAT"].system_status
+            assert c.command(M.MAV_CMD_DO_SET_MODE, 1, 4, 3) == MAV_RESULT_ACCEPTED  # the user: hold
+            c.lockstep_advance(c.sim_time_s + 0.2)
+            status_after_takeover = c.latest["HEARTBEAT"].system_status
         finally:
             c.close()
         assert sitl.runner.stats.lockstep_timeouts == 0  # the client stayed in lockstep throughout
+    assert failsafe_status == M.MAV_STATE_CRITICAL, failsafe_status
+    assert status_after_takeover == M.MAV_STATE_ACTIVE, status_after_takeover
     loss_t = 1.0  # COM_OF_LOSS_T default
     assert switch_s is not None, "the vehicle never left OFFBOARD"
     # Mode seen at the first boundary (50 ms) after a 20 Hz HEARTBEAT: the switch is within 0.1 s before.
