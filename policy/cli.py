@@ -38,7 +38,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--policy", required=True, metavar="P",
                    help="a shipped actor's name (e.g. w_smooth) or a bundle file (e.g. runs/NAME/actor.snakefly)")
     p.add_argument("--mission", required=True, nargs="+", metavar="M",
-                   help="one or more missions: bundled names (train, ts1, ts2, ts3) or YAML paths")
+                   help="one or more missions: bundled names (train, ts1, ts2, ts3), YAML paths, or 'generated' "
+                        "(a new unseen scene per trial seed, sim/scenegen.py)")
     p.add_argument("--trials", type=int, default=None, metavar="N",
                    help="trials per mission (default: the mission's trials.count)")
     p.add_argument("--seed", type=int, default=0, metavar="S", help="trial i uses env seed S + i (default 0)")
@@ -230,7 +231,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     if args.trials is not None and args.trials < 1:
         raise UserInputError(f"--trials {args.trials}: give a whole number of trials >= 1")
     from policy.bundle import ActorBundle
-    from policy.evaluate import evaluate, evaluation_env, load_missions, summarize_trials
+    from policy.evaluate import GENERATED_TRIALS_DEFAULT, evaluate, evaluation_env, load_missions, summarize_trials
     from policy.shipped import resolve_actor
 
     path = resolve_actor(args.policy)
@@ -239,7 +240,8 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     all_results = []
     per_mission: dict[str, dict[str, Any]] = {}
     for name, mission in missions.items():
-        trials = args.trials if args.trials is not None else mission.trials.count
+        default_trials = GENERATED_TRIALS_DEFAULT if isinstance(mission, str) else mission.trials.count
+        trials = args.trials if args.trials is not None else default_trials
         results = evaluate(bundle, mission, trials, args.seed, env=evaluation_env(bundle, mission))
         all_results.extend(results)
         per_mission[name] = summarize_trials(results)

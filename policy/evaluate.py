@@ -34,6 +34,7 @@ from policy.env import EnvConfig, NavEnv
 from sim.metrics import FlightMetrics, MetricsSummary, Trajectory, compute_metrics, summarize
 from sim.mission import Mission, load_mission
 from sim.render import CameraConfig
+from sim.scenegen import GENERATED_MISSION_NAME
 
 
 class Policy(Protocol):
@@ -174,6 +175,14 @@ def summarize_trials(results: Sequence[TrialResult]) -> dict[str, Any]:
     return report
 
 
-def load_missions(names: Sequence[str]) -> dict[str, Mission]:
-    """Missions by bundled name or path, keyed as given; raises MissionError (a UserInputError) on a bad one."""
-    return {name: load_mission(name) for name in names}
+GENERATED_TRIALS_DEFAULT = 100
+"""Trials on `generated` scenes when --trials is not given (a generated scene has no trials section of its own)."""
+
+
+def load_missions(names: Sequence[str]) -> dict[str, Mission | str]:
+    """Missions by bundled name or path, keyed as given; raises MissionError (a UserInputError) on a bad one.
+
+    The name "generated" stays a name: the env then draws a new scene (sim.scenegen) from each trial's seed,
+    so trial i of seed S flies the same unseen scene every time, none of them a training episode's.
+    """
+    return {name: name if name == GENERATED_MISSION_NAME else load_mission(name) for name in names}

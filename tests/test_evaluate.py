@@ -8,14 +8,15 @@ training scene hits the first prism.
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from policy.bundle import ActorBundle
-from policy.env import EnvConfig
-from policy.evaluate import env_config_for_bundle, evaluate, evaluation_env, summarize_trials
+from policy.env import EnvConfig, NavEnv
+from policy.evaluate import env_config_for_bundle, evaluate, evaluation_env, load_missions, summarize_trials
 from policy.export import make_untrained_bundle
 from policy.shipped import resolve_actor, shipped_names
 from sim.errors import UserInputError
@@ -90,6 +91,20 @@ def test_bundle_trials_are_repeatable_under_a_seed_and_differ_across_seeds(bundl
         assert a.metrics.success == b.metrics.success
     assert np.allclose(first[1].trajectory.position_m, other[0].trajectory.position_m, rtol=0.0, atol=1e-6)
     assert not np.allclose(first[0].trajectory.position_m[:5], first[1].trajectory.position_m[:5], atol=1e-3)
+
+
+def test_generated_trials_fly_one_unseen_scene_per_seed(bundle: ActorBundle) -> None:
+    missions = load_missions(["generated", "ts1"])
+    assert missions["generated"] == "generated" and missions["ts1"].name == "ts1"
+    # 5 s trials: the untrained actor would hover to each scene's 90-160 s time limit.
+    env = NavEnv(replace(env_config_for_bundle(bundle, "generated"), time_limit_s=5.0))
+    first = evaluate(bundle, "generated", trials=2, seed=5, env=env)
+    scene_of_seed_6 = env.mission.model_dump()
+    again = evaluate(bundle, "generated", trials=1, seed=6, env=env)
+    assert env.mission.model_dump() == scene_of_seed_6  # the same seed draws the same scene
+    assert np.allclose(first[1].trajectory.position_m, again[0].trajectory.position_m, rtol=0.0, atol=1e-6)
+    evaluate(bundle, "generated", trials=1, seed=5, env=env)
+    assert env.mission.model_dump() != scene_of_seed_6  # another seed, another scene
 
 
 def test_env_config_for_bundle_follows_its_manifest(bundle: ActorBundle) -> None:
