@@ -95,7 +95,7 @@ class PolicyRuntime:
             depth_full_scale_m=bundle.depth_full_scale_m,
             target_encoding=bundle.target_encoding,  # type: ignore[arg-type]
             velocity_bound_mps=VELOCITY_BOUND_PER_SPEED_LIMIT * bundle.speed_limit_mps,
-            distance_bound_m=float(math.hypot(c.length_m, c.width_m, c.height_m)))
+            distance_bound_m=float(math.hypot(c.length_m, c.width_m, c.height_m)), stack_stride=bundle.stack_stride)
         self.action_config = ActionConfig(speed_limit_mps=bundle.speed_limit_mps)
         self._stack = DepthStack(self.spec)
         self._started = False

@@ -20,6 +20,7 @@ import io
 import json
 import math
 import zipfile
+import zlib
 from collections.abc import Mapping
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
@@ -38,6 +39,15 @@ MANIFEST_MEMBER = "manifest.json"
 INPUT_NAMES = ("depth", "velocity", "target")
 OUTPUT_NAME = "action"
 ACTION_DIM = 2
+
+# Largest members the loader reads (their declared, uncompressed size is checked first, so a compression
+# bomb is refused before it is inflated). The shipped actors' ONNX is about 2 MB, its manifest 3 kB;
+# the paper's largest actor is well under 64 MB.
+MAX_MANIFEST_BYTES = 1024 * 1024
+MAX_ONNX_BYTES = 64 * 1024 * 1024
+# Exceptions zipfile and zlib raise for a damaged, truncated, encrypted or exotic archive.
+_ZIP_ERRORS = (zipfile.BadZipFile, zlib.error, EOFError, OSError, NotImplementedError, RuntimeError, ValueError,
+               OverflowError)
 
 # Tolerances of check_camera: values a mission file may round differently without changing the images.
 HFOV_TOLERANCE_DEG = 0.01
@@ -103,6 +113,8 @@ class DeploymentSpec:
     """How often the actor is asked for an action."""
     action_frame: str = "route"
     """Frame of the action and of the velocity and target inputs: the route frame (x along the route)."""
+    stack_stride: int = 1
+    """Policy steps between the stacked depth frames (policy.observation.DepthStack)."""
 
 
 def onnx_sha256(onnx_bytes: bytes) -> str:
@@ -138,7 +150,8 @@ def build_manifest(deployment: DeploymentSpec, *, stack_k: int, velocity_dim: in
         "camera": {**asdict(cam), "mount_offset_frd_m": list(cam.mount_offset_frd_m),
                    "mount_rpy_deg": list(cam.mount_rpy_deg)},
         "depth": {"mode": deployment.depth_mode, "truncate_m": deployment.shallow_truncate_m,
-                  "uint8_full_scale_m": deployment.depth_full_scale_m, "stack_k": stack_k},
+                  "uint8_full_scale_m": deployment.depth_full_scale_m, "stack_k": stack_k,
+                  "stack_stride": deployment.stack_stride},
         "target": {"encoding": deployment.target_encoding, "dim": target_dim},
         "action": {"speed_limit_mps": deployment.speed_limit_mps, "frame": deployment.action_frame,
                    "scaling": "velocity setpoint (m/s) = action * speed_limit_mps, per axis"},
@@ -179,6 +192,11 @@ _REQUIRED: tuple[tuple[tuple[str, ...], tuple[type, ...]], ...] = (
 )
 
 
+def _short(text: str, limit: int = 200) -> str:
+    """`text` cut to `limit` characters, so an error never prints a hostile file's whole content."""
+    return text if len(text) <= limit else text[:limit] + f"... ({len(text)} characters)"
+
+
 def _field(manifest: Mapping[str, Any], path: tuple[str, ...], source: str) -> Any:
     node: Any = manifest
     for i, key in enumerate(path):
@@ -211,6 +229,20 @@ def validate_manifest(manifest: Any, source: str) -> None:
         value = _field(manifest, path, source)
         if not (math.isfinite(value) and value > 0):
             raise BundleError(f"{source}: manifest field '{'.'.join(path)}' = {value!r} must be a finite number > 0")
+    for path in (("camera", "mount_offset_frd_m"), ("camera", "mount_rpy_deg")):
+        value = _field(manifest, path, source)
+        if len(value) != 3 or not all(isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
+                                      for v in value):
+            raise BundleError(f"{source}: manifest field '{'.'.join(path)}' = {_short(repr(value))} must be three "
+                              f"finite numbers")
+    for path in (("camera", "width_px"), ("camera", "height_px"), ("depth", "stack_k"), ("target", "dim")):
+        value = _field(manifest, path, source)
+        if value < 1:
+            raise BundleError(f"{source}: manifest field '{'.'.join(path)}' = {value!r} must be a whole number >= 1")
+    stride = manifest["depth"].get("stack_stride", 1)  # optional: bundles before it was recorded used 1
+    if isinstance(stride, bool) or not isinstance(stride, int) or stride < 1:
+        raise BundleError(f"{source}: manifest field 'depth.stack_stride' = {_short(repr(stride))} must be a whole "
+                          f"number >= 1 (policy steps between the stacked frames)")
     if manifest["depth"]["mode"] not in ("shallow", "deep"):
         raise BundleError(f"{source}: manifest field 'depth.mode' = {manifest['depth']['mode']!r}: expected "
                           f"'shallow' or 'deep'")
@@ -257,19 +289,32 @@ def read_bundle(path: str | Path) -> tuple[bytes, dict[str, Any]]:
                           f"{MANIFEST_MEMBER})")
     try:
         with zipfile.ZipFile(path) as zf:
-            names = set(zf.namelist())
+            infos = zf.infolist()
+            names = [i.filename for i in infos]
             for member in (MANIFEST_MEMBER, ONNX_MEMBER):
                 if member not in names:
+                    listed = ", ".join(sorted(set(names))[:10]) or "none"
                     raise BundleError(f"{source}: not a snakefly actor bundle: it has no {member} (members: "
-                                      f"{', '.join(sorted(names)) or 'none'})")
+                                      f"{_short(listed)})")
+                if names.count(member) > 1:
+                    raise BundleError(f"{source}: the archive holds {member} {names.count(member)} times; a bundle "
+                                      f"holds each member once: re-export the actor")
+            for member, limit in ((MANIFEST_MEMBER, MAX_MANIFEST_BYTES), (ONNX_MEMBER, MAX_ONNX_BYTES)):
+                size = zf.getinfo(member).file_size
+                if size > limit:
+                    raise BundleError(f"{source}: {member} would unpack to {size} bytes, more than the {limit} "
+                                      f"a bundle may hold: this is not an exported actor")
             manifest_text = zf.read(MANIFEST_MEMBER)
             onnx_bytes = zf.read(ONNX_MEMBER)
-    except (zipfile.BadZipFile, OSError) as exc:
-        raise BundleError(f"{source}: the bundle archive is damaged ({exc})") from exc
+    except BundleError:
+        raise
+    except _ZIP_ERRORS as exc:
+        raise BundleError(f"{source}: the bundle archive is damaged ({_short(str(exc))}); re-export or copy it "
+                          f"again") from exc
     try:
         manifest = json.loads(manifest_text)
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise BundleError(f"{source}: {MANIFEST_MEMBER} is not valid JSON ({exc})") from exc
+    except (ValueError, RecursionError) as exc:  # JSONDecodeError, UnicodeDecodeError, too many digits, nesting
+        raise BundleError(f"{source}: {MANIFEST_MEMBER} is not valid JSON ({_short(str(exc))})") from exc
     validate_manifest(manifest, source)
     digest = onnx_sha256(onnx_bytes)
     if digest != manifest["onnx"]["sha256"]:
@@ -332,6 +377,11 @@ class ActorBundle:
     def depth_shape(self) -> tuple[int, int, int]:
         """(k, H, W) of the depth input."""
         return self._shapes["depth"]  # type: ignore[return-value]
+
+    @property
+    def stack_stride(self) -> int:
+        """Policy steps between the stacked frames; 1 for bundles written before the field existed."""
+        return int(self.manifest["depth"].get("stack_stride", 1))
 
     @property
     def depth_mode(self) -> str:

@@ -92,6 +92,8 @@ class EnvConfig:
     """Action scaling (speed limit), altitude hold and climb limit: policy.action, shared with the bridge."""
     stack_size: int = 4
     """k, the number of depth frames stacked in the observation (the paper's depth history)."""
+    stack_stride: int = 1
+    """Policy steps between the stacked frames (policy.observation.DepthStack); 1: consecutive frames."""
     camera: CameraConfig = field(default_factory=lambda: CameraConfig(width_px=32, height_px=12, hfov_deg=120.0))
     """The depth camera: 32x12, 120 deg hfov, 20 m range by default (policy.train.TrainConfig says why)."""
     rewards: RewardConfig = field(default_factory=RewardConfig)
@@ -114,6 +116,8 @@ class EnvConfig:
             raise ValueError(f"EnvConfig.policy_rate_hz = {self.policy_rate_hz!r}: must be a positive number of Hz")
         if isinstance(self.stack_size, bool) or not isinstance(self.stack_size, int) or self.stack_size < 1:
             raise ValueError(f"EnvConfig.stack_size = {self.stack_size!r}: must be a whole number of frames >= 1")
+        if isinstance(self.stack_stride, bool) or not isinstance(self.stack_stride, int) or self.stack_stride < 1:
+            raise ValueError(f"EnvConfig.stack_stride = {self.stack_stride!r}: must be a whole number of steps >= 1")
         for name, cls in (("action", ActionConfig), ("camera", CameraConfig), ("rewards", RewardConfig)):
             if not isinstance(getattr(self, name), cls):
                 raise ValueError(f"EnvConfig.{name} = {getattr(self, name)!r}: must be a {cls.__name__}")
@@ -211,7 +215,7 @@ class NavEnv(gym.Env[dict[str, NDArray[Any]], NDArray[np.float32]]):
             depth_mode=config.rewards.depth_mode,
             depth_full_scale_m=config.rewards.depth_full_scale_m(cam.max_range_m),
             target_encoding=config.rewards.target_encoding, velocity_bound_mps=float(velocity_bound),
-            distance_bound_m=float(diagonal_m))
+            distance_bound_m=float(diagonal_m), stack_stride=config.stack_stride)
         self.observation_space = self.observation_spec.space()
         self.action_space = spaces.Box(-1.0, 1.0, (2,), np.float32)
 

@@ -76,6 +76,7 @@ def env_config_for_bundle(bundle: ActorBundle, mission: str | Mission) -> EnvCon
                            shallow_truncate_m=bundle.shallow_truncate_m)
     return EnvConfig(mission=mission, policy_rate_hz=bundle.policy_rate_hz,
                      action=ActionConfig(speed_limit_mps=bundle.speed_limit_mps), stack_size=bundle.depth_shape[0],
+                     stack_stride=bundle.stack_stride,
                      camera=camera, rewards=rewards)
 
 

@@ -34,13 +34,13 @@ _PARITY_SAMPLES = 8
 
 
 def deployment_spec(rewards: RewardConfig, camera: Any, speed_limit_mps: float,
-                    policy_rate_hz: float) -> DeploymentSpec:
+                    policy_rate_hz: float, stack_stride: int = 1) -> DeploymentSpec:
     """The manifest fields for a reward variant (depth mode, truncation, target encoding) and a camera."""
     cam = CameraSpec.from_any(camera)
     return DeploymentSpec(camera=cam, depth_mode=rewards.depth_mode, shallow_truncate_m=rewards.shallow_truncate_m,
                           depth_full_scale_m=rewards.depth_full_scale_m(cam.max_range_m),
                           target_encoding=rewards.target_encoding, speed_limit_mps=speed_limit_mps,
-                          policy_rate_hz=policy_rate_hz)
+                          policy_rate_hz=policy_rate_hz, stack_stride=stack_stride)
 
 
 def random_observation(cfg: DDPGConfig, rng: np.random.Generator) -> dict[str, np.ndarray]:

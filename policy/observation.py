@@ -55,9 +55,11 @@ class ObservationSpec:
     """Box bound of each velocity component; the observation is clipped to it (never reached in flight)."""
     distance_bound_m: float
     """Box upper bound of the 'distance' encoding (the container's diagonal); clipped to it."""
+    stack_stride: int = 1
+    """Policy steps between consecutive frames of the stack: the k frames span (k - 1) * stride steps."""
 
     def __post_init__(self) -> None:
-        for name in ("stack_size", "height_px", "width_px"):
+        for name in ("stack_size", "height_px", "width_px", "stack_stride"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise ValueError(f"ObservationSpec.{name} = {value!r}: must be a whole number >= 1")
@@ -109,23 +111,30 @@ def encode_depth(depth_m: ArrayLike, spec: ObservationSpec) -> NDArray[np.uint8]
 
 
 class DepthStack:
-    """The last k uint8 depth frames, oldest first; `reset` fills all k with the first frame."""
+    """k uint8 depth frames, `stack_stride` policy steps apart, oldest first; `reset` fills all with the first.
+
+    It keeps the last (k - 1) * stride + 1 frames and hands out every stride-th, newest last: with
+    stride 3 at 10 Hz the stack reaches 0.9 s back at the LSTM cost of 4 frames, long enough to remember
+    an obstacle that has left the field of view beside the vehicle.
+    """
 
     def __init__(self, spec: ObservationSpec) -> None:
-        self._frames = np.zeros(spec.depth_shape, dtype=np.uint8)
+        self._stride = spec.stack_stride
+        k, height, width = spec.depth_shape
+        self._history = np.zeros(((k - 1) * self._stride + 1, height, width), dtype=np.uint8)
 
     def reset(self, frame: NDArray[np.uint8]) -> None:
         """Start an episode: every slot holds `frame` (no history yet, so the vehicle looks motionless)."""
-        self._frames[:] = frame
+        self._history[:] = frame
 
     def push(self, frame: NDArray[np.uint8]) -> None:
         """Append the newest frame, dropping the oldest."""
-        self._frames[:-1] = self._frames[1:]
-        self._frames[-1] = frame
+        self._history[:-1] = self._history[1:]
+        self._history[-1] = frame
 
     def array(self) -> NDArray[np.uint8]:
         """A copy of the stack (k, H, W): the caller may keep it (replay buffers do)."""
-        return self._frames.copy()
+        return self._history[::self._stride].copy()
 
 
 def route_velocity(velocity_ned_mps: ArrayLike, route: RouteFrame) -> NDArray[np.float64]:

@@ -106,6 +106,8 @@ class TrainConfig:
     """Env: depth camera width, pixels (the network's input width)."""
     camera_height_px: int = 12
     """Env: depth camera height, pixels (the network's input height; the scenes are flown at one altitude)."""
+    stack_stride: int = 1
+    """Env: policy steps between the k stacked depth frames (3: the stack reaches 0.9 s back at 10 Hz)."""
     camera_hfov_deg: float = 120.0
     """Env: depth camera horizontal field of view, degrees (wide, so an obstacle stays in view while passed)."""
     sensor_noise: bool = True
@@ -113,7 +115,7 @@ class TrainConfig:
 
     def __post_init__(self) -> None:
         for name in ("steps", "eval_every_steps", "eval_episodes", "checkpoint_every_steps", "log_every_steps",
-                     "recent_episodes", "camera_width_px", "camera_height_px"):
+                     "recent_episodes", "camera_width_px", "camera_height_px", "stack_stride"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise ValueError(f"TrainConfig.{name} = {value!r}: must be a whole number >= 1")
@@ -266,6 +268,7 @@ class RunConfig:
         t = self.train
         return EnvConfig(mission=mission if mission is not None else t.mission, policy_rate_hz=t.policy_rate_hz,
                          action=ActionConfig(speed_limit_mps=t.speed_limit_mps), stack_size=self.ddpg.stack_k,
+                         stack_stride=t.stack_stride,
                          camera=CameraConfig(width_px=t.camera_width_px, height_px=t.camera_height_px,
                                              hfov_deg=t.camera_hfov_deg),
                          rewards=self.rewards, sensor_noise=t.sensor_noise)
@@ -759,7 +762,7 @@ def export_run(run_dir: Path, out: Path, which: str = "auto", run: RunConfig | N
         raise UserInputError(f"run directory {run_dir}: has no checkpoints/{which}.pt (the run has not "
                              f"{'evaluated' if which == 'best' else 'checkpointed'} yet)")
     t = run.train
-    spec = deployment_spec(run.rewards, run.env_config().camera, t.speed_limit_mps, t.policy_rate_hz)
+    spec = deployment_spec(run.rewards, run.env_config().camera, t.speed_limit_mps, t.policy_rate_hz, t.stack_stride)
     training: dict[str, Any] = {"run_dir": str(run_dir), "checkpoint": which, "mission": t.mission,
                                 "variant": t.variant, "command": list(command) or None}
     if paths.state(which).is_file():

@@ -59,7 +59,8 @@ def test_bundle_matches_the_torch_actor(exported: tuple[DDPGAgent, Path]) -> Non
     assert bundle.depth_shape == (3, 12, 16)
     assert m["inputs"]["depth"]["dtype"] == "uint8"
     assert m["camera"]["width_px"] == 16 and m["camera"]["hfov_deg"] == 90.0
-    assert m["depth"] == {"mode": "shallow", "truncate_m": 5.0, "uint8_full_scale_m": 5.0, "stack_k": 3}
+    assert m["depth"] == {"mode": "shallow", "truncate_m": 5.0, "uint8_full_scale_m": 5.0, "stack_k": 3,
+                          "stack_stride": 1}
     assert m["target"] == {"encoding": "unit_vector", "dim": 2}
     assert bundle.speed_limit_mps == 2.0 and bundle.policy_rate_hz == 10.0
     assert m["versions"]["torch"] == torch.__version__ and m["onnx"]["opset"] == 17
@@ -240,3 +241,26 @@ print(json.dumps({{"action": action.tolist(), "loaded": [m for m in heavy if m i
     result = json.loads(out.stdout.strip().splitlines()[-1])
     assert result["loaded"] == []
     np.testing.assert_allclose(result["action"], agent.act(obs), atol=1e-5)
+
+
+def test_stack_stride_travels_in_the_manifest_to_env_and_runtime(tmp_path: Path) -> None:
+    from bridge.runtime import PolicyRuntime, bundle_camera
+    from policy.bundle import write_bundle
+    from policy.evaluate import env_config_for_bundle
+    from sim.mission import load_mission
+
+    agent = DDPGAgent(SMALL)
+    path = tmp_path / "strided.snakefly"
+    export_actor(agent, path, deployment_spec(RewardConfig(), CAMERA, 2.0, 10.0, stack_stride=3), training={})
+    bundle = ActorBundle.load(path)
+    assert bundle.manifest["depth"]["stack_stride"] == 3 and bundle.stack_stride == 3
+    assert env_config_for_bundle(bundle, "ts1").stack_stride == 3
+    assert PolicyRuntime(bundle, load_mission("ts1"), bundle_camera(bundle)).spec.stack_stride == 3
+    # A bundle written before the field existed reads as stride 1; a bad stride is refused by name.
+    with zipfile.ZipFile(path) as zf:
+        onnx_bytes = zf.read("actor.onnx")
+    depth = {k: v for k, v in bundle.manifest["depth"].items() if k != "stack_stride"}
+    old = write_bundle(tmp_path / "old.snakefly", onnx_bytes, dict(bundle.manifest, depth=depth))
+    assert ActorBundle.load(old).stack_stride == 1
+    with pytest.raises(BundleError, match=r"depth\.stack_stride"):
+        write_bundle(tmp_path / "bad.snakefly", onnx_bytes, dict(bundle.manifest, depth=dict(depth, stack_stride=0)))
