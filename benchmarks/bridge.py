@@ -1,6 +1,6 @@
 """Bridge timing over a real flight against the SITL: telemetry -> setpoint latency, inference, EKF, CPU.
 
-Run: `python benchmarks/bridge.py [--speed 1|max] [--rate-hz 20] [--route-s 30]` (about a minute at
+Run: `python benchmarks/bridge.py [--speed 1|max] [--rate-hz 20] [--route-s 30] [--realtime 10]` (about a minute at
 real time). The SITL runs as its own process (`python -m sim.sitl`, lockstep), the bridge in this one,
 exactly as `snakefly fly` runs them; the actor is the untrained LSTM actor of `policy.export` (made in a
 child process, so this process never imports torch), flown at `--rate-hz` on ts1 until the route time
@@ -12,14 +12,22 @@ Prints the machine, then over the route-following phase:
 * actor inference (p50, p99);
 * EKF time per message, by message type, replaying the flight's received messages from its tlog
   through a fresh `TelemetryFusion` (the same code and order as in flight);
+* CPU time per step: the bridge thread's CPU from handling the triggering message to sending the
+  setpoint (p50, p99) -- the load-independent part of the latency; the rest is waiting for a core;
+* Python's garbage collections during the route phase (count and longest, per generation);
 * CPU of the bridge process: CPU seconds over wall seconds of the whole flight (100 % = one core).
+The policy log and tlog are written as `snakefly fly` writes them. The machine is shared: the load
+average is printed before and after. `--realtime PRIORITY` runs the bridge under SCHED_FIFO
+(bridge/realtime.py), as a companion computer runs its flight program; the SITL stays a normal process.
 Target (issue 5): latency p99 <= 5 ms at a 20 Hz policy rate.
 """
 
 from __future__ import annotations
 
 import argparse
+import gc
 import math
+import os
 import resource
 import sys
 import tempfile
@@ -37,6 +45,7 @@ from bridge.config import FlightConfig
 from bridge.depth_source import RenderedDepthSource
 from bridge.ekf import PositionVelocityEkf, TelemetryFusion
 from bridge.mission_log import MissionLog, read_tlog
+from bridge.realtime import request_realtime, scheduler_name
 from bridge.runtime import PolicyRuntime, bundle_camera
 from bridge.sequence import MissionFlight
 from policy.bundle import ActorBundle
@@ -69,14 +78,42 @@ def ekf_times_by_type(tlog_path: Path, mission_name: str) -> dict[str, list[floa
     return times
 
 
+class _GcWatch:
+    """Times Python's garbage collections (gc.callbacks) while the flight's actor is active."""
+
+    def __init__(self, flight: MissionFlight) -> None:
+        self.flight = flight
+        self.route_durations_s: dict[int, list[float]] = defaultdict(list)
+        self._t0 = 0.0
+        gc.callbacks.append(self._callback)
+
+    def _callback(self, phase: str, info: dict[str, int]) -> None:
+        if phase == "start":
+            self._t0 = time.perf_counter()
+        elif self.flight._route_active:
+            self.route_durations_s[int(info["generation"])].append(time.perf_counter() - self._t0)
+
+    def close(self) -> None:
+        """Stop watching."""
+        gc.callbacks.remove(self._callback)
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--speed", default="1", help="SITL speed: 1 (real time, default) or max")
     parser.add_argument("--rate-hz", type=float, default=20.0, help="policy rate (default 20 Hz)")
     parser.add_argument("--route-s", type=float, default=30.0, help="route-following time (default 30 s)")
     parser.add_argument("--mission", default="ts1")
+    parser.add_argument("--realtime", type=int, default=None, metavar="PRIORITY",
+                        help="run the bridge under SCHED_FIFO at this priority (1-99; needs CAP_SYS_NICE; "
+                             "bridge/realtime.py); the SITL child stays a normal process")
     args = parser.parse_args()
     print(f"machine: {describe_machine()}")
+    if args.realtime is not None:
+        print(f"bridge scheduler: {request_realtime(args.realtime)}")
+    else:
+        print(f"bridge scheduler: {scheduler_name()}")
+
     work = Path(tempfile.mkdtemp(prefix="snakefly_bench_bridge_"))
     bundle = ActorBundle.load(cli.make_untrained_bundle_file(work / cli.UNTRAINED_BUNDLE_NAME, seed=0))
     mission = load_mission(args.mission)
@@ -87,7 +124,9 @@ def main() -> int:
     log = MissionLog(work)
     flight = MissionFlight(f"udpin:127.0.0.1:{port}", mission, runtime, depth, log,
                            flight=FlightConfig(policy_rate_hz=args.rate_hz, route_timeout_s=args.route_s))
+    log.start_policy_log(cli._flight_meta(mission, runtime, flight, "untrained (benchmark)"), runtime.spec.depth_shape)
     flight.open_link()
+    gc_events = _GcWatch(flight)
     sitl_args = ["--mission", args.mission, "--speed", args.speed, "--lockstep", "--offboard-port", "0",
                  "--offboard-remote-port", str(port), "--no-gcs", "--log", str(work)]
     sitl = cli.start_sitl_process(sitl_args)
@@ -95,6 +134,7 @@ def main() -> int:
     try:
         result = flight.run()
     finally:
+        gc_events.close()
         log.close()
         sitl.stop()
     cpu_s, wall_s = _cpu_s() - cpu0, time.monotonic() - wall0
@@ -110,6 +150,15 @@ def main() -> int:
           f"(target p99 <= {LATENCY_TARGET_P99_MS:g} ms: {'met' if p99 <= LATENCY_TARGET_P99_MS else 'NOT met'})")
     i50, i99 = np.percentile(inf_ms, [50, 99])
     print(f"actor inference (onnxruntime, 1 thread): p50 {i50:.3f} ms, p99 {i99:.3f} ms")
+    cpu_ms = np.asarray(result.step_cpu_us, dtype=np.float64) * 1e-3
+    c50, c99 = np.percentile(cpu_ms, [50, 99])
+    print(f"CPU time per step (EKF on the triggering message + step + send, this thread): p50 {c50:.3f} ms, "
+          f"p99 {c99:.3f} ms, max {cpu_ms.max():.3f} ms")
+    for generation, durations in sorted(gc_events.route_durations_s.items()):
+        print(f"garbage collections of generation {generation} in the route phase: {len(durations)}, longest "
+              f"{1e3 * max(durations):.3f} ms")
+    if not gc_events.route_durations_s:
+        print("garbage collections in the route phase: none")
     times = ekf_times_by_type(log.tlog_path, args.mission)
     for kind in ("HIGHRES_IMU", "LOCAL_POSITION_NED", "GPS_RAW_INT", "ATTITUDE_QUATERNION"):
         if times.get(kind):
@@ -121,7 +170,7 @@ def main() -> int:
     print(f"EKF over all {count} received messages: {total:.3f} s of CPU")
     print(f"bridge process CPU: {cpu_s:.2f} s over {wall_s:.2f} s wall = {100.0 * cpu_s / wall_s:.1f} % of one core "
           f"(whole flight: connect to disarm)")
-    print(f"logs: {work}")
+    print(f"logs: {work}; load average after: {', '.join(f'{v:.2f}' for v in os.getloadavg())}")
     return 0 if math.isfinite(p99) else 1
 
 

@@ -7,7 +7,8 @@ Targets: `mission` (sim.mission.parse_mission: only MissionError is allowed), `m
 `sitl-endpoint` (a real SITL on free ports; each input goes to its offboard port, then a PING that must be
 answered: `sim.fuzz.SitlEndpointTarget`; afterwards the vehicle must not have moved more than 0.1 m nor be
 armed) and `bridge-link` (a real `bridge.link.MavlinkLink` on a free UDP port; each input, half of them
-re-addressed as the autopilot's, then a sentinel that `poll()` must hand back: `bridge.fuzz_target`).
+re-addressed as the autopilot's, then a sentinel that `poll()` must hand back: `bridge.fuzz_target`) and
+`bundle` (policy bundles mutated from the shipped actors: `ActorBundle.load` may raise only BundleError).
 The first crashing and hanging inputs are saved under --out (one .bin with the input, one .txt with
 the traceback); replay one with `python -c "from sim.fuzz import mission_target; mission_target(open(P,'rb').read())"`.
 """
@@ -30,7 +31,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from bridge.fuzz_target import BridgeLinkTarget, bridge_link_inputs
+from bridge.fuzz_target import BridgeLinkTarget, BundleLoaderTarget, bridge_link_inputs, bundle_inputs
+from policy.bundle import BundleError
 from sim.fuzz import (
     SitlEndpointTarget,
     Target,
@@ -61,6 +63,7 @@ TARGETS = {
     "mavlink-parser": FuzzTargetSpec(lambda: contextlib.nullcontext(mavlink_parser_target), frame_inputs, ()),
     "sitl-endpoint": FuzzTargetSpec(SitlEndpointTarget, frame_inputs, ()),
     "bridge-link": FuzzTargetSpec(BridgeLinkTarget, bridge_link_inputs, ()),
+    "bundle": FuzzTargetSpec(BundleLoaderTarget, bundle_inputs, (BundleError,)),
 }
 
 

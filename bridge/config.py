@@ -142,6 +142,15 @@ class EkfConfig:
     vehicle estimate in two frames, so fusing both would count it twice; the default takes the local one."""
     max_innovation_records: int = 4096
     """Innovation records kept for the logger between two `pop_innovations()` calls (oldest dropped)."""
+    gps_aiding_timeout_s: float = 0.5
+    """The vehicle's LOCAL_POSITION_NED counts as GPS-aided while the bridge accepted a GPS_RAW_INT position
+    within this many vehicle seconds (5 fixes at 10 Hz). Beyond it (GPS lost, no 3D fix, or every fix
+    rejected by the gate) the vehicle is dead-reckoning, and its local position is fused as such (below)."""
+    vehicle_dead_reckoning_accel_error_mps2: float = 0.2
+    """Acceleration error the vehicle's inertial dead reckoning is assumed to integrate (about 1.2 deg of tilt
+    error times g): t seconds after the last accepted GPS fix its local position sigma is
+    sqrt(local_position_sigma_m^2 + (a t^2 / 2)^2), its velocity sigma sqrt(local_velocity_sigma_mps^2 +
+    (a t)^2), and the EKF's variance is kept at least at that (docs/bridge-ekf.md, "Dead reckoning")."""
 
     def __post_init__(self) -> None:
         for name in ("accel_noise_mps2_per_rthz", "accel_bias_noise_mps3_per_rthz", "initial_accel_bias_sigma_mps2",
@@ -149,7 +158,8 @@ class EkfConfig:
                      "gps_position_sigma_min_m", "gps_vertical_sigma_min_m", "gps_velocity_sigma_min_mps",
                      "global_position_sigma_m", "global_velocity_sigma_mps", "gate_sigma", "max_measurement_age_s",
                      "max_accel_hold_s", "max_time_without_position_s", "max_position_variance_m2",
-                     "diverged_position_variance_m2"):
+                     "diverged_position_variance_m2", "gps_aiding_timeout_s",
+                     "vehicle_dead_reckoning_accel_error_mps2"):
             value = getattr(self, name)
             if not (isinstance(value, int | float) and value > 0.0):
                 raise ValueError(f"EkfConfig.{name} = {value!r}: must be a positive number")
@@ -166,6 +176,10 @@ class EkfConfig:
 
 DEFAULT_LINK_CONFIG = LinkConfig()
 DEFAULT_EKF_CONFIG = EkfConfig()
+
+AFTER_LINK_LOSS_LAND = "land"
+AFTER_LINK_LOSS_RESUME = "resume"
+AFTER_LINK_LOSS_CHOICES = (AFTER_LINK_LOSS_LAND, AFTER_LINK_LOSS_RESUME)
 
 
 @dataclass(frozen=True)
@@ -197,10 +211,31 @@ class SafetyConfig:
     """NaN or out-of-range actions in a row before the bridge gives up and commands HOLD (each -> zero velocity)."""
     land_after_abort: bool = True
     """After a HOLD (watchdog, guard, vehicle failsafe or Ctrl-C), land where the vehicle holds."""
+    max_position_sigma_m: float = 1.0
+    """Largest 1-sigma of the EKF's position (north, east or down) the actor may fly on; above it -> zero
+    velocity, then HOLD (Watchdog.check_state). 1 m is about a third of the clearance the training scenes
+    leave between obstacles and well inside the corridor; the EKF's own health limit (2 m) is looser.
+    A GPS loss reaches it about 3.2 s after the last accepted fix (EkfConfig's dead-reckoning model)."""
+    after_link_loss: str = "land"
+    """What follows the HOLD after a link loss (state stale: no telemetry fused for max_state_age_s):
+    "land" (default, as after every other abort with land_after_abort) or "resume": once fresh state is back
+    and the vehicle holds, re-enter OFFBOARD and let the actor fly on, at most max_link_loss_resumes times."""
+    link_return_timeout_s: float = 15.0
+    """With after_link_loss = "resume": local seconds to wait for the link to come back before landing."""
+    max_link_loss_resumes: int = 3
+    """With after_link_loss = "resume": resumes per flight; a further link loss lands."""
 
     def __post_init__(self) -> None:
+        if self.after_link_loss not in AFTER_LINK_LOSS_CHOICES:
+            raise ValueError(f"SafetyConfig.after_link_loss = {self.after_link_loss!r}: use one of "
+                             f"{', '.join(AFTER_LINK_LOSS_CHOICES)}")
+        if isinstance(self.max_link_loss_resumes, bool) or not (
+                isinstance(self.max_link_loss_resumes, int) and self.max_link_loss_resumes >= 0):
+            raise ValueError(f"SafetyConfig.max_link_loss_resumes = {self.max_link_loss_resumes!r}: "
+                             f"must be a whole number >= 0")
         for name in ("max_state_age_s", "max_inference_s", "max_horizontal_speed_mps", "max_vertical_speed_mps",
-                     "max_acceleration_mps2", "corridor_half_width_m"):
+                     "max_acceleration_mps2", "corridor_half_width_m", "max_position_sigma_m",
+                     "link_return_timeout_s"):
             value = getattr(self, name)
             if isinstance(value, bool) or not (isinstance(value, int | float) and 0.0 < value < float("inf")):
                 raise ValueError(f"SafetyConfig.{name} = {value!r}: must be a positive finite number")

@@ -17,6 +17,14 @@ Every measurement is gated BEFORE `update()`, as PX4 EKF2 does: per axis the tes
 and a group (horizontal position, vertical position, velocity) is fused only if its largest ratio is at
 most 1. Ratios, innovations and decisions are kept for the log (`test_ratios`, `pop_innovations`).
 
+Dead reckoning: the vehicle's LOCAL_POSITION_NED is GPS-aided only while GPS fixes are accepted. Once the
+bridge has accepted no GPS_RAW_INT position for `gps_aiding_timeout_s` (lost, no 3D fix, or rejected by
+the gate, as a jump is), `TelemetryFusion` fuses the vehicle's position and velocity with a sigma that
+grows with the time since the last accepted fix, and keeps the filter's variance at least at that
+(`floor_variance`): fusing one drifting source at 30 Hz as if its errors were white would shrink the
+variance far below the error it really has. So the position uncertainty the watchdog checks
+(`SafetyConfig.max_position_sigma_m`) grows while the vehicle dead-reckons.
+
 Clock: vehicle time in seconds (time_usec / time_boot_ms). The filter is deterministic: the same inputs
 give bit-identical outputs. docs/bridge-ekf.md documents states, noise, gates and health rules.
 """
@@ -274,7 +282,8 @@ class PositionVelocityEkf:
         return age
 
     def _gate_and_fuse(self, sensor: str, time_s: float, z: NDArray[np.float64], sigma: NDArray[np.float64],
-                       offset: int, groups: Sequence[tuple[str, tuple[int, ...]]]) -> dict[str, bool]:
+                       offset: int, groups: Sequence[tuple[str, tuple[int, ...]]],
+                       floor_variance: bool = False) -> dict[str, bool]:
         kf = self._kf
         gate2 = self.config.gate_sigma ** 2
         accepted_axes: list[int] = []
@@ -303,15 +312,28 @@ class PositionVelocityEkf:
             zz = np.array([z[a] for a in accepted_axes]).reshape(k, 1)
             R = np.diag([sigma[a] ** 2 for a in accepted_axes])
             kf.update(zz, R=R, H=H)
+            if floor_variance:
+                self._floor_variance([offset + a for a in accepted_axes], [sigma[a] ** 2 for a in accepted_axes])
         return decisions
 
+    def _floor_variance(self, indices: Sequence[int], floors: Sequence[float]) -> None:
+        """Raise P[i, i] to at least each floor by scaling row and column i (D P D stays positive definite)."""
+        P = np.array(self._kf.P, dtype=np.float64)
+        for i, floor in zip(indices, floors, strict=True):
+            if 0.0 < P[i, i] < floor:
+                scale = math.sqrt(floor / P[i, i])
+                P[i, :] *= scale
+                P[:, i] *= scale
+        self._kf.P = P
+
     def update_position(self, sensor: str, time_s: float, position_ned_m: ArrayLike,
-                        sigma_m: ArrayLike) -> dict[str, bool]:
+                        sigma_m: ArrayLike, *, floor_variance: bool = False) -> dict[str, bool]:
         """Gate and fuse a position (NED, m) with per-axis standard deviations; the first one initialises.
 
         A measurement slightly older than the filter's time is moved forward by the estimated velocity
-        times its age. Returns the gate decision per group ({"pos_h": True, "pos_v": False}); empty when
-        the measurement initialised the filter or was stale.
+        times its age. With `floor_variance` the fused axes' variances are kept at least at sigma^2 (a
+        source whose errors are one slow drift, not white noise). Returns the gate decision per group
+        ({"pos_h": True, "pos_v": False}); empty when the measurement initialised the filter or was stale.
         """
         z = _vec3(position_ned_m, "position_ned_m")
         sigma = _vec3(sigma_m, "sigma_m")
@@ -323,7 +345,7 @@ class PositionVelocityEkf:
             return {}
         if age > 0.0:
             z = z + self._kf.x[_VEL, 0] * age
-        decisions = self._gate_and_fuse(sensor, time_s, z, sigma, 0, POSITION_GROUPS)
+        decisions = self._gate_and_fuse(sensor, time_s, z, sigma, 0, POSITION_GROUPS, floor_variance)
         if any(decisions.values()):
             self._last_position_time_s = self.time_s
             self._consecutive_rejections = 0
@@ -333,8 +355,9 @@ class PositionVelocityEkf:
         return decisions
 
     def update_velocity(self, sensor: str, time_s: float, velocity_ned_mps: ArrayLike, sigma_mps: ArrayLike,
-                        *, horizontal_only: bool = False) -> dict[str, bool]:
-        """Gate and fuse a velocity (NED, m/s); `horizontal_only` uses north and east only (GPS_RAW_INT)."""
+                        *, horizontal_only: bool = False, floor_variance: bool = False) -> dict[str, bool]:
+        """Gate and fuse a velocity (NED, m/s); `horizontal_only` uses north and east only (GPS_RAW_INT);
+        `floor_variance` as in `update_position`."""
         z = _vec3(velocity_ned_mps, "velocity_ned_mps")
         sigma = _vec3(sigma_mps, "sigma_mps")
         if not self.initialized:
@@ -342,7 +365,7 @@ class PositionVelocityEkf:
         if self._prepare(sensor, time_s) is None:
             return {}
         groups = HORIZONTAL_VELOCITY_GROUPS if horizontal_only else VELOCITY_GROUPS
-        decisions = self._gate_and_fuse(sensor, time_s, z, sigma, 3, groups)
+        decisions = self._gate_and_fuse(sensor, time_s, z, sigma, 3, groups, floor_variance)
         self._check_divergence()
         return decisions
 
@@ -438,6 +461,8 @@ class TelemetryFusion:
         self.quaternion_wxyz: NDArray[np.float64] | None = None
         self._has_quaternion_message = False
         self.skipped = {"imu_without_attitude": 0, "gps_without_home": 0, "gps_no_3d_fix": 0}
+        self.last_gps_accepted_s = -math.inf
+        """Vehicle time of the newest GPS_RAW_INT position the gate accepted (-inf: none yet)."""
 
     def reset(self) -> None:
         """Reset the EKF and the attitude; the home is re-learnt from HOME_POSITION (or the given one)."""
@@ -445,6 +470,27 @@ class TelemetryFusion:
         self.quaternion_wxyz = None
         self._has_quaternion_message = False
         self.home = self._initial_home
+        self.last_gps_accepted_s = -math.inf
+
+    def dead_reckoning_s(self, time_s: float) -> float:
+        """Vehicle seconds the vehicle has been dead-reckoning at `time_s` (0 while GPS-aided, see the module).
+
+        Counted from the newest accepted GPS fix once none came for `gps_aiding_timeout_s`; 0 before the
+        first accepted fix or when GPS is not one of `EkfConfig.sources` (nothing to tell then).
+        """
+        cfg = self.ekf.config
+        if SENSOR_GPS not in cfg.sources or not math.isfinite(self.last_gps_accepted_s):
+            return 0.0
+        since = float(time_s) - self.last_gps_accepted_s
+        return since if since > cfg.gps_aiding_timeout_s else 0.0
+
+    def local_sigmas(self, time_s: float) -> tuple[float, float]:
+        """(position sigma m, velocity sigma m/s) of the vehicle's LOCAL_POSITION_NED at `time_s`."""
+        cfg = self.ekf.config
+        t = self.dead_reckoning_s(time_s)
+        a = cfg.vehicle_dead_reckoning_accel_error_mps2
+        return (math.hypot(cfg.local_position_sigma_m, 0.5 * a * t * t),
+                math.hypot(cfg.local_velocity_sigma_mps, a * t))
 
     def handle(self, msg: mavlink2.MAVLink_message) -> None:
         """Use one message if it is one the EKF needs; others are ignored."""
@@ -469,10 +515,12 @@ class TelemetryFusion:
             t = message_vehicle_time_s(msg)
             if t is None:
                 return
-            self.ekf.update_position(SENSOR_LOCAL_POSITION, t, (msg.x, msg.y, msg.z),
-                                     np.full(3, cfg.local_position_sigma_m))
-            self.ekf.update_velocity(SENSOR_LOCAL_POSITION, t, (msg.vx, msg.vy, msg.vz),
-                                     np.full(3, cfg.local_velocity_sigma_mps))
+            sigma_p, sigma_v = self.local_sigmas(t)
+            dead_reckoning = self.dead_reckoning_s(t) > 0.0
+            self.ekf.update_position(SENSOR_LOCAL_POSITION, t, (msg.x, msg.y, msg.z), np.full(3, sigma_p),
+                                     floor_variance=dead_reckoning)
+            self.ekf.update_velocity(SENSOR_LOCAL_POSITION, t, (msg.vx, msg.vy, msg.vz), np.full(3, sigma_v),
+                                     floor_variance=dead_reckoning)
         elif msg_id == M.MAVLINK_MSG_ID_GPS_RAW_INT and SENSOR_GPS in cfg.sources:
             self._handle_gps_raw(msg)
         elif msg_id == M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT and SENSOR_GLOBAL_POSITION in cfg.sources:
@@ -504,7 +552,10 @@ class TelemetryFusion:
         v_acc_m = _accuracy_m(getattr(msg, "v_acc", 0), msg.epv)
         sigma_h = max(h_acc_m, cfg.gps_position_sigma_min_m)
         sigma_v = max(v_acc_m, cfg.gps_vertical_sigma_min_m)
-        self.ekf.update_position(SENSOR_GPS, t, pos, (sigma_h, sigma_h, sigma_v))
+        was_initialized = self.ekf.initialized
+        decisions = self.ekf.update_position(SENSOR_GPS, t, pos, (sigma_h, sigma_h, sigma_v))
+        if decisions.get("pos_h") or not was_initialized:
+            self.last_gps_accepted_s = max(self.last_gps_accepted_s, t)
         if msg.vel != _UINT16_UNKNOWN and msg.cog != _UINT16_UNKNOWN:
             speed = msg.vel * 0.01
             course = math.radians(msg.cog * 0.01)

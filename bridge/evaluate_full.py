@@ -74,9 +74,24 @@ class FullEvalConfig:
     kill_grace_s: float = 30.0
     """Extra wall seconds after the trial's limit before the parent kills the worker and its SITL."""
     sitl_startup_timeout_s: float = 60.0
+    fork_sitl: bool = True
+    """Fork each trial's SITL from a warm server per worker (bridge/sitl_fork.py: the same SITL program in
+    a process of its own, without ~1.2 s of interpreter start, imports and kernel loading per trial);
+    False starts a fresh `python -m sim.sitl` per trial."""
+    lockstep_timeout_s: float = 5.0
+    """The SITL's lockstep timeout (wall seconds; its own default is 0.5 s). A bridge that the loaded machine
+    leaves without a core for longer than that is dropped by the SITL, which then flies on without it: the
+    trial would measure the machine's load. The evaluation holds the simulation for up to this long."""
+    local_clock_limit_s: float = 2.0
+    """In these lockstep trials, the watchdog's two limits on the companion computer's clock (state age,
+    inference time) are raised to this (wall seconds). The simulated vehicle does not move while the bridge
+    or the SITL waits for a core, so a stall on a loaded machine is not a stale state of the flight; with
+    the flight's limits (0.35 s, 0.1 s) such stalls ended trials as 'stopped'. Every other guard is the
+    flight's. The trial's policy log records the safety configuration it flew with."""
 
     def __post_init__(self) -> None:
-        for name in ("trial_timeout_s", "kill_grace_s", "sitl_startup_timeout_s"):
+        for name in ("trial_timeout_s", "kill_grace_s", "sitl_startup_timeout_s", "lockstep_timeout_s",
+                     "local_clock_limit_s"):
             value = getattr(self, name)
             if isinstance(value, bool) or not (isinstance(value, int | float) and 0.0 < value < math.inf):
                 raise ValueError(f"FullEvalConfig.{name} = {value!r}: must be a positive finite number of seconds")
@@ -99,6 +114,9 @@ class TrialSpec:
     time_limit_s: float | None = None
     """Override of the mission's trials.time_limit_s (route timeout and the metrics' success limit)."""
     startup_timeout_s: float = 60.0
+    fork_sitl: bool = True
+    lockstep_timeout_s: float = 5.0
+    local_clock_limit_s: float = 2.0
 
 
 def jittered_start(mission: Mission, seed: int) -> tuple[float, float, float]:
@@ -123,7 +141,8 @@ def trial_specs(missions: Mapping[str, str], trials: int | None, seed: int, bund
             log_dir = out_dir / TRIALS_DIR_NAME / f"{safe}_{i:03d}_seed{s}"
             specs.append(TrialSpec(label, path, i, s, jittered_start(mission, s), str(Path(bundle_path).resolve()),
                                    str(log_dir.resolve()), config.trial_timeout_s, time_limit_s,
-                                   config.sitl_startup_timeout_s))
+                                   config.sitl_startup_timeout_s, config.fork_sitl, config.lockstep_timeout_s,
+                                   config.local_clock_limit_s))
     return specs
 
 
@@ -155,9 +174,12 @@ def _empty_row(spec: TrialSpec, outcome: str, reason: str, wall_s: float) -> dic
 
 @dataclass
 class _WorkerState:
-    """What a worker keeps between its trials: the bundles it has loaded (by path)."""
+    """What a worker keeps between its trials: the bundles it has loaded (by path), its SITL fork server."""
 
     bundles: dict[str, Any] = field(default_factory=dict)
+    fork_server: Any = None
+    fork_server_error: str | None = None
+    """Why the fork server could not start (the worker then starts fresh SITL processes)."""
 
     def bundle(self, path: str) -> Any:
         from policy.bundle import ActorBundle
@@ -165,6 +187,34 @@ class _WorkerState:
         if path not in self.bundles:
             self.bundles[path] = ActorBundle.load(path)
         return self.bundles[path]
+
+    def sitl(self, spec: TrialSpec, args: list[str]) -> tuple[Any, str]:
+        """The trial's SITL (not started) and how it is launched: 'forked' from the warm server or 'process'."""
+        from sim.sitl import SitlProcess
+
+        if spec.fork_sitl and self.fork_server_error is None:
+            from bridge.sitl_fork import ForkedSitl, ForkServerError, SitlForkServer
+
+            if self.fork_server is None or not self.fork_server.alive:
+                try:
+                    self.fork_server = SitlForkServer(spec.mission_path, startup_timeout_s=spec.startup_timeout_s)
+                except ForkServerError as exc:
+                    self.fork_server_error = str(exc)
+            if self.fork_server is not None and self.fork_server_error is None:
+                return ForkedSitl(self.fork_server, args, startup_timeout_s=spec.startup_timeout_s), "forked"
+        # Not a session of its own (unlike `snakefly fly`): the SITL stays in the worker's process group,
+        # so the parent's kill of a hung worker takes its SITL with it.
+        return SitlProcess(args, startup_timeout_s=spec.startup_timeout_s), "process"
+
+    def drop_fork_server(self) -> None:
+        """Stop the fork server (after a trial cut short: its request and answer may be out of step)."""
+        if self.fork_server is not None:
+            self.fork_server.close()
+            self.fork_server = None
+
+    def close(self) -> None:
+        """Release what the worker holds."""
+        self.drop_fork_server()
 
 
 def run_trial(spec: TrialSpec, state: _WorkerState | None = None) -> dict[str, Any]:
@@ -178,26 +228,33 @@ def run_trial(spec: TrialSpec, state: _WorkerState | None = None) -> dict[str, A
     try:
         return _fly_trial(spec, state, log_dir, t0)
     except TrialTimeout:
+        state.drop_fork_server()
         return _empty_row(spec, "hung", f"no result within the trial's wall-clock limit of {spec.timeout_s:g} s",
                           time.monotonic() - t0)
     except Exception as exc:  # a failed trial is a result row, with the traceback in its log directory
+        state.drop_fork_server()
         (log_dir / "error.txt").write_text(traceback.format_exc(), encoding="utf-8")
-        return _empty_row(spec, "failed", f"{type(exc).__name__}: {exc}", time.monotonic() - t0)
+        wall_s = time.monotonic() - t0
+        if wall_s >= spec.timeout_s:  # the timer fired inside code that turned it into its own error
+            return _empty_row(spec, "hung", f"no result within the trial's wall-clock limit of {spec.timeout_s:g} s "
+                                            f"(then {type(exc).__name__}: {exc})", wall_s)
+        return _empty_row(spec, "failed", f"{type(exc).__name__}: {exc}", wall_s)
     finally:
         signal.setitimer(signal.ITIMER_REAL, 0.0)
         signal.signal(signal.SIGALRM, previous)
 
 
 def _fly_trial(spec: TrialSpec, state: _WorkerState, log_dir: Path, t0: float) -> dict[str, Any]:
+    from dataclasses import replace
+
     from bridge import cli
-    from bridge.config import FlightConfig
+    from bridge.config import DEFAULT_SAFETY_CONFIG, FlightConfig
     from bridge.depth_source import RenderedDepthSource
     from bridge.mission_log import MissionLog
     from bridge.runtime import PolicyRuntime, bundle_camera
     from bridge.sequence import MissionFlight, PreflightError
     from sim.geometry import Scene
     from sim.metrics import compute_metrics
-    from sim.sitl import SitlProcess
 
     mission = load_mission(spec.mission_path)
     if spec.time_limit_s is not None:
@@ -210,18 +267,22 @@ def _fly_trial(spec: TrialSpec, state: _WorkerState, log_dir: Path, t0: float) -
     sitl = None
     try:
         port = cli._free_udp_port()
-        flight = MissionFlight(f"udpin:127.0.0.1:{port}", mission, runtime, depth, mission_log,
+        safety = replace(DEFAULT_SAFETY_CONFIG,
+                         max_state_age_s=max(DEFAULT_SAFETY_CONFIG.max_state_age_s, spec.local_clock_limit_s),
+                         max_inference_s=max(DEFAULT_SAFETY_CONFIG.max_inference_s, spec.local_clock_limit_s))
+        flight = MissionFlight(f"udpin:127.0.0.1:{port}", mission, runtime, depth, mission_log, safety=safety,
                                flight=FlightConfig(route_timeout_s=spec.time_limit_s), start_m=spec.start_m)
+        sitl, launch = state.sitl(spec, ["--mission", spec.mission_path, "--speed", "max", "--lockstep",
+                                         "--lockstep-timeout", repr(spec.lockstep_timeout_s), "--seed", str(spec.seed),
+                                         "--log", str(log_dir), "--offboard-port", "0",
+                                         "--offboard-remote-port", str(port), "--no-gcs"])
         meta = cli._flight_meta(mission, runtime, flight, spec.bundle_path)
-        meta["trial"] = {"mission": spec.mission, "index": spec.index, "seed": spec.seed, "start_m": spec.start_m}
+        meta["trial"] = {"mission": spec.mission, "index": spec.index, "seed": spec.seed, "start_m": spec.start_m,
+                         "sitl_launch": launch, "sitl_args": list(sitl.args),
+                         "fork_server_error": state.fork_server_error}
         mission_log.start_policy_log(meta, runtime.spec.depth_shape)
         cli._warm_up(runtime, depth)
         flight.open_link()
-        # Not a session of its own (unlike `snakefly fly`): the SITL stays in the worker's process group,
-        # so the parent's kill of a hung worker takes its SITL with it.
-        sitl = SitlProcess(["--mission", spec.mission_path, "--speed", "max", "--lockstep", "--seed", str(spec.seed),
-                            "--log", str(log_dir), "--offboard-port", "0", "--offboard-remote-port", str(port),
-                            "--no-gcs"], startup_timeout_s=spec.startup_timeout_s)
         sitl.start()
         try:
             result = flight.run()
@@ -248,6 +309,11 @@ def _fly_trial(spec: TrialSpec, state: _WorkerState, log_dir: Path, t0: float) -
 def _worker_main(conn: Connection) -> None:
     """A worker: its own process group (so the parent can kill it with its SITL), trials until told to stop."""
     os.setpgrp()  # also keeps the terminal's Ctrl-C away from it: stopping workers is the parent's job
+    # Import the flight stack before the first trial's wall-clock timer starts: an import is not a trial's
+    # time, and onnxruntime turns a timer signal during its import into an ImportError.
+    import bridge.cli  # noqa: F401
+    import sim.sitl  # noqa: F401
+
     state = _WorkerState()
     while True:
         try:
@@ -255,6 +321,7 @@ def _worker_main(conn: Connection) -> None:
         except EOFError:
             return
         if spec is None:
+            state.close()
             return
         conn.send(("started", spec.index))
         conn.send(("done", run_trial(spec, state)))
@@ -531,6 +598,9 @@ def add_full_pipeline_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--trial-timeout-s", type=float, default=FullEvalConfig.trial_timeout_s, metavar="S",
                         help=f"full pipeline: wall seconds per trial before it is reported as hung (default "
                              f"{FullEvalConfig.trial_timeout_s:g})")
+    parser.add_argument("--fresh-sitl", action="store_true",
+                        help="full pipeline: start every trial's SITL as a fresh `python -m sim.sitl` process "
+                             "instead of forking it from a warm SITL server per worker (slower by ~1.5 s a trial)")
     parser.add_argument("--time-limit-s", type=float, default=None, metavar="S",
                         help="full pipeline: simulated seconds of route following per trial (default: the mission's "
                              "trials.time_limit_s)")
@@ -546,7 +616,7 @@ def run_command(args: argparse.Namespace) -> int:
         bundle = Path(args.policy)
     timeout = getattr(args, "trial_timeout_s", FullEvalConfig.trial_timeout_s)
     try:
-        config = FullEvalConfig(trial_timeout_s=timeout)
+        config = FullEvalConfig(trial_timeout_s=timeout, fork_sitl=not getattr(args, "fresh_sitl", False))
     except ValueError as exc:
         raise UserInputError(f"--trial-timeout-s {timeout!r}: {exc}") from None
     evaluation = evaluate_full(bundle, list(args.mission), args.trials, args.seed, getattr(args, "workers", None),

@@ -9,21 +9,27 @@ within the timeout means the link stopped reading (`LinkUnresponsiveError`, a cr
 Half of the fuzz inputs are re-addressed as sent by the discovered autopilot (`sim.fuzz.as_sender`), so
 that they reach the handlers the link runs only for its autopilot (COMMAND_ACK, TIMESYNC, HOME_POSITION,
 restart detection), not only the parser.
+
+The bundle loader is a target here too (`BundleLoaderTarget`): the bridge is what loads actor bundles.
+Each input is written to a file and opened with `policy.bundle.ActorBundle.load`, as `snakefly bridge
+--policy FILE` does, then asked for its camera; its contract is to succeed or raise `BundleError`.
 """
 
 from __future__ import annotations
 
 import socket
+import tempfile
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
 
 from bridge.config import LinkConfig
 from bridge.link import MavlinkLink
-from sim.fuzz import as_sender, frame_inputs
+from sim.fuzz import as_sender, bundle_files, frame_inputs
 
 AUTOPILOT_SYSTEM_ID = 1
 AUTOPILOT_COMPONENT_ID = mavlink2.MAV_COMP_ID_AUTOPILOT1
@@ -122,3 +128,90 @@ class BridgeLinkTarget:
             self.sock.close()
         if self.link is not None:
             self.link.close()
+
+
+# ---------------------------------------------------------------------------------------------------
+# The bundle loader
+# ---------------------------------------------------------------------------------------------------
+
+
+def tiny_bundle_bytes() -> bytes | None:
+    """A valid bundle with a two-node ONNX graph (a constant action), or None without the `onnx` package.
+
+    Mutations of a small bundle are cheap to load, so most fuzz inputs can afford to reach the manifest
+    checks and onnxruntime; the shipped actor (2 MB, an LSTM) keeps the real structure in the mix.
+    """
+    try:
+        from onnx import TensorProto, helper
+    except ImportError:
+        return None
+    from policy.bundle import CameraSpec, DeploymentSpec, build_manifest, write_bundle
+
+    camera = CameraSpec(width_px=8, height_px=6, hfov_deg=90.0, max_range_m=20.0, depth_kind="planar")
+    inputs = [helper.make_tensor_value_info("depth", TensorProto.UINT8, ["batch", 2, 6, 8]),
+              helper.make_tensor_value_info("velocity", TensorProto.FLOAT, ["batch", 2]),
+              helper.make_tensor_value_info("target", TensorProto.FLOAT, ["batch", 2])]
+    output = helper.make_tensor_value_info("action", TensorProto.FLOAT, ["batch", 2])
+    zero = helper.make_tensor("zero", TensorProto.FLOAT, [], [0.0])
+    const = helper.make_tensor("const", TensorProto.FLOAT, [1, 2], [0.5, 0.0])
+    nodes = [helper.make_node("Mul", ["velocity", "zero"], ["scaled"]),
+             helper.make_node("Add", ["scaled", "const"], ["action"])]
+    model = helper.make_model(helper.make_graph(nodes, "fuzz_actor", inputs, [output], initializer=[zero, const]),
+                              opset_imports=[helper.make_opsetid("", 17)])
+    model.ir_version = 8
+    onnx_bytes = model.SerializeToString()
+    deployment = DeploymentSpec(camera=camera, depth_mode="shallow", shallow_truncate_m=3.0, depth_full_scale_m=3.0,
+                                target_encoding="unit_vector", speed_limit_mps=2.0, policy_rate_hz=10.0)
+    manifest = build_manifest(deployment, stack_k=2, velocity_dim=2, target_dim=2, velocity_scale_mps=2.0,
+                              target_scale=1.0, onnx_bytes=onnx_bytes, onnx_opset=17, versions={"snakefly": "fuzz"},
+                              training={"note": "fuzz example"})
+    with tempfile.TemporaryDirectory() as tmp:
+        return write_bundle(Path(tmp) / "tiny.snakefly", onnx_bytes, manifest).read_bytes()
+
+
+def example_bundles() -> list[bytes]:
+    """The valid bundles the mutations start from: every shipped actor (policy/actors), then the tiny one
+    (`tiny_bundle_bytes`) three times, so that three in four inputs are cheap."""
+    from policy.shipped import ACTORS_DIR
+
+    found = sorted(Path(ACTORS_DIR).glob("*.snakefly"))
+    if not found:
+        raise FileNotFoundError(f"no shipped actor bundle in {ACTORS_DIR} to mutate")
+    examples = [p.read_bytes() for p in found]
+    tiny = tiny_bundle_bytes()
+    return examples + ([tiny] * 3 * len(examples) if tiny is not None else [])
+
+
+def bundle_inputs(rng: np.random.Generator, count: int) -> Iterator[bytes]:
+    """`sim.fuzz.bundle_files` from the shipped actors."""
+    return bundle_files(rng, count, example_bundles())
+
+
+class BundleLoaderTarget:
+    """`ActorBundle.load` on each input written to one file in a private temporary folder; a context manager."""
+
+    def __init__(self) -> None:
+        self._dir: tempfile.TemporaryDirectory[str] | None = None
+        self.path: Path | None = None
+
+    def __enter__(self) -> BundleLoaderTarget:
+        import onnxruntime as ort
+
+        # onnxruntime logs every model it refuses to stderr; the loader turns each into a BundleError anyway.
+        ort.set_default_logger_severity(4)
+        self._dir = tempfile.TemporaryDirectory(prefix="snakefly-bundle-fuzz-")
+        self.path = Path(self._dir.name) / "fuzz.snakefly"
+        return self
+
+    def __call__(self, data: bytes) -> None:
+        from policy.bundle import ActorBundle  # onnxruntime only when this target runs
+
+        assert self.path is not None, "use BundleLoaderTarget as a context manager"
+        self.path.write_bytes(data)
+        bundle = ActorBundle.load(self.path)
+        _ = bundle.camera, bundle.depth_shape, bundle.policy_rate_hz, bundle.speed_limit_mps
+        bundle.check_camera(bundle.camera)
+
+    def __exit__(self, *exc: object) -> None:
+        if self._dir is not None:
+            self._dir.cleanup()

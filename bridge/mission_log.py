@@ -5,7 +5,7 @@ One directory per flight (docs/bridge.md, "Logs"):
 * `flight.tlog`: every MAVLink packet both ways, each an 8-byte big-endian Unix time in microseconds
   followed by the raw frame: the format QGroundControl writes and pymavlink's `mavlogdump.py` and
   MAVExplorer read. Received frames are the vehicle's; sent ones carry the bridge's ids (1/191).
-* `policy.jsonl`: one JSON object per line, flushed as written: a `meta` line first (format, mission,
+* `policy.jsonl`: one JSON object per line: a `meta` line first (format, mission,
   bundle, camera, observation spec, configs), then `step` lines (one per policy step: times, EKF state
   and covariance diagonal, gate test ratios and decisions, the actor's inputs and output, the setpoint
   sent, the watchdog's state) and `event` lines (checklist phases, commands, guard trips).
@@ -13,8 +13,13 @@ One directory per flight (docs/bridge.md, "Logs"):
   the step line's `depth_index` says which one.
 * for `snakefly fly`, the SITL's ground-truth log (`*.csv`, sim/truth_log.py) and `trajectory.png`.
 
-Each line and each stack is flushed when written, so a crash of the bridge loses at most the step
-being written; the readers ignore a cut-short last line or stack. Floats are written with Python's
+The flight loop flushes every file at the end of each loop turn (`MissionLog.flush`: one datagram read,
+its message handled, the policy step it triggered sent and logged), so a crash of the bridge loses at
+most the turn being handled; the readers ignore a cut-short last line or stack. Writes in a turn only
+fill Python's buffers: the received packet's tlog record no longer costs a write system call before the
+step it triggers (a write can stall for milliseconds behind the file system), and the setpoint leaves
+before anything of its step is written. Writers used on their own (`flush_each_record=True`, the
+default of `TlogWriter` and `PolicyLogWriter`) flush every record as before. Floats are written with Python's
 repr, so they read back bit for bit (a replay can compare setpoints to 1e-6 and better).
 """
 
@@ -56,21 +61,29 @@ class LogError(ValueError):
 class TlogWriter:
     """Appends (timestamp, frame) records to a .tlog; `write` is the link's tlog hook."""
 
-    def __init__(self, path: str | Path) -> None:
+    def __init__(self, path: str | Path, *, flush_each_record: bool = True) -> None:
+        """flush_each_record: flush after every record; False leaves flushing to `flush()` (the flight loop)."""
         self.path = Path(path)
         try:
             self._file: IO[bytes] = self.path.open("wb")
         except OSError as exc:
             raise OSError(f"cannot write the tlog {self.path}: {exc}; choose a writable --log-dir") from None
+        self.flush_each_record = flush_each_record
         self.records = 0
 
     def write(self, unix_time_us: int, frame: bytes) -> None:
-        """One packet: 8-byte big-endian microseconds, then the raw MAVLink frame; flushed at once."""
+        """One packet: 8-byte big-endian microseconds, then the raw MAVLink frame (flushed unless deferred)."""
         if self._file.closed:
             return  # the link may still send its last heartbeat while the flight closes
         self._file.write(_TLOG_STAMP.pack(int(unix_time_us)) + frame)
-        self._file.flush()
+        if self.flush_each_record:
+            self._file.flush()
         self.records += 1
+
+    def flush(self) -> None:
+        """Write what is buffered to the file."""
+        if not self._file.closed:
+            self._file.flush()
 
     def close(self) -> None:
         """Close the file."""
@@ -165,8 +178,11 @@ def _clean(value: Any) -> Any:
 class PolicyLogWriter:
     """Writes policy.jsonl and policy_depth.u8 into a directory, flushing every record."""
 
-    def __init__(self, directory: str | Path, meta: Mapping[str, Any], depth_shape: tuple[int, int, int]) -> None:
+    def __init__(self, directory: str | Path, meta: Mapping[str, Any], depth_shape: tuple[int, int, int], *,
+                 flush_each_record: bool = True) -> None:
+        """flush_each_record: flush after every record; False leaves flushing to `flush()` (the flight loop)."""
         self.directory = Path(directory)
+        self.flush_each_record = True  # the meta record is flushed at once either way
         self.depth_shape = tuple(int(v) for v in depth_shape)
         try:
             self._lines: IO[str] = (self.directory / POLICY_LOG_NAME).open("w", encoding="utf-8")
@@ -179,19 +195,28 @@ class PolicyLogWriter:
         self._write({"kind": "meta", "format": POLICY_LOG_FORMAT, "format_version": POLICY_LOG_VERSION,
                      "depth_file": DEPTH_LOG_NAME, "depth_shape": list(self.depth_shape), "depth_dtype": "uint8",
                      **meta})
+        self.flush_each_record = flush_each_record
 
     def _write(self, record: Mapping[str, Any]) -> None:
         if self._lines.closed:
             return
         self._lines.write(json.dumps(_clean(record), separators=(",", ":")) + "\n")
-        self._lines.flush()
+        if self.flush_each_record:
+            self._lines.flush()
+
+    def flush(self) -> None:
+        """Write what is buffered to both files."""
+        for f in (self._lines, self._depth):
+            if not f.closed:
+                f.flush()
 
     def write_depth(self, stack: NDArray[np.uint8]) -> int:
         """Append one depth stack; returns its index."""
         if tuple(stack.shape) != self.depth_shape or stack.dtype != np.uint8:
             raise ValueError(f"depth stack {stack.shape} {stack.dtype} does not fit the log's {self.depth_shape} uint8")
         self._depth.write(np.ascontiguousarray(stack).tobytes())
-        self._depth.flush()
+        if self.flush_each_record:
+            self._depth.flush()
         self.depth_frames += 1
         return self.depth_frames - 1
 
@@ -267,17 +292,20 @@ def read_policy_log(directory: str | Path) -> PolicyLog:
 class MissionLog:
     """The flight directory: the tlog (opened at once, so no packet is missed) and the policy log.
 
-    The policy log opens with `start_policy_log` once the bundle and camera are known.
+    The policy log opens with `start_policy_log` once the bundle and camera are known. Records are
+    buffered until `flush()`, which the flight loop calls at the end of every loop turn (module
+    docstring); `flush_each_record=True` flushes every record instead.
     """
 
-    def __init__(self, directory: str | Path) -> None:
+    def __init__(self, directory: str | Path, *, flush_each_record: bool = False) -> None:
         self.directory = Path(directory)
         try:
             self.directory.mkdir(parents=True, exist_ok=True)
         except OSError as exc:
             raise OSError(f"cannot create the log directory {self.directory}: {exc}; choose a writable "
                           f"--log-dir") from None
-        self.tlog = TlogWriter(self.directory / TLOG_NAME)
+        self.flush_each_record = flush_each_record
+        self.tlog = TlogWriter(self.directory / TLOG_NAME, flush_each_record=flush_each_record)
         self.policy: PolicyLogWriter | None = None
 
     @property
@@ -287,8 +315,14 @@ class MissionLog:
 
     def start_policy_log(self, meta: Mapping[str, Any], depth_shape: tuple[int, int, int]) -> PolicyLogWriter:
         """Open policy.jsonl / policy_depth.u8 with their meta record."""
-        self.policy = PolicyLogWriter(self.directory, meta, depth_shape)
+        self.policy = PolicyLogWriter(self.directory, meta, depth_shape, flush_each_record=self.flush_each_record)
         return self.policy
+
+    def flush(self) -> None:
+        """Write every buffered record to its file (the flight loop: at the end of each loop turn)."""
+        self.tlog.flush()
+        if self.policy is not None:
+            self.policy.flush()
 
     def event(self, record: Mapping[str, Any]) -> None:
         """Log a checklist event (dropped before the policy log is open)."""

@@ -10,9 +10,11 @@ Two kinds of input (docs/replay.md):
   the step's time, renders depth at that pose with the same renderer and camera, runs the same
   bundle (the policy log names it and its ONNX checksum), maps the action with
   `policy.action.action_to_setpoint` (via `PolicyRuntime.setpoint`) and the same `VelocityLimiter`,
-  and compares every setpoint with the one the bridge sent. Decisions that depend on the companion
-  computer's own clock (a stale state, a slow inference) cannot be recomputed from messages: the
-  replay takes them from the step record and says so.
+  and compares every setpoint with the one the bridge sent. The step is the flight's own code
+  (`bridge.step.PolicyStep`, which `MissionFlight` runs too), with the flight's safety and flight
+  configurations from the log. The two inputs that come from the companion computer's own clock (the
+  state age and the inference time) cannot be recomputed from messages: the replay feeds the logged
+  values to the same watchdog checks (`LoggedClockWatchdog`) and says which steps they stopped.
 * `replay_tlog(FILE, mission, bundle)`: a `.tlog` of any tool (pymavlink's own logging, MAVProxy,
   QGroundControl, a real PX4 flight). There is nothing to compare with; the replay rebuilds the flight
   from the vehicle's LOCAL_POSITION_NED (else GLOBAL_POSITION_INT around the mission's home) and, with
@@ -29,7 +31,7 @@ import hashlib
 import json
 import math
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
@@ -37,14 +39,14 @@ import numpy as np
 from numpy.typing import NDArray
 from pymavlink.dialects.v20 import common as mavlink2
 
-from bridge.config import DEFAULT_FLIGHT_CONFIG, DEFAULT_LINK_CONFIG, EkfConfig, SafetyConfig
+from bridge.config import DEFAULT_FLIGHT_CONFIG, DEFAULT_LINK_CONFIG, EkfConfig, FlightConfig, SafetyConfig
 from bridge.depth_source import RenderedDepthSource
 from bridge.ekf import PositionVelocityEkf, TelemetryFusion
 from bridge.link import PX4_MAIN_OFFBOARD, RestartDetector, message_vehicle_time_s, px4_mode_parts
 from bridge.mission_log import LogError, PolicyLog, read_policy_log, read_tlog
 from bridge.runtime import PolicyRuntime, bundle_camera
 from bridge.safety import ActionGuard, Corridor, VelocityLimiter
-from bridge.sequence import estimate_arrived
+from bridge.step import LoggedClockWatchdog, PolicyStep, StepResult, StepSchedule
 from policy.bundle import ActorBundle, BundleError, onnx_sha256, read_bundle
 from sim.errors import UserInputError
 from sim.frames import GeodeticPoint, geodetic_to_ned
@@ -198,21 +200,24 @@ def find_bundle(meta: Mapping[str, Any], log_dir: Path, override: str | Path | N
                       f"{'; '.join(tried)}. Pass it with --policy FILE.snakefly")
 
 
-def route_start_boundary(events: Sequence[Mapping[str, Any]], messages: Sequence[ReceivedMessage]) -> int | None:
-    """How many messages had been handled when the actor phase began (the limiter starts from the EKF then).
+def route_start_boundaries(events: Sequence[Mapping[str, Any]], messages: Sequence[ReceivedMessage]) -> list[int]:
+    """How many messages had been handled when each actor phase began (the limiter starts from the EKF then).
 
-    From the route_start event's `rx_count` when the bridge logged it; otherwise from its Unix time: a
-    message is stamped (in the tlog) when it is read and handled in the same loop turn, before any
-    event of that turn, so the messages handled before the event are exactly those stamped at or
-    before it.
+    One per route_start event: the first, and one per resume after a link loss (follow_route runs again).
+    From the event's `rx_count` when the bridge logged it; otherwise from its Unix time: a message is
+    stamped (in the tlog) when it is read and handled in the same loop turn, before any event of that
+    turn, so the messages handled before the event are exactly those stamped at or before it.
     """
-    event = next((e for e in events if e.get("event") == "route_start"), None)
-    if event is None:
-        return None
-    if event.get("rx_count") is not None:
-        return int(event["rx_count"])
-    stamp = int(event["unix_us"])
-    return sum(1 for m in messages if m.unix_time_us <= stamp)
+    out = []
+    for event in events:
+        if event.get("event") != "route_start":
+            continue
+        if event.get("rx_count") is not None:
+            out.append(int(event["rx_count"]))
+        else:
+            stamp = int(event["unix_us"])
+            out.append(sum(1 for m in messages if m.unix_time_us <= stamp))
+    return out
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -325,69 +330,30 @@ class LogReplay:
         return str(end.get("outcome")) if end is not None else "unknown (no route_end event: the log ends early)"
 
 
-class _StepReplayer:
-    """The actor step of `MissionFlight._route_step` (bridge/sequence.py), on replayed state.
+def _replay_step(runtime: PolicyRuntime, mission: Mission, safety: SafetyConfig, flight: FlightConfig,
+                 policy_rate_hz: float) -> tuple[PolicyStep, LoggedClockWatchdog]:
+    """The flight's `PolicyStep` (bridge/step.py), with the flight's guards, on the logged local-clock inputs."""
+    watchdog = LoggedClockWatchdog(safety)
+    step = PolicyStep(runtime, RenderedDepthSource(mission, runtime.camera), watchdog=watchdog,
+                      guard=ActionGuard(safety), limiter=VelocityLimiter(safety),
+                      corridor=Corridor(runtime.route, safety.corridor_half_width_m),
+                      goal_radius_m=mission.route.goal_radius_m, flight=flight, policy_rate_hz=policy_rate_hz)
+    runtime.reset()
+    return step, watchdog
 
-    Keep it in step with that method: tests/test_replay.py replays real flights and fails when they
-    drift apart.
-    """
 
-    def __init__(self, runtime: PolicyRuntime, mission: Mission, safety: SafetyConfig, policy_rate_hz: float) -> None:
-        self.runtime = runtime
-        self.mission = mission
-        self.depth = RenderedDepthSource(mission, runtime.camera)
-        self.guard = ActionGuard(safety)
-        self.limiter = VelocityLimiter(safety)
-        self.corridor = Corridor(runtime.route, safety.corridor_half_width_m)
-        self.period_s = 1.0 / policy_rate_hz
-        self.goal_m = runtime.route.goal_m
-        self.runtime.reset()
+def _local_clock_decision(trip: str | None) -> str | None:
+    """The trip reason when it came from the companion computer's clock (taken from the log), else None."""
+    return trip if trip is not None and trip.startswith(LOCAL_CLOCK_TRIPS) else None
 
-    def start(self, velocity_ned_mps: NDArray[np.float64] | None) -> None:
-        """What `follow_route` does first: forget the depth history, start the limiter from the EKF velocity."""
-        self.runtime.reset()
-        self.limiter.reset(velocity_ned_mps)
 
-    def step(self, fusion: TelemetryFusion, t_s: float, recorded_trip: str | None) -> dict[str, Any]:
-        """One step at vehicle time t_s; `recorded_trip` supplies the local-clock decisions."""
-        ekf = fusion.ekf
-        health = ekf.health(t_s)
-        from_log = None
-        trip: str | None = None
-        if recorded_trip is not None and recorded_trip.startswith(LOCAL_CLOCK_TRIPS[0]):
-            trip = from_log = recorded_trip
-        elif not health.healthy:
-            trip = "EKF unhealthy: " + "; ".join(health.reasons)
-        state = ekf.predict_to(t_s)
-        pos, vel = state.position_ned_m, state.velocity_ned_mps
-        quaternion = fusion.quaternion_wxyz
-        obs = out = None
-        rejected = None
-        if trip is None and quaternion is not None:
-            frame = self.depth.frame(t_s, pos, quaternion)
-            obs = self.runtime.observe(frame.depth_m, pos, vel)
-            out = self.runtime.act(obs)
-            if recorded_trip is not None and recorded_trip.startswith(LOCAL_CLOCK_TRIPS[1]):
-                trip = from_log = recorded_trip
-            rejected = self.guard.check(out.action, out.error)
-            if rejected is not None and self.guard.persistent:
-                trip = f"{self.guard.consecutive_rejections} bad actions in a row"
-            trip = trip or self.corridor.check(pos)
-        elif trip is None:
-            trip = "no attitude received yet"
-        arrived = trip is None and estimate_arrived(pos, self.goal_m, self.mission.route.goal_radius_m,
-                                                    DEFAULT_FLIGHT_CONFIG)
-        if trip is not None or rejected is not None or arrived:
-            velocity = np.zeros(3)
-            kind = "zero"
-            self.limiter.reset(velocity)
-        else:
-            setpoint = self.runtime.setpoint(out.action, pos)  # type: ignore[union-attr]
-            velocity, _clamped = self.limiter.limit(setpoint.velocity_ned_mps, self.period_s)
-            kind = "actor"
-        return {"position_ned_m": pos, "velocity_ned_mps": vel, "kind": kind, "velocity": velocity,
-                "action": None if out is None else out.action, "depth": None if obs is None else obs["depth"],
-                "trip": trip, "arrived": arrived, "from_log": from_log}
+def flight_config_from_meta(meta: Mapping[str, Any]) -> FlightConfig:
+    """The flight configuration recorded in a policy log's meta record (the default for logs without one)."""
+    cfg = meta.get("flight_config")
+    if not isinstance(cfg, Mapping):
+        return DEFAULT_FLIGHT_CONFIG
+    known = {f.name for f in fields(FlightConfig)}
+    return FlightConfig(**{k: v for k, v in cfg.items() if k in known})
 
 
 def replay_log(log_dir: str | Path, policy: str | Path | None = None) -> LogReplay:
@@ -420,16 +386,17 @@ def replay_log(log_dir: str | Path, policy: str | Path | None = None) -> LogRepl
     messages = read_received_messages(log_dir / meta.get("tlog_file", "flight.tlog"), exclude_source=bridge_ids)
     problems.extend(messages.problems)
     fusion = TelemetryFusion(PositionVelocityEkf(ekf_config_from_meta(meta)), home=mission.home.geodetic())
-    replayer = _StepReplayer(runtime, mission, SafetyConfig(**meta["safety_config"]), float(meta["policy_rate_hz"]))
+    step, watchdog = _replay_step(runtime, mission, SafetyConfig(**meta["safety_config"]),
+                                  flight_config_from_meta(meta), float(meta["policy_rate_hz"]))
     records = {int(s["rx_count"]): s for s in plog.steps}
-    boundary = route_start_boundary(plog.events, messages.messages)
+    boundaries = set(route_start_boundaries(plog.events, messages.messages))
     restart = RestartDetector(DEFAULT_LINK_CONFIG.time_jump_back_tolerance_s)
     autopilot: tuple[int, int] | None = None
     comparisons: list[StepComparison] = []
     stacks: list[NDArray[np.uint8]] = []
     track = Track()
-    if boundary == 0:
-        replayer.start(None)
+    if 0 in boundaries:
+        step.start(None)
     for received in messages.messages:
         msg = received.message
         if autopilot is None and is_autopilot_heartbeat(msg):
@@ -445,10 +412,11 @@ def replay_log(log_dir: str | Path, policy: str | Path | None = None) -> LogRepl
                 track.add(s.time_s, s.position_ned_m, s.velocity_ned_mps)
         record = records.get(received.index)
         if record is not None:
-            comparisons.append(_compare(record, replayer.step(fusion, float(record["t_vehicle_s"]),
-                                                             record["watchdog"].get("trip_reason")), plog, stacks))
-        if boundary is not None and received.index == boundary:
-            replayer.start(fusion.ekf.state.velocity_ned_mps if fusion.ekf.initialized else None)
+            watchdog.use_record(record)
+            replayed = step.run(fusion, float(record["t_vehicle_s"]), float(record.get("t_local_s") or 0.0))
+            comparisons.append(_compare(record, replayed, plog, stacks))
+        if received.index in boundaries:
+            step.start(fusion.ekf.state.velocity_ned_mps if fusion.ekf.initialized else None)
         if restarted:
             fusion.reset()  # the bridge resets after the loop turn that saw the restart (one message per turn)
     missing = len(plog.steps) - len(comparisons)
@@ -460,26 +428,26 @@ def replay_log(log_dir: str | Path, policy: str | Path | None = None) -> LogRepl
                      problems)
 
 
-def _compare(record: Mapping[str, Any], replayed: Mapping[str, Any], plog: PolicyLog,
+def _compare(record: Mapping[str, Any], replayed: StepResult, plog: PolicyLog,
              stacks: list[NDArray[np.uint8]]) -> StepComparison:
     recorded_velocity = np.asarray(record["setpoint"]["velocity_ned_mps"], dtype=np.float64)
     recorded_action = (record.get("actor") or {}).get("action")
     action_diff = None
-    if recorded_action is not None and replayed["action"] is not None:
+    if recorded_action is not None and replayed.action is not None:
         action_diff = float(np.max(np.abs(np.asarray(recorded_action, dtype=np.float64)
-                                          - np.asarray(replayed["action"], dtype=np.float64))))
+                                          - np.asarray(replayed.action, dtype=np.float64))))
     logged_stack = plog.depth_of(record)
     depth_equal = None
-    if replayed["depth"] is not None:
-        stacks.append(np.asarray(replayed["depth"]))
+    if replayed.depth_stack is not None:
+        stacks.append(np.asarray(replayed.depth_stack))
         if logged_stack is not None:
-            depth_equal = bool(np.array_equal(logged_stack, replayed["depth"]))
+            depth_equal = bool(np.array_equal(logged_stack, replayed.depth_stack))
     position_diff = float(np.max(np.abs(np.asarray(record["ekf"]["position_ned_m"], dtype=np.float64)
-                                        - replayed["position_ned_m"])))
+                                        - replayed.position_ned_m)))
     return StepComparison(int(record["step"]), float(record["t_vehicle_s"]), int(record["rx_count"]),
-                          str(record["setpoint"]["kind"]), str(replayed["kind"]), recorded_velocity,
-                          np.asarray(replayed["velocity"], dtype=np.float64), position_diff, action_diff, depth_equal,
-                          replayed["from_log"])
+                          str(record["setpoint"]["kind"]), replayed.kind, recorded_velocity,
+                          np.asarray(replayed.velocity_ned_mps, dtype=np.float64), position_diff, action_diff,
+                          depth_equal, _local_clock_decision(replayed.trip))
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -614,7 +582,9 @@ def _would_be_commands(messages: Sequence[ReceivedMessage], autopilot: tuple[int
     limiter = VelocityLimiter()
     guard = ActionGuard()
     period_s = 1.0 / runtime.policy_rate_hz if runtime is not None else math.inf
-    next_step_s = segment[0] if segment is not None else math.inf
+    schedule = StepSchedule(runtime.policy_rate_hz if runtime is not None else 1.0)  # the bridge's step times
+    if segment is not None:
+        schedule.start(segment[0])
     started = False
     out: list[WouldBeStep] = []
     for received in messages:
@@ -630,12 +600,10 @@ def _would_be_commands(messages: Sequence[ReceivedMessage], autopilot: tuple[int
             s = ekf.state
             ekf_track.add(s.time_s, s.position_ned_m, s.velocity_ned_mps)
         stamp = message_vehicle_time_s(msg)
-        if runtime is None or segment is None or stamp is None or stamp < next_step_s or stamp > segment[1] \
+        if runtime is None or segment is None or stamp is None or not schedule.due(stamp) or stamp > segment[1] \
                 or fusion.quaternion_wxyz is None:
             continue
-        next_step_s += period_s
-        if next_step_s <= stamp:
-            next_step_s = stamp + period_s  # the bridge's rule after a gap: no burst of catch-up steps
+        schedule.advance(stamp)
         state = ekf.predict_to(stamp)
         if not started:
             runtime.reset()

@@ -5,8 +5,9 @@ sequence (bridge/sequence.py) then sends one zero-velocity setpoint and commands
 sends anything or keeps an old command: a setpoint is either computed fresh from fresh state by the
 actor, or it is zero, or there is none.
 
-* `Watchdog`: the age (local clock) of the newest measurement the EKF fused, the EKF's health, and the
-  actor's inference time.
+* `Watchdog`: the age (local clock) of the newest measurement the EKF fused, the EKF's health, its
+  position uncertainty (`max_position_sigma_m`), and the actor's inference time. `last_state_trip` says
+  which state check tripped last (`StateTrip`), so the sequence can tell a link loss from the rest.
 * `ActionGuard`: rejects NaN / out-of-range actions (each -> zero velocity) and asks for HOLD when they
   persist.
 * `VelocityLimiter`: clamps the commanded speed and rate-limits its change (an acceleration clamp).
@@ -21,6 +22,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from enum import StrEnum
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -56,8 +58,17 @@ class WatchdogState:
                 "corridor_deviation_m": self.corridor_deviation_m, "trip_reason": self.trip_reason}
 
 
+class StateTrip(StrEnum):
+    """Which of `Watchdog.check_state`'s checks stopped the vehicle."""
+
+    STALE = "stale"
+    """No measurement fused for max_state_age_s: telemetry stopped arriving (a link loss) or all of it is rejected."""
+    EKF_UNHEALTHY = "ekf_unhealthy"
+    POSITION_UNCERTAIN = "position_uncertain"
+
+
 class Watchdog:
-    """State age and inference time against `SafetyConfig` limits.
+    """State age, EKF health, position uncertainty and inference time against `SafetyConfig` limits.
 
     `note_fused(local_s)` whenever a measurement was fused; `state_age_s(now)` is the local time since
     the newest one. Telemetry that stops arriving freezes the vehicle clock the bridge sees, so the
@@ -67,6 +78,8 @@ class Watchdog:
     def __init__(self, config: SafetyConfig = DEFAULT_SAFETY_CONFIG) -> None:
         self.config = config
         self._last_fused_local_s = -math.inf
+        self.last_state_trip: StateTrip | None = None
+        """What the newest `check_state` call tripped on (None: it passed)."""
 
     def note_fused(self, local_s: float) -> None:
         """A measurement that arrived at local time `local_s` was fused by the EKF."""
@@ -77,13 +90,21 @@ class Watchdog:
         return float(now_local_s) - self._last_fused_local_s
 
     def check_state(self, now_local_s: float, health: EkfHealth) -> str | None:
-        """A reason to stop when the state is stale or the EKF unhealthy, else None."""
+        """A reason to stop when the state is stale, the EKF unhealthy or its position too uncertain, else None."""
         age = self.state_age_s(now_local_s)
+        sigma_m = math.sqrt(health.max_position_variance_m2) if health.max_position_variance_m2 >= 0.0 else math.nan
         if age > self.config.max_state_age_s:
+            self.last_state_trip = StateTrip.STALE
             return (f"state stale: newest fused measurement arrived {age:.3f} s ago "
                     f"(limit {self.config.max_state_age_s:g} s)")
         if not health.healthy:
+            self.last_state_trip = StateTrip.EKF_UNHEALTHY
             return "EKF unhealthy: " + "; ".join(health.reasons)
+        if not sigma_m <= self.config.max_position_sigma_m:  # NaN trips too
+            self.last_state_trip = StateTrip.POSITION_UNCERTAIN
+            return (f"position uncertain: EKF position sigma {sigma_m:.2f} m above the limit "
+                    f"{self.config.max_position_sigma_m:g} m (max_position_sigma_m)")
+        self.last_state_trip = None
         return None
 
     def check_inference(self, inference_s: float) -> str | None:

@@ -40,6 +40,7 @@ from numpy.typing import ArrayLike
 from pymavlink.dialects.v20 import common as mavlink2
 
 from bridge.config import (
+    AFTER_LINK_LOSS_RESUME,
     DEFAULT_EKF_CONFIG,
     DEFAULT_FLIGHT_CONFIG,
     DEFAULT_SAFETY_CONFIG,
@@ -49,7 +50,7 @@ from bridge.config import (
     SafetyConfig,
 )
 from bridge.depth_source import DepthSource
-from bridge.ekf import STATE_NAMES, PositionVelocityEkf, TelemetryFusion
+from bridge.ekf import PositionVelocityEkf, TelemetryFusion
 from bridge.link import (
     PX4_MAIN_AUTO,
     PX4_SUB_AUTO_LOITER,
@@ -62,7 +63,8 @@ from bridge.link import (
 )
 from bridge.mission_log import MissionLog, frame_source
 from bridge.runtime import PolicyRuntime
-from bridge.safety import ActionGuard, Corridor, VehicleMonitor, VelocityLimiter, Watchdog, WatchdogState
+from bridge.safety import ActionGuard, Corridor, StateTrip, VehicleMonitor, VelocityLimiter, Watchdog
+from bridge.step import PolicyStep, StepSchedule, step_record
 from sim.errors import UserInputError
 from sim.frames import mission_to_ned, ned_to_mission
 from sim.mission import Mission
@@ -143,14 +145,20 @@ class FlightResult:
     landed: bool = False
     disarmed: bool = False
     mode_changes: list[tuple[float | None, str]] = field(default_factory=list)
+    resumes: int = 0
+    """Times the route was resumed after a link loss (SafetyConfig.after_link_loss = "resume")."""
     latencies_us: list[int] = field(default_factory=list)
     """Per actor step: from reading the telemetry message that triggered it to sending its setpoint."""
+    step_cpu_us: list[int] = field(default_factory=list)
+    """Per actor step: this thread's CPU time from handling the triggering message to sending the setpoint
+    (the load-independent part of the latency)."""
     inference_s: list[float] = field(default_factory=list)
 
     def as_dict(self) -> dict[str, Any]:
         """JSON-ready summary (without the per-step lists)."""
         out = asdict(self)
         out.pop("latencies_us")
+        out.pop("step_cpu_us")
         out.pop("inference_s")
         return out
 
@@ -162,16 +170,6 @@ class _PhaseEnd(Exception):  # noqa: N818 -- a control-flow signal, not an error
         super().__init__(reason)
         self.outcome = outcome
         self.reason = reason
-
-
-def estimate_arrived(position_ned_m: ArrayLike, goal_m: ArrayLike, goal_radius_m: float, flight: FlightConfig) -> bool:
-    """Has the estimated position reached the goal? (The flight loop and its replay decide alike.)
-
-    Arrival is judged on the estimate but success on the truth: the route ends a little inside the goal
-    ball (`flight.arrival_margin_m`), so that the estimate's error does not end it just outside.
-    """
-    distance = float(np.linalg.norm(ned_to_mission(position_ned_m) - np.asarray(goal_m, dtype=np.float64)))
-    return distance <= goal_radius_m - flight.arrival_margin_m
 
 
 class MissionFlight:
@@ -207,6 +205,10 @@ class MissionFlight:
         self.corridor = Corridor(runtime.route, safety.corridor_half_width_m)
         self.result = FlightResult()
         self.policy_rate_hz = flight.policy_rate_hz if flight.policy_rate_hz is not None else runtime.policy_rate_hz
+        self.policy_step = PolicyStep(runtime, depth, watchdog=self.watchdog, guard=self.guard, limiter=self.limiter,
+                                      corridor=self.corridor, goal_radius_m=mission.route.goal_radius_m,
+                                      flight=flight, policy_rate_hz=self.policy_rate_hz)
+        self.schedule = StepSchedule(self.policy_rate_hz)
         self.route_timeout_s = flight.route_timeout_s if flight.route_timeout_s is not None \
             else float(mission.trials.time_limit_s)
         self._start_ned = mission_to_ned(runtime.route.start_m if start_m is None else start_m)
@@ -217,7 +219,7 @@ class MissionFlight:
         self._rx_read_us: deque[int] = deque()
         self._route_active = False
         self._route_stop: _PhaseEnd | None = None
-        self._next_step_s = math.inf
+        self._turn_cpu_ns = 0
         self._last_progress_s = -math.inf
         self._holding = False
 
@@ -232,7 +234,7 @@ class MissionFlight:
             try:
                 self.take_off()
                 self.go_to_start()
-                self.follow_route()
+                self._follow_route_resuming()
             except _PhaseEnd as stop:
                 self._finish_route(stop)
             except KeyboardInterrupt:
@@ -355,11 +357,10 @@ class MissionFlight:
 
     def follow_route(self) -> None:
         """Run the actor at its rate until arrival, a guard, a crash, a failsafe or the time limit."""
-        self.runtime.reset()
-        self.limiter.reset(self.ekf.state.velocity_ned_mps)
+        self.policy_step.start(self.ekf.state.velocity_ned_mps)
         self.ekf.pop_innovations()  # the first step logs the gates of its own period only
         self._route_stop = None
-        self._next_step_s = self._vehicle_time() or 0.0
+        self.schedule.start(self._vehicle_time() or 0.0)
         self._route_active = True
         self.report.step(f"actor flying at {self.policy_rate_hz:g} Hz"
                          + (" (UNTRAINED actor: random weights, expect it to wander or collide)"
@@ -379,6 +380,65 @@ class MissionFlight:
                 self._zero_and_hold()
                 raise _PhaseEnd("timeout", "the route took too long in local time (is the vehicle clock running?)")
         raise self._route_stop
+
+    def _follow_route_resuming(self) -> None:
+        """`follow_route`; after a link loss (stale state) resume it when `safety.after_link_loss` says so.
+
+        A link loss has already sent zero velocity and HOLD (they may not have arrived: the vehicle's own
+        failsafe holds then). With "resume", wait for fresh state and the vehicle holding, re-enter OFFBOARD
+        and fly on; if the link does not come back in time, or on any other stop, the phase ends as before.
+        """
+        while True:
+            try:
+                self.follow_route()
+                return
+            except _PhaseEnd as stop:
+                link_loss = stop.outcome == "stopped" and self.watchdog.last_state_trip is StateTrip.STALE
+                if not (link_loss and self.safety.after_link_loss == AFTER_LINK_LOSS_RESUME
+                        and self.result.resumes < self.safety.max_link_loss_resumes):
+                    raise
+                self._event("link_loss_hold", reason=stop.reason)
+                self.report.warn(f"link loss: {stop.reason}; holding, resuming once the link is back")
+                if not self._resume_after_link_loss():
+                    raise _PhaseEnd("stopped", f"{stop.reason}; the link did not come back within "
+                                               f"{self.safety.link_return_timeout_s:g} s") from None
+
+    def _resume_after_link_loss(self) -> bool:
+        """Wait for fresh state and HOLD, then re-enter OFFBOARD; False when the link did not come back in time."""
+        deadline = self._clock() + self.safety.link_return_timeout_s
+        hold = None
+        while True:
+            self._pump(self.flight.loop_wake_s)
+            self._check_vehicle()
+            fresh = self.watchdog.check_state(self._clock(), self.ekf.health()) is None
+            if fresh and self._mode_is_loiter():
+                break
+            if fresh and not self.monitor.in_offboard and not self._mode_is_loiter():
+                return False  # the vehicle chose something else (land, return): leave it to it
+            if fresh and (hold is None or (hold.done and not hold.accepted)):
+                hold = self._link.hold(wait_ack=False)  # the first HOLD was lost with the link: ask again
+            if self._clock() > deadline:
+                return False
+        period = 1.0 / self.flight.setpoint_rate_hz
+        last_sent = [-math.inf]
+
+        def stream() -> None:  # PX4 enters OFFBOARD only with a fresh setpoint stream: zero velocity
+            t = self._vehicle_time()
+            if t is not None and t - last_sent[0] >= period:
+                last_sent[0] = t
+                self._link.send_velocity_setpoint_ned(0.0, 0.0, 0.0, yaw_rad=self._yaw_ned_rad)
+
+        stream()
+        cmd = self._command(self._link.start_offboard(wait_ack=False), "OFFBOARD (resume)", stream=stream)
+        if not cmd.accepted:
+            return False
+        self._wait(lambda: self.monitor.in_offboard, 5.0, "OFFBOARD (resume)", stream=stream)
+        self._holding = False
+        self.monitor.expect_offboard(True)
+        self.result.resumes += 1
+        self._event("resumed", resumes=self.result.resumes)
+        self.report.step("link back: OFFBOARD again, the actor flies on")
+        return True
 
     def hold_and_land(self) -> None:
         """Hold (unless the vehicle crashed), then land and wait for the disarm."""
@@ -422,94 +482,49 @@ class MissionFlight:
     # ---- the actor step -----------------------------------------------------------------------------
 
     def _route_step(self, t_s: float, read_us: int) -> None:
-        """One policy step at vehicle time t_s, triggered by a message read at `read_us` (Unix µs)."""
-        period = 1.0 / self.policy_rate_hz
-        self._next_step_s += period
-        if self._next_step_s <= t_s:
-            self._next_step_s = t_s + period  # behind (a gap in telemetry): no burst of catch-up steps
+        """One policy step at vehicle time t_s, triggered by a message read at `read_us` (Unix µs).
+
+        The step itself is `PolicyStep.run` (bridge/step.py, shared with the replay); here it is sent
+        first and logged after, so that logging never adds to the telemetry -> setpoint latency.
+        """
+        self.schedule.advance(t_s)
         if self.result.route_start_vehicle_s is None:
             self.result.route_start_vehicle_s = t_s
-        now = self._clock()
-        ekf = self.ekf
-        health = ekf.health(t_s)
-        trip = self.watchdog.check_state(now, health)
-        state = ekf.predict_to(t_s)
-        pos, vel = state.position_ned_m, state.velocity_ned_mps
-        quaternion = self.fusion.quaternion_wxyz
-        record: dict[str, Any] = {"step": self.result.steps, "t_vehicle_s": t_s, "t_local_s": now,
-                                  "rx_count": self.rx_count, "trigger_read_unix_us": read_us}
-        obs = out = None
-        rejected = None
-        depth_index = None
-        deviation = self.corridor.deviation_m(pos)
-        if trip is None and quaternion is not None:
-            frame = self.depth.frame(t_s, pos, quaternion)
-            obs = self.runtime.observe(frame.depth_m, pos, vel)
-            out = self.runtime.act(obs)
-            self.result.inference_s.append(out.inference_s)
-            trip = self.watchdog.check_inference(out.inference_s)
-            rejected = self.guard.check(out.action, out.error)
-            if rejected is not None and self.guard.persistent:
-                trip = f"{self.guard.consecutive_rejections} bad actions in a row, the last: {rejected}"
-            trip = trip or self.corridor.check(pos)
-        elif trip is None:
-            trip = "no attitude received yet"
-        arrived = trip is None and estimate_arrived(pos, self._goal_m, self.mission.route.goal_radius_m, self.flight)
-        if trip is not None or rejected is not None or arrived:
-            velocity = np.zeros(3)
-            kind = "zero"
-            clamped = False
-            self.limiter.reset(velocity)
-        else:
-            setpoint = self.runtime.setpoint(out.action, pos)  # type: ignore[union-attr]
-            velocity, clamped = self.limiter.limit(setpoint.velocity_ned_mps, period)
-            kind = "actor"
+        out = self.policy_step.run(self.fusion, t_s, self._clock())
+        velocity = out.velocity_ned_mps
         self._link.send_velocity_setpoint_ned(float(velocity[0]), float(velocity[1]), float(velocity[2]),
-                                              yaw_rad=self._yaw_ned_rad)
+                                              yaw_rad=out.yaw_ned_rad)
         sent_us = time.time_ns() // 1000
-        if trip is not None:
+        cpu_us = (time.thread_time_ns() - self._turn_cpu_ns) // 1000
+        if out.trip is not None:
             self._command_hold()
             self._route_active = False
-            self._route_stop = _PhaseEnd("stopped", trip)
-        elif arrived:
+            self._route_stop = _PhaseEnd("stopped", out.trip)
+        elif out.arrived:
             self._route_active = False
             self._route_stop = _PhaseEnd("arrived", "within the goal radius")
+        step = self.result.steps
         self.result.latencies_us.append(sent_us - read_us)
+        self.result.step_cpu_us.append(cpu_us)
+        if out.actor is not None:
+            self.result.inference_s.append(out.actor.inference_s)
         self.result.steps += 1
-        # Logging comes after the setpoint left, so it never adds to the latency.
-        if obs is not None:
-            depth_index = self.log.policy.write_depth(obs["depth"]) if self.log.policy is not None else None
-        record.update({
-            "ekf": {"time_s": state.time_s, "position_ned_m": pos, "velocity_ned_mps": vel,
-                    "accel_bias_frd_mps2": state.accel_bias_frd_mps2,
-                    "covariance_diagonal": dict(zip(STATE_NAMES, np.diag(state.covariance), strict=True)),
-                    "healthy": health.healthy, "health_reasons": list(health.reasons),
-                    "test_ratios": ekf.test_ratios,
-                    "gates": [[r.sensor, r.group, r.time_s, r.test_ratio, r.accepted]
-                              for r in ekf.pop_innovations()]},
-            "quaternion_wxyz": quaternion,
-            "depth_index": depth_index,
-            "actor": None if obs is None else {
-                "velocity": obs["velocity"], "target": obs["target"],
-                "action": None if out is None or out.action is None else out.action,
-                "inference_s": None if out is None else out.inference_s,
-                "error": None if out is None else out.error},
-            "setpoint": {"kind": kind, "velocity_ned_mps": velocity, "yaw_ned_rad": self._yaw_ned_rad,
-                         "clamped": clamped, "sent_unix_us": sent_us},
-            "rejected_action": rejected,
-            "watchdog": WatchdogState(self.watchdog.state_age_s(now), health.healthy,
-                                      None if out is None else out.inference_s, self.guard.consecutive_rejections,
-                                      deviation, trip).as_dict(),
-            "latency_us": sent_us - read_us,
-        })
+        # Everything below is after the setpoint (and a HOLD) left.
+        stack = out.depth_stack
+        depth_index = self.log.policy.write_depth(stack) if stack is not None and self.log.policy is not None \
+            else None
+        record = step_record(out, ekf=self.ekf, watchdog=self.watchdog, guard=self.guard, corridor=self.corridor,
+                             step=step, rx_count=self.rx_count, read_us=read_us, sent_us=sent_us,
+                             depth_index=depth_index, cpu_us=cpu_us)
         if self.log.policy is not None:
             self.log.policy.write_step(record)
-        if rejected is not None:
-            self.report.warn(f"step {record['step']}: action rejected ({rejected}): zero velocity sent")
+        if out.rejected is not None:
+            self.report.warn(f"step {step}: action rejected ({out.rejected}): zero velocity sent")
         if t_s - self._last_progress_s >= PROGRESS_PERIOD_S:
             self._last_progress_s = t_s
+            pos, vel = out.state.position_ned_m, out.state.velocity_ned_mps
             to_goal = float(np.linalg.norm(ned_to_mission(pos) - self._goal_m))
-            self.report.info(f"  t {t_s - self.result.route_start_vehicle_s:5.1f} s  step {record['step']:4d}  "
+            self.report.info(f"  t {t_s - self.result.route_start_vehicle_s:5.1f} s  step {step:4d}  "
                              f"{to_goal:5.1f} m to the goal  speed {float(np.linalg.norm(vel)):.2f} m/s")
 
     # ---- guards outside the actor step --------------------------------------------------------------
@@ -600,6 +615,7 @@ class MissionFlight:
         for msg in messages:
             read_us = self._rx_read_us.popleft() if self._rx_read_us else time.time_ns() // 1000
             self.rx_count += 1
+            self._turn_cpu_ns = time.thread_time_ns()
             self._handle(msg, read_us)
         for event in link.pop_events():
             self._event("link", kind=event.kind.value, detail=event.detail)
@@ -608,6 +624,7 @@ class MissionFlight:
                 self.report.warn(f"vehicle restarted: {event.detail}; EKF reset")
             elif event.kind == LinkEventKind.LINK_LOST:
                 self.report.warn(f"link lost: {event.detail}")
+        self.log.flush()  # the end of a loop turn: what it read, sent and logged goes to the files
 
     def _handle(self, msg: mavlink2.MAVLink_message, read_us: int) -> None:
         ap = self._link.autopilot
@@ -621,7 +638,7 @@ class MissionFlight:
         self.monitor.handle(msg, self._vehicle_time())
         if self._route_active and self.ekf.initialized:
             stamp = message_vehicle_time_s(msg)
-            if stamp is not None and stamp >= self._next_step_s:
+            if stamp is not None and self.schedule.due(stamp):
                 self._route_step(stamp, read_us)
 
     def _wait(self, done: Callable[[], bool], timeout_s: float, what: str, *, armed: bool = True,

@@ -13,8 +13,21 @@ Choice (cheap, and close to what a flight controller's filter delivers):
   bias with a 20 s lag (EKF2 learns gyro bias on a similar time scale).
 * The per-step arithmetic is compiled (`sim._fcu_kernels.estimator_step`); GPS fusion (10 Hz) and the
   attitude error process (50 Hz) stay Python.
-* Validity as PX4's: position and velocity are valid once the filter has fused GPS for
-  `valid_after_fix_s`, and invalid again if no fix arrives for `gps_timeout_s`.
+* GPS fixes are gated as EKF2 gates them (EKF2_GPS_P_GATE = EKF2_GPS_V_GATE = 5 standard deviations):
+  per group (horizontal position, vertical position, velocity) the test ratio
+  innovation^2 / (gate^2 * (sigma_estimate^2 + sigma_gps^2)) must be at most 1, or that group is not
+  fused. sigma_gps is the receiver's eph/epv floored at EKF2_GPS_P_NOISE (0.5 m); sigma_estimate is the
+  filter's own uncertainty: `steady_position_sigma_m` while fused, growing while it is not (velocity
+  error times the time since the last fused position, plus half an acceleration error times the square
+  of the time since the last velocity aiding). So a 50 m jump is rejected, and a glitch that ends is
+  fused again as soon as it agrees.
+* Without GPS (a lost receiver reports NO_FIX, or every fix is rejected) the filter dead-reckons on the
+  accelerometer, its uncertainty growing as above. Validity as PX4's: position and velocity are valid
+  once GPS has been fused for `valid_after_fix_s`, and stay valid while dead-reckoning for at most
+  `dead_reckoning_timeout_s` (EKF2_NOAID_TOUT, 5 s) since the last aiding (GPS velocity counts, as in
+  EKF2). When horizontal position has not been fused for `position_reset_timeout_s` (EKF2's
+  reset_timeout_max, 7 s) and a 3D fix is there, position and velocity are reset to it (counted in
+  `resets`), as EKF2 resets to GNSS after a long rejection.
 """
 
 from __future__ import annotations
@@ -26,7 +39,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from sim import _fcu_kernels as _k
-from sim.sensors import SensorNoise, SensorSuite
+from sim.sensors import GpsSample, SensorNoise, SensorSuite
 from sim.vehicle import QuadrotorVehicle
 
 
@@ -41,7 +54,23 @@ class EstimatorConfig:
     position_to_velocity_gain: float = 0.05
     """Velocity correction per metre of position innovation, per fix (in 1/s times the fix period)."""
     valid_after_fix_s: float = 0.5
-    gps_timeout_s: float = 1.0
+    dead_reckoning_timeout_s: float = 5.0
+    """Valid for at most this long after the last GPS aiding (position or velocity): EKF2_NOAID_TOUT 5 s."""
+    position_reset_timeout_s: float = 7.0
+    """No horizontal position fused this long -> reset to the next 3D fix (EKF2 reset_timeout_max 7 s)."""
+    gate_sigma: float = 5.0
+    """Innovation gate in standard deviations (EKF2_GPS_P_GATE, EKF2_GPS_V_GATE)."""
+    gps_position_noise_min_m: float = 0.5
+    """Floor of the fix's position sigma in the gate (EKF2_GPS_P_NOISE)."""
+    gps_velocity_noise_min_mps: float = 0.3
+    """Floor of the fix's velocity sigma in the gate (EKF2_GPS_V_NOISE)."""
+    steady_position_sigma_m: float = 0.3
+    """The filter's position sigma while GPS is fused every fix (its gains are fixed, so this is a model)."""
+    steady_velocity_sigma_mps: float = 0.1
+    """The filter's velocity sigma while GPS is fused."""
+    dead_reckoning_accel_error_mps2: float = 0.2
+    """Acceleration error the dead reckoning integrates (attitude error times g, accelerometer bias):
+    without velocity aiding the position sigma grows by half of it times the elapsed time squared."""
     gyro_bias_time_s: float = 20.0
     acceleration_filter_time_s: float = 0.03
     """Low-pass on the published acceleration (PX4 publishes a filtered value as well)."""
@@ -65,6 +94,7 @@ class VehicleEstimate:
     position_valid: bool
     velocity_valid: bool
     eph_m: float
+    """Horizontal 1-sigma of the position estimate (grows while dead-reckoning), as EKF2's local position eph."""
     epv_m: float
 
 
@@ -110,8 +140,18 @@ class StateEstimator:
         self._step = 0
         self.initialised = False
         self._init_time_s = 0.0
-        self._last_fix_s = -math.inf
+        self._last_pos_h_fused_s = -math.inf
+        self._last_pos_v_fused_s = -math.inf
+        self._last_vel_fused_s = -math.inf
         self.time_s = vehicle.time_s
+        self.resets = 0
+        """Resets of position and velocity to GPS after `position_reset_timeout_s` without fusion."""
+        self.rejected = {"pos_h": 0, "pos_v": 0, "vel": 0}
+        """Gate rejections per group."""
+        self.no_fix_reports = 0
+        """GPS reports without a 3D fix (not fused)."""
+        self.test_ratios = {"pos_h": 0.0, "pos_v": 0.0, "vel": 0.0}
+        """The newest fix's test ratio per group (> 1: rejected), as EKF2's estimator_innovation_test_ratios."""
         self._run_kernel(predict=False)
 
     @property
@@ -184,32 +224,91 @@ class StateEstimator:
         _k.estimator_step(self.kernel_state, self._kernel_params, self.vehicle.kernel_state,
                           self.sensors.kernel_state, predict, self.initialised)
 
+    def _initialise_from(self, gps: GpsSample) -> None:
+        x = self.kernel_state
+        x[_k.EST_POS:_k.EST_POS + 3] = [float(c) for c in gps.position_ned_m]
+        x[_k.EST_VEL:_k.EST_VEL + 3] = [float(c) for c in gps.velocity_ned_mps]
+        self._last_pos_h_fused_s = self._last_pos_v_fused_s = self._last_vel_fused_s = self.time_s
+
+    def position_sigma_m(self) -> tuple[float, float]:
+        """(horizontal, vertical) 1-sigma of the position estimate now (the gate's model, see the module)."""
+        cfg = self.config
+        since_vel = self.time_s - self._last_vel_fused_s
+        drift = 0.5 * cfg.dead_reckoning_accel_error_mps2 * since_vel * since_vel
+        out = []
+        for last in (self._last_pos_h_fused_s, self._last_pos_v_fused_s):
+            since = self.time_s - last
+            out.append(math.sqrt(cfg.steady_position_sigma_m ** 2 + (cfg.steady_velocity_sigma_mps * since) ** 2
+                                 + drift * drift))
+        return out[0], out[1]
+
+    def velocity_sigma_mps(self) -> float:
+        """1-sigma of the velocity estimate now: steady while aided, growing with the acceleration error."""
+        cfg = self.config
+        since = self.time_s - self._last_vel_fused_s
+        return math.hypot(cfg.steady_velocity_sigma_mps, cfg.dead_reckoning_accel_error_mps2 * since)
+
     def _fuse_gps(self) -> None:
         gps = self.sensors.gps
         assert gps is not None
+        if not gps.has_3d_fix:
+            self.no_fix_reports += 1
+            return
         x = self.kernel_state
         if not self.initialised:
-            x[_k.EST_POS:_k.EST_POS + 3] = [float(c) for c in gps.position_ned_m]
-            x[_k.EST_VEL:_k.EST_VEL + 3] = [float(c) for c in gps.velocity_ned_mps]
+            self._initialise_from(gps)
             self.initialised = True
             self._init_time_s = self.time_s
-            self._last_fix_s = self.time_s
             return
         cfg = self.config
+        if self.time_s - self._last_pos_h_fused_s >= cfg.position_reset_timeout_s:
+            # EKF2: horizontal position rejected (or absent) for reset_timeout_max -> reset to GNSS.
+            self._initialise_from(gps)
+            self.resets += 1
+            return
+        sigma_h, sigma_v = self.position_sigma_m()
+        gate2 = cfg.gate_sigma ** 2
+        gps_h = max(gps.eph_m, cfg.gps_position_noise_min_m)
+        gps_v = max(gps.epv_m, cfg.gps_position_noise_min_m)
+        gps_vel = cfg.gps_velocity_noise_min_mps
+        ep = [float(gps.position_ned_m[i]) - x.item(_k.EST_POS + i) for i in range(3)]
+        ev = [float(gps.velocity_ned_mps[i]) - x.item(_k.EST_VEL + i) for i in range(3)]
+        vel_sigma = self.velocity_sigma_mps()
+        ratios = {
+            "pos_h": max(ep[0] ** 2, ep[1] ** 2) / (gate2 * (sigma_h ** 2 + gps_h ** 2)),
+            "pos_v": ep[2] ** 2 / (gate2 * (sigma_v ** 2 + gps_v ** 2)),
+            "vel": max(e * e for e in ev) / (gate2 * (vel_sigma ** 2 + gps_vel ** 2)),
+        }
+        self.test_ratios = ratios
+        accept = {}
+        for group, ratio in ratios.items():
+            accept[group] = math.isfinite(ratio) and ratio <= 1.0
+            if not accept[group]:
+                self.rejected[group] += 1
         for i in range(3):
+            pos_ok = accept["pos_h"] if i < 2 else accept["pos_v"]
             p, v = _k.EST_POS + i, _k.EST_VEL + i
-            ep = float(gps.position_ned_m[i]) - x.item(p)
-            ev = float(gps.velocity_ned_mps[i]) - x.item(v)
-            x[p] = x.item(p) + cfg.position_gain * ep
-            x[v] = x.item(v) + (cfg.velocity_gain * ev + cfg.position_to_velocity_gain * ep)
-        self._last_fix_s = self.time_s
+            dv = 0.0
+            if pos_ok:
+                x[p] = x.item(p) + cfg.position_gain * ep[i]
+                dv += cfg.position_to_velocity_gain * ep[i]
+            if accept["vel"]:
+                dv += cfg.velocity_gain * ev[i]
+            x[v] = x.item(v) + dv
+        if accept["pos_h"]:
+            self._last_pos_h_fused_s = self.time_s
+        if accept["pos_v"]:
+            self._last_pos_v_fused_s = self.time_s
+        if accept["vel"]:
+            self._last_vel_fused_s = self.time_s
 
     # ------------------------------------------------------------------------------------------------
     @property
     def position_valid(self) -> bool:
-        """PX4's xy_valid / z_valid: GPS fused long enough and recently."""
+        """PX4's xy_valid / z_valid: GPS fused long enough, and aided (position or velocity) recently enough."""
+        last_aiding = max(self._last_pos_h_fused_s, self._last_vel_fused_s)
         return (self.initialised and self.time_s - self._init_time_s >= self.config.valid_after_fix_s
-                and self.time_s - self._last_fix_s <= self.config.gps_timeout_s)
+                and self.time_s - last_aiding <= self.config.dead_reckoning_timeout_s)
 
     @property
     def velocity_valid(self) -> bool:
@@ -222,8 +321,8 @@ class StateEstimator:
 
     def snapshot(self) -> VehicleEstimate:
         """The estimate now, as a frozen object."""
-        gps = self.sensors.gps
         x = self.kernel_state
+        eph, epv = self.position_sigma_m() if self.initialised else (math.inf, math.inf)
         return VehicleEstimate(
             time_s=self.time_s,
             position_ned_m=x[_k.EST_POS:_k.EST_POS + 3].copy(),
@@ -234,6 +333,6 @@ class StateEstimator:
             angular_velocity_frd_radps=x[_k.EST_RATES:_k.EST_RATES + 3].copy(),
             position_valid=self.position_valid,
             velocity_valid=self.velocity_valid,
-            eph_m=gps.eph_m if gps is not None else math.inf,
-            epv_m=gps.epv_m if gps is not None else math.inf,
+            eph_m=eph,
+            epv_m=epv,
         )

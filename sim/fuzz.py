@@ -15,10 +15,14 @@ Generators (each takes a `numpy.random.Generator`, so a run is repeatable from i
 - `mission_texts`: mission YAML mutated with knowledge of its structure (deleted, duplicated and
   unknown keys, swapped types, extreme numbers, unicode, deep nesting, YAML aliases and tags), plus
   line-level edits and random bytes;
-- `mutated_files`: byte-level mutations of example files: the hook for policy bundle files (a
-  structure-aware bundle mutator belongs next to it once the bundle loader is a target).
+- `mutated_files`: byte-level mutations of example files (bit flips, cuts, splices, truncation);
+- `bundle_files`: policy bundles (zip of manifest.json + actor.onnx) mutated with knowledge of their
+  structure: manifest fields deleted, retyped, made extreme or deeply nested, manifest text broken;
+  ONNX bytes corrupted with the manifest's checksum repaired (so they reach onnxruntime); members
+  missing, renamed, duplicated or added; compression bombs; and whole-file byte mutations.
 
 Targets: `mission_target` (the mission loader) and `mavlink_parser_target` (pymavlink's robust parser),
+the bundle loader is `bridge.fuzz_target.bundle_target` (policy code lives above sim),
 fed by `mission_texts` and `frame_inputs`. Network endpoints plug in as `UdpPingTarget`: it sends
 the input to the endpoint's UDP port, then a PING, and raises `EndpointUnresponsiveError` (a crash) unless
 the endpoint answers; `SitlEndpointTarget` does that against a real SITL it starts on free ports and
@@ -30,6 +34,9 @@ reports whether the vehicle moved or armed. The bridge's link is `bridge.fuzz_ta
 from __future__ import annotations
 
 import copy
+import hashlib
+import io
+import json
 import math
 import signal
 import socket
@@ -37,6 +44,8 @@ import struct
 import threading
 import time
 import traceback
+import warnings
+import zipfile
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 from enum import StrEnum
@@ -540,6 +549,128 @@ def mutated_files(rng: np.random.Generator, count: int, examples: Sequence[bytes
                 cut = int(rng.integers(len(other) + 1))
                 data = data[:pos] + bytearray(other[cut:])
         yield bytes(data)
+
+
+BUNDLE_MANIFEST_MEMBER = "manifest.json"
+BUNDLE_ONNX_MEMBER = "actor.onnx"
+# Larger than any member the loader accepts (policy.bundle.MAX_*_BYTES), yet it deflates to about 100 kB:
+# a loader that reads members without looking at their declared size spends its memory and time on it.
+BUNDLE_BOMB_BYTES = 100 * 1024 * 1024
+
+
+def _zip(members: Sequence[tuple[str, bytes]], compression: int = zipfile.ZIP_DEFLATED) -> bytes:
+    buf = io.BytesIO()
+    with warnings.catch_warnings(), zipfile.ZipFile(buf, "w", compression=compression) as zf:
+        warnings.simplefilter("ignore", UserWarning)  # "Duplicate name": duplicated members are on purpose
+        for name, data in members:
+            zf.writestr(name, data)
+    return buf.getvalue()
+
+
+def _unzip_bundle(data: bytes) -> tuple[dict[str, Any], bytes]:
+    with zipfile.ZipFile(io.BytesIO(data)) as zf:
+        return json.loads(zf.read(BUNDLE_MANIFEST_MEMBER)), zf.read(BUNDLE_ONNX_MEMBER)
+
+
+def _manifest_text(rng: np.random.Generator, manifest: dict[str, Any]) -> bytes:
+    """The manifest with one to four structure-aware mutations, or its text broken."""
+    doc = copy.deepcopy(manifest)
+    deep: int | None = None
+    for _ in range(int(rng.integers(1, 5))):
+        paths = [p for p in _paths(doc) if p]
+        path = paths[int(rng.integers(len(paths)))]
+        parent, key = _get(doc, path[:-1]), path[-1]
+        value = parent[key]
+        op = int(rng.integers(8))
+        if op == 0:
+            del parent[key]
+        elif op == 1:
+            swaps = (str(value), [value], {"value": value}, None, True, len(str(value)), [])
+            parent[key] = swaps[int(rng.integers(len(swaps)))]
+        elif op == 2:
+            parent[key] = _EXTREME_NUMBERS[int(rng.integers(len(_EXTREME_NUMBERS)))]
+        elif op == 3:
+            parent[key] = _UNICODE[int(rng.integers(len(_UNICODE)))]
+        elif op == 4 and isinstance(value, list):   # shapes and mounts: wrong lengths, wrong element types
+            options = ([], value[:-1], [*value, value[-1] if value else 1], ["1"] * len(value), [None] * len(value),
+                       [10 ** 9] * len(value), [-1] * len(value), [1.5] * len(value))
+            parent[key] = options[int(rng.integers(len(options)))]
+        elif op == 5:
+            parent[key] = _DEEP_PLACEHOLDER
+            deep = int(rng.choice((5, 50, 2000, 200_000)))
+            break
+        elif op == 6 and isinstance(parent, dict):
+            parent[f"{key}\u0000extra"] = _random_value(rng)
+        else:
+            parent[key] = _random_value(rng)
+    text = json.dumps(doc, default=str)
+    if deep is not None:
+        text = text.replace(f'"{_DEEP_PLACEHOLDER}"', "[" * deep + "1" + "]" * deep, 1)
+    raw = text.encode("utf-8", errors="surrogatepass")
+    cut = int(rng.integers(6))
+    if cut == 0:
+        raw = raw[: int(rng.integers(len(raw) + 1))]
+    elif cut == 1:
+        raw = raw.replace(b'"format_version": 1', b'"format_version": ' + b"9" * int(rng.choice((20, 5000))), 1)
+    elif cut == 2:
+        raw = b"\xff\xfe" + raw
+    return raw
+
+
+def _mutated_onnx(rng: np.random.Generator, onnx_bytes: bytes) -> bytes:
+    data = next(mutated_files(rng, 1, [onnx_bytes]))
+    if rng.random() < 0.1:
+        data = b""
+    return data
+
+
+def bundle_files(rng: np.random.Generator, count: int, examples: Sequence[bytes]) -> Iterator[bytes]:
+    """Mutated policy bundles for the bundle loader (see the module docstring); `examples` are valid bundles."""
+    if not examples:
+        raise ValueError("bundle_files needs at least one valid bundle")
+    parsed = [_unzip_bundle(e) for e in examples]
+    bombs: dict[tuple[int, str], bytes] = {}  # built once each: deflating 200 MB takes a second
+
+    def bomb(k: int, member: str) -> bytes:
+        if (k, member) not in bombs:
+            manifest_text = json.dumps(parsed[k][0]).encode()
+            members = {BUNDLE_MANIFEST_MEMBER: manifest_text, BUNDLE_ONNX_MEMBER: parsed[k][1]}
+            members[member] = (b" " if member == BUNDLE_MANIFEST_MEMBER else b"\0") * BUNDLE_BOMB_BYTES
+            bombs[k, member] = _zip(list(members.items()))
+        return bombs[k, member]
+
+    for _ in range(count):
+        k = int(rng.integers(len(examples)))
+        manifest, onnx_bytes = parsed[k]
+        mode = float(rng.random())
+        if mode < 0.15:            # whole-file byte mutations: truncated, corrupt archives
+            yield next(mutated_files(rng, 1, examples))
+        elif mode < 0.50:          # mutated manifest; the checksum usually still right
+            yield _zip([(BUNDLE_MANIFEST_MEMBER, _manifest_text(rng, manifest)), (BUNDLE_ONNX_MEMBER, onnx_bytes)])
+        elif mode < 0.80:          # corrupt ONNX, checksum repaired (mostly) so that onnxruntime sees it
+            bad = _mutated_onnx(rng, onnx_bytes)
+            m = copy.deepcopy(manifest)
+            if rng.random() < 0.85:
+                m["onnx"]["sha256"] = hashlib.sha256(bad).hexdigest()
+            yield _zip([(BUNDLE_MANIFEST_MEMBER, json.dumps(m).encode()), (BUNDLE_ONNX_MEMBER, bad)])
+        else:                      # the archive's members
+            text = json.dumps(manifest).encode()
+            op = int(rng.integers(7))
+            if op == 0:
+                yield _zip([(BUNDLE_ONNX_MEMBER, onnx_bytes)])
+            elif op == 1:
+                yield _zip([(BUNDLE_MANIFEST_MEMBER, text)])
+            elif op == 2:
+                yield _zip([(BUNDLE_MANIFEST_MEMBER, text), (BUNDLE_ONNX_MEMBER, b"x"),
+                            (BUNDLE_ONNX_MEMBER, onnx_bytes)])
+            elif op == 3:
+                yield _zip([("MANIFEST.JSON", text), ("actor.ONNX", onnx_bytes), ("../evil", b"x")])
+            elif op == 4:
+                yield _zip([(BUNDLE_MANIFEST_MEMBER, text), (BUNDLE_ONNX_MEMBER, onnx_bytes)], zipfile.ZIP_STORED)
+            elif op == 5:
+                yield bomb(k, BUNDLE_MANIFEST_MEMBER)
+            else:
+                yield bomb(k, BUNDLE_ONNX_MEMBER)
 
 
 # ------------------------------------------------------------------------------------------ targets

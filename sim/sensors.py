@@ -8,6 +8,10 @@ Randomness: one `numpy.random.SeedSequence(seed)` per `SensorSuite`, split into 
 sensor, so a seed makes every run bit-identical, and a sensor's noise does not depend on how often the
 others are sampled. The IMU draws its normals in blocks of one second (one numpy call instead of 250).
 The IMU and battery arithmetic of every physics step is compiled (`sim._fcu_kernels`).
+
+Faults (`sim.faults`, `snakefly sitl --fault`): `set_faults` gives the suite a schedule; a GPS jump
+offsets every fix, a GPS loss turns fixes into NO_FIX reports (no position), an IMU bias step adds to the
+accelerometer's walking bias at its start (and takes it off at its end).
 """
 
 from __future__ import annotations
@@ -19,6 +23,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from sim import _fcu_kernels as _k
+from sim.faults import FaultSchedule
 from sim.frames import GeodeticPoint, ned_to_geodetic
 from sim.vehicle import QuadrotorVehicle
 
@@ -119,10 +124,21 @@ class GpsSample:
     eph_m: float
     epv_m: float
     fix_type: int
-    """GPS_FIX_TYPE: 3 = 3D fix."""
+    """GPS_FIX_TYPE: 3 = 3D fix, 1 = no fix (the receiver reports, but has no position to give)."""
     satellites_visible: int
     position_ned_m: NDArray[np.float64]
     """The same fix in local NED (what the estimator fuses; PX4 projects lat/lon the same way)."""
+
+    @property
+    def has_3d_fix(self) -> bool:
+        """Whether the fix carries a usable 3D position (fix_type >= 3)."""
+        return self.fix_type >= GPS_FIX_TYPE_3D
+
+
+GPS_FIX_TYPE_NO_FIX = 1
+GPS_FIX_TYPE_3D = 3
+GPS_NO_FIX_ACCURACY_M = 99.99
+"""eph/epv a receiver without a fix reports (PX4's GPS_RAW_INT then says 9999 cm)."""
 
 
 @dataclass(frozen=True)
@@ -195,9 +211,19 @@ class SensorSuite:
         self.mag = [0.0, 0.0, 0.0]
         self.pressure_hpa = 0.0
         self.pressure_altitude_m = 0.0
+        self._faults: FaultSchedule | None = None
         self._sample_imu()
         self._sample_mag()
         self._sample_baro()
+
+    def set_faults(self, faults: FaultSchedule | None) -> None:
+        """Inject these faults from now on (None or an empty schedule: none)."""
+        self._faults = faults if faults else None
+
+    @property
+    def faults(self) -> FaultSchedule | None:
+        """The injected fault schedule, if any."""
+        return self._faults
 
     @property
     def estimator_rng(self) -> np.random.Generator:
@@ -234,6 +260,10 @@ class SensorSuite:
         """Sample the sensors that are due at the vehicle's current time; `armed` drives the battery."""
         self._step += 1
         self.time_s = self.vehicle.time_s
+        if self._faults is not None:
+            for axis, change in self._faults.accel_bias_changes(self.time_s):
+                # A step of the bias state itself: the walk and the white noise go on on top of it.
+                self.kernel_state[_k.SENS_ACCEL_BIAS + axis] += change
         # IMU and battery in one compiled call (the battery is independent of the other sensors).
         if self._imu_index >= self._IMU_BLOCK:
             self._draw_imu_normals()
@@ -303,13 +333,23 @@ class SensorSuite:
         pos = np.array([truth[i] + self._gps_drift[i] + white_std[i] * z[3 + i] for i in range(3)])
         sv = n.gps_velocity_white_std_mps
         vel = np.array([v.vx_mps + sv * z[6], v.vy_mps + sv * z[7], v.vz_mps + sv * z[8]])
-        geo = ned_to_geodetic(pos, self.home)
-        # Reported accuracy: the 1-sigma of the error model, floored as real receivers do.
+        # Reported accuracy: the 1-sigma of the error model, floored as real receivers do. A jump is a
+        # fault the receiver does not know about: its accuracy stays what it was.
         eph = max(0.05, math.hypot(white_std[0], drift_std[0]))
         epv = max(0.05, math.hypot(white_std[2], drift_std[2]))
+        fix_type, satellites = GPS_FIX_TYPE_3D, self.config.gps_satellites
+        if self._faults is not None:
+            pos = pos + np.array(self._faults.gps_offset_ned_m(self.time_s))
+            if self._faults.gps_lost(self.time_s):
+                # The receiver still reports at its rate, without a fix. The noise above was drawn anyway,
+                # so the draws after the outage are the ones a run without it has.
+                fix_type, satellites = GPS_FIX_TYPE_NO_FIX, 0
+                eph = epv = GPS_NO_FIX_ACCURACY_M
+                vel = np.zeros(3)
+        geo = ned_to_geodetic(pos, self.home)
         self.gps = GpsSample(time_s=self.time_s, lat_deg=geo.lat_deg, lon_deg=geo.lon_deg, alt_m=geo.alt_m,
-                             velocity_ned_mps=vel, eph_m=eph, epv_m=epv, fix_type=3,
-                             satellites_visible=self.config.gps_satellites, position_ned_m=pos)
+                             velocity_ned_mps=vel, eph_m=eph, epv_m=epv, fix_type=fix_type,
+                             satellites_visible=satellites, position_ned_m=pos)
 
     # ------------------------------------------------------------------------------------------------
     @property

@@ -32,6 +32,7 @@ from pathlib import Path
 from typing import IO, Any
 
 from sim.errors import UserInputError
+from sim.faults import Fault, FaultSchedule, parse_fault
 from sim.mavlink_endpoint import (
     MAVLINK_MSG_ID_HEARTBEAT,
     MAVLINK_MSG_ID_TIMESYNC,
@@ -44,6 +45,7 @@ from sim.mavlink_endpoint import (
     px4_sitl_links,
 )
 from sim.signing import SigningSetup
+from sim.timebase import parse_speed
 
 log = logging.getLogger(__name__)
 
@@ -116,6 +118,8 @@ class SitlConfig:
     """MAVLink 2 signing key file (`snakefly keygen`); None = no signing, as PX4's default."""
     signing_state_dir: Path | None = None
     """Where the per-link signing timestamp files live; None = beside the key."""
+    faults: tuple[Fault, ...] = ()
+    """Sensor faults to inject (`--fault`, sim/faults.py); none by default."""
 
     def __post_init__(self) -> None:
         if not (self.speed > 0.0) or math.isnan(self.speed):
@@ -159,9 +163,12 @@ def build_autopilot(config: SitlConfig, truth_log: Any | None = None) -> Any:
     if truth_log is not None:
         kwargs["truth_log"] = truth_log
     try:
-        return Autopilot(mission, **kwargs)
+        autopilot = Autopilot(mission, **kwargs)
     except ValueError as exc:  # a bad --param: the store names the parameter, value and range
         raise UserInputError(str(exc)) from None
+    if config.faults:
+        autopilot.sensors.set_faults(FaultSchedule(config.faults))
+    return autopilot
 
 
 def truth_log_path(log_dir: Path, config: SitlConfig) -> Path:
@@ -217,7 +224,10 @@ class SitlRunner:
         links = px4_sitl_links(offboard_local_port=config.offboard_local_port,
                                offboard_remote_port=config.offboard_remote_port,
                                gcs_local_port=config.gcs_local_port, gcs_remote_port=config.gcs_remote_port,
-                               bind_host=config.bind_host, remote_host=config.remote_host)
+                               bind_host=config.bind_host, remote_host=config.remote_host,
+                               # Only as fast as possible is the CPU the limit: there the frames of a
+                               # poll period share datagrams (docs/sitl.md, "Time"); else one per frame.
+                               coalesce_datagrams=not math.isfinite(config.speed))
         signing = (SigningSetup(Path(config.signing_key), None if config.signing_state_dir is None
                                 else Path(config.signing_state_dir)) if config.signing_key is not None else None)
         try:
@@ -327,13 +337,15 @@ class SitlRunner:
                 if real_time or step_count % FAST_MODE_POLL_EVERY_STEPS == 0:
                     self._serve(0.0)
         finally:
+            self.endpoint.flush()
             self.stats.steps += step_count
             self.stats.sim_time_s += step_count * dt_s
             self.stats.wall_time_s += time.monotonic() - wall_start
         return self.stats
 
     def _serve(self, timeout_s: float) -> None:
-        """Wait up to `timeout_s` for traffic and handle whatever arrived."""
+        """Send what is queued, wait up to `timeout_s` for traffic, handle it and send the answers."""
+        self.endpoint.flush()
         now = time.monotonic()
         if now >= self._next_signing_refresh_s:
             self._next_signing_refresh_s = now + SIGNING_REFRESH_PERIOD_S
@@ -348,6 +360,9 @@ class SitlRunner:
                     self._wake_r.recv(4096)
                 continue
             self.endpoint.receive(item)
+        if readable:
+            self.endpoint.publish_status_texts()
+            self.endpoint.flush()
 
     def _lockstep_boundary(self, lock: _LockstepState) -> bool:
         """Hold at a lockstep boundary until the client releases it; True if the loop waited."""
@@ -524,18 +539,6 @@ class SitlProcess:
 # ---------------------------------------------------------------------------------------------------
 
 
-def _speed(text: str) -> float:
-    if text.strip().lower() in ("max", "inf", "fast"):
-        return math.inf
-    try:
-        value = float(text)
-    except ValueError:
-        value = math.nan
-    if not (value > 0.0 and math.isfinite(value)):
-        raise argparse.ArgumentTypeError(f"expected a positive factor (1 = real time) or 'max', got {text!r}")
-    return value
-
-
 def _noise(text: str) -> float:
     if text.strip().lower() in ("none", "off", "0"):
         return 0.0
@@ -546,6 +549,13 @@ def _noise(text: str) -> float:
     if not (value >= 0.0 and math.isfinite(value)):
         raise argparse.ArgumentTypeError(f"expected a scale >= 0 (1 = default noise) or 'none', got {text!r}")
     return value
+
+
+def _fault(text: str) -> Fault:
+    try:
+        return parse_fault(text)
+    except UserInputError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
 
 
 def _port(text: str) -> int:
@@ -574,7 +584,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     """The options of `snakefly sitl` (shared with `python -m sim.sitl`)."""
     p.add_argument("--mission", default="train", metavar="NAME_OR_PATH",
                    help="bundled mission name (train, ts1, ...) or mission YAML file (default train)")
-    p.add_argument("--speed", type=_speed, default=1.0, metavar="N|max",
+    p.add_argument("--speed", type=parse_speed, default=1.0, metavar="N|max",
                    help="simulated seconds per wall second: 1 = real time (default), N = N times, "
                         "max = as fast as possible")
     p.add_argument("--seed", type=int, default=0, help="seed of the sensor noise (default 0)")
@@ -612,6 +622,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "sends and rejects unsigned and wrongly signed packets (docs/reliability.md)")
     p.add_argument("--signing-state-dir", type=Path, default=None, metavar="DIR",
                    help="folder of the signing timestamp files, one per link (default: the key's folder)")
+    p.add_argument("--fault", type=_fault, action="append", default=[], metavar="KIND@START[+DUR][:MAG[:AXIS]]",
+                   help="inject a sensor fault at a simulated time (repeatable): gps_jump@20s:50m, "
+                        "gps_jump@20s+3s:50m:e, gps_loss@20s+5s, imu_bias@20s:0.5mps2:x (docs/reliability.md)")
 
 
 def config_from_args(args: argparse.Namespace) -> SitlConfig:
@@ -625,7 +638,7 @@ def config_from_args(args: argparse.Namespace) -> SitlConfig:
         offboard_local_port=args.offboard_port, offboard_remote_port=args.offboard_remote_port,
         gcs_local_port=None if args.no_gcs else args.gcs_port, gcs_remote_port=args.gcs_remote_port,
         bind_host=args.bind, remote_host=args.remote_host, duration_s=args.duration,
-        signing_key=args.signing_key, signing_state_dir=args.signing_state_dir)
+        signing_key=args.signing_key, signing_state_dir=args.signing_state_dir, faults=tuple(args.fault))
 
 
 CLI_DESCRIPTION = ("Run the JSBSim quadrotor with its PX4-like autopilot behind PX4 SITL's two MAVLink links "
@@ -659,6 +672,8 @@ def run_command(args: argparse.Namespace) -> int:
         signing = f", MAVLink signing with {config.signing_key}" if config.signing_key is not None else ""
         print(f"snakefly sitl: mission {config.mission}, speed {speed}, seed {config.seed}, "
               f"noise {config.noise_scale:g}{lock}{signing}")
+        for fault in config.faults:
+            print(f"  fault: {fault.describe()}")
         for line in runner.describe():
             print(line)
         if runner.truth_log_path is not None:

@@ -14,10 +14,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 from bundles import write_constant_bundle, write_open_mission
+from sitl_fixtures import WireClient, free_udp_port, write_empty_mission
+from test_sitl_pymavlink import _lockstep_takeoff_to_offboard
 
 from bridge.evaluate_full import CSV_NAME, JSON_NAME, MARKDOWN_NAME, FullEvalConfig, evaluate_full, jittered_start
 from bridge.replay import replay_log
+from bridge.sitl_fork import ForkedSitl, SitlForkServer
 from sim.mission import load_mission
+from sim.sitl import SitlProcess
 
 
 @pytest.fixture(scope="module")
@@ -57,6 +61,11 @@ def test_four_trials_on_two_workers(setup: tuple[Path, Path, Path]) -> None:
     assert list(log_dir.glob("*.csv")) and (log_dir / "flight.tlog").stat().st_size > 0
     replay = replay_log(log_dir)
     assert replay.reproduced and replay.recorded_steps > 20
+    # Every SITL was forked from its worker's warm server, with the evaluation's lockstep timeout.
+    trial_meta = replay.policy_log.meta["trial"]
+    assert trial_meta["sitl_launch"] == "forked" and trial_meta["fork_server_error"] is None
+    assert "--lockstep-timeout" in trial_meta["sitl_args"]
+    assert "snakefly sitl: stopped at t =" in (log_dir / "sitl_output.txt").read_text()
 
 
 def test_hung_trials_are_reported_and_counted(setup: tuple[Path, Path, Path]) -> None:
@@ -83,3 +92,47 @@ def test_bad_input_is_refused_before_any_trial(setup: tuple[Path, Path, Path]) -
         evaluate_full(bundle, [str(mission_path)], trials=1, workers=0, out_dir=work / "bad", progress=False)
     with pytest.raises(UserInputError, match=r"nothing\.snakefly"):
         evaluate_full(work / "nothing.snakefly", [str(mission_path)], trials=1, out_dir=work / "bad", progress=False)
+
+
+def _lockstep_flight(server: SitlForkServer | None, mission: Path, seed: int, log_dir: Path) \
+        -> tuple[list[tuple[int, float, float, float]], bytes]:
+    """A scripted lockstep flight (take-off, OFFBOARD, 2 s of velocity setpoints sent only at boundaries,
+    so the simulation is deterministic) against a fresh SITL process or a forked one; (telemetry, truth log)."""
+    remote = free_udp_port()
+    args = ["--mission", str(mission), "--speed", "max", "--lockstep", "--lockstep-timeout", "5", "--seed", str(seed),
+            "--log", str(log_dir), "--no-gcs", "--offboard-port", "0", "--offboard-remote-port", str(remote)]
+    c = WireClient(remote)
+    sitl = SitlProcess(args) if server is None else ForkedSitl(server, args)
+    trace: list[tuple[int, float, float, float]] = []
+    try:
+        sitl.start()
+        _lockstep_takeoff_to_offboard(c, [0.8, -0.3, 0.0])
+
+        def record(t_s: float) -> None:
+            c.send_velocity_ned(0.8, -0.3, 0.0, time_boot_ms=round(t_s * 1000))
+            m = c.latest["LOCAL_POSITION_NED"]
+            trace.append((m.time_boot_ms, m.x, m.y, m.z))
+
+        c.lockstep_advance(c.sim_time_s + 2.0, record)
+    finally:
+        c.close()
+        assert sitl.stop(10.0) == 0, "".join(sitl.output)
+    (truth,) = log_dir.glob("*.csv")
+    return trace, truth.read_bytes()
+
+
+def test_forked_sitl_flies_exactly_as_a_fresh_process(tmp_path: Path) -> None:
+    mission = write_empty_mission(tmp_path)
+    fresh = _lockstep_flight(None, mission, 11, tmp_path / "fresh")
+    server = SitlForkServer(str(mission))
+    try:
+        forked = _lockstep_flight(server, mission, 11, tmp_path / "forked")
+        again = _lockstep_flight(server, mission, 11, tmp_path / "again")  # nothing carries over between children
+        other = _lockstep_flight(server, mission, 12, tmp_path / "other")
+    finally:
+        server.close()
+    assert len(fresh[0]) > 30 and len(fresh[1]) > 10_000
+    assert forked == fresh  # telemetry and ground truth, bit for bit
+    assert again == fresh
+    assert other[0] != fresh[0]  # the seed reaches the forked SITL (sensor noise)
+    assert server.proc.returncode == 0

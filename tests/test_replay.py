@@ -144,6 +144,44 @@ def test_truncated_and_garbage_tlogs_replay_up_to_their_end(forward_flight: Path
     assert "problem:" in stdout
 
 
+def _log_with_a_local_clock_trip(forward_flight: Path, directory: Path, step: int, edit: str) -> Path:
+    """A copy of the flight whose policy log ends at `step`, where the bridge's own clock stopped it:
+    `edit` = "stale" (the logged state age over the limit, no actor) or "slow" (a logged inference of 0.2 s)."""
+    shutil.copytree(forward_flight, directory)
+    lines = (directory / "policy.jsonl").read_text().splitlines()
+    out = []
+    for line in lines:
+        record = json.loads(line)
+        if record.get("kind") == "step" and record["step"] > step:
+            continue
+        if record.get("kind") == "step" and record["step"] == step:
+            if edit == "stale":
+                record["watchdog"]["state_age_s"] = 0.5
+                record["actor"] = None
+            else:
+                record["actor"]["inference_s"] = 0.2
+            record["setpoint"].update(kind="zero", velocity_ned_mps=[0.0, 0.0, 0.0])
+        out.append(json.dumps(record))
+    (directory / "policy.jsonl").write_text("\n".join(out) + "\n")
+    return directory
+
+
+@pytest.mark.parametrize(("edit", "reason"), [("stale", "state stale: newest fused measurement arrived 0.500 s ago"),
+                                              ("slow", "actor inference took 200.0 ms")])
+def test_local_clock_decisions_replay_from_the_logged_clock(forward_flight: Path, workdir: Path, edit: str,
+                                                            reason: str) -> None:
+    # The state age and the inference time are the only inputs a replay cannot measure: it feeds the logged
+    # ones to the flight's own watchdog checks, which must stop the same step, with the flight's wording.
+    log_dir = _log_with_a_local_clock_trip(forward_flight, workdir / f"clock_{edit}", 12, edit)
+    replay = replay_log(log_dir)
+    assert replay.recorded_steps == 13 and replay.reproduced, [(s.step, s.recorded_kind, s.replayed_kind)
+                                                               for s in replay.steps if not s.reproduced]
+    last = replay.steps[-1]
+    assert last.replayed_kind == "zero" and last.from_log is not None and last.from_log.startswith(reason)
+    assert all(s.from_log is None and s.replayed_kind == "actor" for s in replay.steps[:-1])
+    assert (last.depth_equal is None) == (edit == "stale")  # a stale state stops before the actor runs
+
+
 def test_bad_replay_input_exits_2(workdir: Path) -> None:
     code, _out, err = run_cli("replay", str(workdir / "no_such_flight"))
     assert code == 2 and "no_such_flight" in err
