@@ -96,14 +96,17 @@ BENCHMARKS: tuple[Benchmark, ...] = (
               Headline("DDPG update, base_32x24, batch 128", r"\nbase_32x24\s+([\d.]+)", "ms",
                        "sets the training budget (issue 4)"),
               "DDPG update cost of the default network"),
-    Benchmark("bridge", ("--speed", "max", "--route-s", "10"),
+    # --realtime 10: the bridge under SCHED_FIFO, as a companion computer runs it; without the privilege it
+    # says so ("bridge scheduler: normal scheduler: ...") and measures under the normal scheduler.
+    Benchmark("bridge", ("--speed", "max", "--route-s", "10", "--realtime", "10"),
               Headline("telemetry -> setpoint latency p99", r"latency: p50 [\d.]+ ms, p99 ([\d.]+) ms", "ms",
                        "<= 5 ms at 20 Hz (issue 5)", "le:5"),
               "bridge latency, inference, EKF, CPU over a SITL flight"),
     Benchmark("fuzz", ("--count", "500", "--out", str(Path("runs") / "fuzz")),
               Headline("fuzz crashes + hangs, all targets", r"crashes (\d+) .*?, hangs (\d+)", "", "0 (issue 5)",
                        "le:0", sum_all=True),
-              "mission and MAVLink parser fuzzing"),
+              "fuzzing of every target: mission files, pymavlink's parser, the SITL endpoint, the bridge's link, "
+              "actor bundles"),
 )
 BY_NAME = {b.name: b for b in BENCHMARKS}
 

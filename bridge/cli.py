@@ -27,9 +27,11 @@ from typing import Any
 
 import numpy as np
 
+from bridge.config import AFTER_LINK_LOSS_CHOICES, AFTER_LINK_LOSS_RESUME, DEFAULT_SAFETY_CONFIG, SafetyConfig
 from bridge.depth_source import RenderedDepthSource
 from bridge.link import ConnectionStringError, parse_connection_string
 from bridge.mission_log import MissionLog
+from bridge.realtime import DEFAULT_REALTIME_PRIORITY, request_realtime
 from bridge.runtime import PolicyRuntime, bundle_camera, load_policy
 from bridge.sequence import (
     BRIDGE_LINK_CONFIG,
@@ -346,14 +348,36 @@ def _flight_meta(mission: Mission, runtime: PolicyRuntime, flight: MissionFlight
             "bridge_ids": [flight.link_config.system_id, flight.link_config.component_id]}
 
 
+def safety_config(args: argparse.Namespace) -> SafetyConfig:
+    """The flight's SafetyConfig: the defaults with the command-line choices (`--after-link-loss`)."""
+    return replace(DEFAULT_SAFETY_CONFIG, after_link_loss=args.after_link_loss)
+
+
+def apply_realtime(args: argparse.Namespace, reporter: Reporter) -> str | None:
+    """`--realtime [PRIORITY]`: put this process under SCHED_FIFO; the line saying what it runs under, or None.
+
+    Called before the flight. Without the privilege the flight goes on under the normal scheduler, with a
+    warning: real-time scheduling shortens the latency tail, the flight's safety does not depend on it.
+    """
+    if args.realtime is None:
+        return None
+    line = request_realtime(args.realtime)
+    if line.startswith("SCHED_FIFO"):
+        reporter.step(f"scheduler: {line}")
+    else:
+        reporter.warn(f"scheduler: {line}")
+    return line
+
+
 def _build_flight(connection: str, mission: Mission, runtime: PolicyRuntime, log_dir: Path, reporter: Reporter,
-                  policy_note: str, signing: SigningSetup | None = None) -> tuple[MissionFlight, MissionLog]:
+                  policy_note: str, signing: SigningSetup | None = None,
+                  safety: SafetyConfig = DEFAULT_SAFETY_CONFIG) -> tuple[MissionFlight, MissionLog]:
     depth = RenderedDepthSource(mission, runtime.camera)
     mission_log = MissionLog(log_dir)
     link_config = replace(BRIDGE_LINK_CONFIG, signing=signing)
     try:
         flight = MissionFlight(connection, mission, runtime, depth, mission_log, link_config=link_config,
-                               reporter=reporter)
+                               safety=safety, reporter=reporter)
     except ConnectionStringError as exc:
         mission_log.close()
         raise UserInputError(str(exc)) from None
@@ -389,7 +413,10 @@ def run_fly(args: argparse.Namespace) -> int:
             sitl_args += ["--signing-state-dir", str(signing.state_dir.resolve())]
         reporter.step(f"MAVLink signing on both sides with {signing.key_path}")
     flight, mission_log = _build_flight(f"udpin:127.0.0.1:{port}", mission, runtime, log_dir, reporter, policy_note,
-                                        signing)
+                                        signing, safety_config(args))
+    _report_link_loss_choice(flight.safety, reporter)
+    # Before the SITL starts: it is a child and keeps the normal scheduler (SCHED_RESET_ON_FORK).
+    scheduler = apply_realtime(args, reporter)
     wall_start = time.monotonic()
     sitl = None
     try:
@@ -416,7 +443,8 @@ def run_fly(args: argparse.Namespace) -> int:
     summary = summarize_flight(mission, result, trajectory, log_dir, "SITL ground truth", {
         "policy": policy_note, "untrained_policy": runtime.untrained, "tlog": str(mission_log.tlog_path),
         "policy_log": str(log_dir / "policy.jsonl"), "truth_log": None if truth_path is None else str(truth_path),
-        "plot": None if plot is None else str(plot), "wall_time_s": time.monotonic() - wall_start})
+        "plot": None if plot is None else str(plot), "wall_time_s": time.monotonic() - wall_start,
+        "after_link_loss": flight.safety.after_link_loss, "scheduler": scheduler})
     (log_dir / SUMMARY_NAME).write_text(json.dumps(summary, indent=2, default=str), encoding="utf-8")
     _print_summary(summary, reporter, args.json)
     return 0 if summary["success"] else 1
@@ -434,7 +462,10 @@ def run_bridge(args: argparse.Namespace) -> int:
     signing = signing_setup(args)
     if signing is not None:
         reporter.step(f"MAVLink signing with {signing.key_path}")
-    flight, mission_log = _build_flight(args.connect, mission, runtime, log_dir, reporter, policy_note, signing)
+    flight, mission_log = _build_flight(args.connect, mission, runtime, log_dir, reporter, policy_note, signing,
+                                        safety_config(args))
+    _report_link_loss_choice(flight.safety, reporter)
+    scheduler = apply_realtime(args, reporter)
     try:
         result = _fly(flight)
     finally:
@@ -444,10 +475,18 @@ def run_bridge(args: argparse.Namespace) -> int:
     trajectory = estimate_segment(log_dir, result)
     summary = summarize_flight(mission, result, trajectory, log_dir, "bridge EKF estimate", {
         "policy": policy_note, "untrained_policy": runtime.untrained, "tlog": str(mission_log.tlog_path),
-        "policy_log": str(log_dir / "policy.jsonl")})
+        "policy_log": str(log_dir / "policy.jsonl"), "after_link_loss": flight.safety.after_link_loss,
+        "scheduler": scheduler})
     (log_dir / SUMMARY_NAME).write_text(json.dumps(summary, indent=2, default=str), encoding="utf-8")
     _print_summary(summary, reporter, args.json)
     return 0 if summary["success"] else 1
+
+
+def _report_link_loss_choice(safety: SafetyConfig, reporter: Reporter) -> None:
+    """A checklist line when the flight will resume after a link loss (landing is the default, not announced)."""
+    if safety.after_link_loss == AFTER_LINK_LOSS_RESUME:
+        reporter.step(f"after a link loss: hold, resume when the link is back within "
+                      f"{safety.link_return_timeout_s:g} s (at most {safety.max_link_loss_resumes} times), else land")
 
 
 def _fly(flight: MissionFlight) -> FlightResult | None:
@@ -457,6 +496,18 @@ def _fly(flight: MissionFlight) -> FlightResult | None:
     except PreflightError as exc:
         print(f"snakefly: the vehicle is not ready, nothing was armed: {exc}", file=sys.stderr)
         return None
+
+
+def realtime_priority(text: str) -> int:
+    """`--realtime PRIORITY`: a SCHED_FIFO priority 1..99 (argparse turns the error into exit code 2)."""
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
+    if not 1 <= value <= 99:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a real-time priority: give a whole number from 1 to 99 "
+                                         f"(or --realtime alone for {DEFAULT_REALTIME_PRIORITY})")
+    return value
 
 
 def _add_common(p: argparse.ArgumentParser, *, policy_required: bool) -> None:
@@ -479,6 +530,17 @@ def _add_common(p: argparse.ArgumentParser, *, policy_required: bool) -> None:
                         ("; fly gives it to the SITL too" if not policy_required else ""))
     p.add_argument("--signing-state-dir", default=None, metavar="DIR",
                    help="folder of the signing timestamp files (default: the key's folder)")
+    safety = DEFAULT_SAFETY_CONFIG
+    p.add_argument("--after-link-loss", choices=AFTER_LINK_LOSS_CHOICES, default=safety.after_link_loss,
+                   help="after a link loss the bridge holds; then 'land' (default) or 'resume': once telemetry "
+                        f"is back within {safety.link_return_timeout_s:g} s and the vehicle holds, re-enter "
+                        f"OFFBOARD and fly on (at most {safety.max_link_loss_resumes} times a flight)")
+    p.add_argument("--realtime", nargs="?", type=realtime_priority, const=DEFAULT_REALTIME_PRIORITY, default=None,
+                   metavar="PRIORITY",
+                   help=f"run the flight loop under SCHED_FIFO at PRIORITY (1-99, default "
+                        f"{DEFAULT_REALTIME_PRIORITY}): a shorter latency tail on a busy computer; needs root, "
+                        "CAP_SYS_NICE or an rtprio limit, and without it the flight goes on under the normal "
+                        "scheduler (docs/bridge.md)")
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:

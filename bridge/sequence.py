@@ -18,11 +18,16 @@ the actor runs when a vehicle message's time stamp reaches the next policy step.
 only on the message stream, and a replay of the tlog reproduces them.
 
 Safety (bridge/safety.py) in every phase after arming: a stale state (no fused measurement for
-`max_state_age_s` of local time) or an unhealthy EKF, a slow or failed inference, persistent bad
-actions, leaving the corridor -> one zero-velocity setpoint, then HOLD, then (by default) land. A crash
-(STATUSTEXT "Crash ..." or an unexpected disarm) stops the sequence; the vehicle leaving OFFBOARD on its
-own (its failsafe) stops the actor without fighting the vehicle. Ctrl-C holds, then lands; a second
-Ctrl-C leaves the vehicle holding or landing on its own.
+`max_state_age_s` of local time), an unhealthy EKF or too uncertain a position (`max_position_sigma_m`),
+a slow or failed inference, persistent bad actions, leaving the corridor -> one zero-velocity setpoint,
+then HOLD, then (by default) land. After a link loss (the stale-state trip)
+`SafetyConfig.after_link_loss` may say "resume" instead (`--after-link-loss resume` of `fly` and
+`bridge`): the route phase waits up to `link_return_timeout_s` for fresh state and the vehicle holding,
+streams zero velocity, re-enters OFFBOARD and lets the actor fly on, at most `max_link_loss_resumes`
+times; if the link does not come back in time, it lands as before. A crash (STATUSTEXT "Crash ..." or an
+unexpected disarm) stops the sequence; the vehicle leaving OFFBOARD on its own (its failsafe) stops the
+actor without fighting the vehicle. Ctrl-C holds, then lands; a second Ctrl-C leaves the vehicle holding
+or landing on its own.
 """
 
 from __future__ import annotations

@@ -176,6 +176,7 @@ ONBOARD_RATES_HZ: Mapping[int, float] = {
     M.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: 5.0,
     M.MAVLINK_MSG_ID_BATTERY_STATUS: 0.5,
     M.MAVLINK_MSG_ID_HOME_POSITION: 0.5,
+    M.MAVLINK_MSG_ID_ESTIMATOR_STATUS: 1.0,
 }
 
 # PX4's MAVLINK_MODE_NORMAL defaults, the mode of PX4 SITL's ground-station link (18570 -> 14550).
@@ -189,6 +190,7 @@ NORMAL_RATES_HZ: Mapping[int, float] = {
     M.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: 1.0,
     M.MAVLINK_MSG_ID_BATTERY_STATUS: 0.5,
     M.MAVLINK_MSG_ID_HOME_POSITION: 0.5,
+    M.MAVLINK_MSG_ID_ESTIMATOR_STATUS: 0.5,
 }
 
 _SCHEDULE_EPS_S = 1e-9
@@ -625,6 +627,15 @@ SENSORS_PRESENT = (M.MAV_SYS_STATUS_SENSOR_3D_GYRO | M.MAV_SYS_STATUS_SENSOR_3D_
                    | M.MAV_SYS_STATUS_PREARM_CHECK)
 _ALWAYS_HEALTHY = SENSORS_PRESENT & ~(M.MAV_SYS_STATUS_SENSOR_GPS | M.MAV_SYS_STATUS_PREARM_CHECK)
 
+GNSS_DATA_TIMEOUT_S = 1.0
+"""EKF2 stops GNSS fusion when no usable fix came for 2 x GNSS_MAX_INTERVAL (0.5 s): "GPS data stopped"."""
+
+# ESTIMATOR_STATUS.flags of a GNSS-aided solution, as EKF2's get_ekf_soln_status sets them when it fuses GNSS
+# (velocity and height are GNSS-aided here: the SITL's estimator fuses no barometer).
+_GNSS_AIDED_FLAGS = (M.ESTIMATOR_VELOCITY_HORIZ | M.ESTIMATOR_VELOCITY_VERT | M.ESTIMATOR_POS_HORIZ_REL
+                     | M.ESTIMATOR_POS_HORIZ_ABS | M.ESTIMATOR_POS_VERT_ABS | M.ESTIMATOR_PRED_POS_HORIZ_REL
+                     | M.ESTIMATOR_PRED_POS_HORIZ_ABS)
+
 _GLOBAL_FRAMES_AMSL = (M.MAV_FRAME_GLOBAL, M.MAV_FRAME_GLOBAL_INT)
 _GLOBAL_FRAMES_RELATIVE = (M.MAV_FRAME_GLOBAL_RELATIVE_ALT, M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT)
 
@@ -753,6 +764,7 @@ class MavlinkEndpoint:
             M.MAVLINK_MSG_ID_HIGHRES_IMU: self._build_highres_imu,
             M.MAVLINK_MSG_ID_GPS_RAW_INT: self._build_gps_raw_int,
             M.MAVLINK_MSG_ID_BATTERY_STATUS: self._build_battery_status,
+            M.MAVLINK_MSG_ID_ESTIMATOR_STATUS: self._build_estimator_status,
             M.MAVLINK_MSG_ID_AUTOPILOT_VERSION: self._build_autopilot_version,
             M.MAVLINK_MSG_ID_TIMESYNC: self._build_timesync_request,
         }
@@ -930,10 +942,25 @@ class MavlinkEndpoint:
         est = self._estimate()
         return bool(est.position_valid and est.velocity_valid and ap.gps is not None and not ap.crashed)
 
+    def _gnss_fusion_active(self) -> bool:
+        """EKF2's control_status `gps` flag: the estimator runs and a 3D fix came within GNSS_DATA_TIMEOUT_S.
+
+        A fix rejected by the gate (a glitch) keeps it set, as in EKF2, until the estimator resets to GNSS;
+        a receiver reporting no fix (a GPS loss) clears it with its first such report, as EKF2's GNSS
+        quality check (fix type >= 3) stops the fusion.
+        """
+        ap = self.autopilot
+        gps = ap.gps
+        return bool(gps is not None and gps.has_3d_fix and ap.time_s - gps.time_s <= GNSS_DATA_TIMEOUT_S
+                    and ap.estimator.initialised)
+
     def _build_sys_status(self, link: MavlinkLink) -> MAVMessage:
         ap = self.autopilot
         health = _ALWAYS_HEALTHY
-        if ap.gps is not None and self._estimate().position_valid:
+        # PX4's commander counts the GPS present and healthy only while EKF2 fuses GNSS (estimatorCheck.cpp:
+        # setIsPresent(gps) under CS_GNSS_POS), so a lost GPS clears the bit while the position, dead-reckoned,
+        # is still valid.
+        if self._gnss_fusion_active() and self._estimate().position_valid:
             health |= M.MAV_SYS_STATUS_SENSOR_GPS
         if self._prearm_ok():
             health |= M.MAV_SYS_STATUS_PREARM_CHECK
@@ -1025,6 +1052,30 @@ class MavlinkEndpoint:
             0, M.MAV_BATTERY_FUNCTION_ALL, M.MAV_BATTERY_TYPE_LIPO, INT16_UNKNOWN, voltages,
             _clamp_int(bat.current_a * 100.0, -1, 0x7FFF), -1, -1,
             _clamp_int(bat.remaining_frac * 100.0, 0, 100), 0, M.MAV_BATTERY_CHARGE_STATE_OK)
+
+    def _build_estimator_status(self, link: MavlinkLink) -> MAVMessage:
+        """ESTIMATOR_STATUS as PX4's stream fills it from EKF2 (get_ekf_soln_status, get_innovation_test_status).
+
+        Test ratios are EKF2's: the square root of innovation^2 / (gate^2 * innovation variance) of the
+        newest fix, per group (horizontal position, height, velocity), NaN while GNSS is not fused (EKF2
+        reports NaN without an aiding source of that kind). What the SITL's estimator does not model is
+        sent as EKF2 sends it without that sensor: mag 0 (no magnetometer fusion: the heading error is a
+        model, not a filter), hagl NaN (no range finder), tas 0 (no airspeed). The accuracies are the
+        estimate's eph/epv (EKF2's local position accuracy), inf before the first fix.
+        """
+        est = self._estimate()
+        ratios = self.autopilot.estimator.test_ratios
+        gnss = self._gnss_fusion_active()
+        flags = M.ESTIMATOR_ATTITUDE | (_GNSS_AIDED_FLAGS if gnss else M.ESTIMATOR_CONST_POS_MODE)
+        if ratios["pos_h"] > 1.0 or ratios["vel"] > 1.0:
+            flags |= M.ESTIMATOR_GPS_GLITCH  # EKF2: the newest GNSS position or velocity innovation was rejected
+
+        def ratio(group: str) -> float:
+            return math.sqrt(ratios[group]) if gnss else math.nan
+
+        return link.encoder.estimator_status_encode(
+            _time_us(est.time_s), flags, ratio("vel"), ratio("pos_h"), ratio("pos_v"), 0.0, math.nan, 0.0,
+            float(est.eph_m), float(est.epv_m))
 
     def _build_autopilot_version(self, link: MavlinkLink) -> MAVMessage:
         ident = self.identity
