@@ -558,12 +558,22 @@ BUNDLE_ONNX_MEMBER = "actor.onnx"
 BUNDLE_BOMB_BYTES = 100 * 1024 * 1024
 
 
-def _zip(members: Sequence[tuple[str, bytes]], compression: int = zipfile.ZIP_DEFLATED) -> bytes:
+_STORE_ABOVE_BYTES = 64 * 1024
+
+
+def _zip(members: Sequence[tuple[str, bytes]], compression: int = zipfile.ZIP_DEFLATED,
+         store_large: bool = True) -> bytes:
+    """A zip of the members; with store_large, members over 64 kB (the ONNX) are stored, not deflated.
+
+    Deflating the megabytes of ONNX took 70 % of the fuzzer's time, and the loader reads stored and
+    deflated members through the same code; deflated ONNX still comes from the mutated example files.
+    """
     buf = io.BytesIO()
     with warnings.catch_warnings(), zipfile.ZipFile(buf, "w", compression=compression) as zf:
         warnings.simplefilter("ignore", UserWarning)  # "Duplicate name": duplicated members are on purpose
         for name, data in members:
-            zf.writestr(name, data)
+            large = store_large and len(data) > _STORE_ABOVE_BYTES
+            zf.writestr(name, data, compress_type=zipfile.ZIP_STORED if large else compression)
     return buf.getvalue()
 
 
@@ -636,7 +646,7 @@ def bundle_files(rng: np.random.Generator, count: int, examples: Sequence[bytes]
             manifest_text = json.dumps(parsed[k][0]).encode()
             members = {BUNDLE_MANIFEST_MEMBER: manifest_text, BUNDLE_ONNX_MEMBER: parsed[k][1]}
             members[member] = (b" " if member == BUNDLE_MANIFEST_MEMBER else b"\0") * BUNDLE_BOMB_BYTES
-            bombs[k, member] = _zip(list(members.items()))
+            bombs[k, member] = _zip(list(members.items()), store_large=False)
         return bombs[k, member]
 
     for _ in range(count):
