@@ -349,7 +349,15 @@ class ActorBundle:
         return cls(onnx_bytes, manifest, str(path))
 
     def _check_session(self) -> None:
+        try:
+            self._check_graph()
+        except UnicodeDecodeError as exc:  # onnxruntime decodes names, shapes and types only when they are read
+            raise BundleError(f"{self.source}: {ONNX_MEMBER} describes its inputs or outputs with bytes that are "
+                              f"not UTF-8 ({exc.reason}); the model is damaged: re-export the actor") from None
+
+    def _check_graph(self) -> None:
         inputs = {i.name: i for i in self._session.get_inputs()}
+        outputs = [o.name for o in self._session.get_outputs()]
         if set(inputs) != set(INPUT_NAMES):
             raise BundleError(f"{self.source}: {ONNX_MEMBER} has inputs {sorted(inputs)}, expected "
                               f"{list(INPUT_NAMES)}")
@@ -362,7 +370,6 @@ class ActorBundle:
         if inputs["depth"].type != "tensor(uint8)":
             raise BundleError(f"{self.source}: {ONNX_MEMBER} input 'depth' is {inputs['depth'].type}, expected "
                               f"tensor(uint8)")
-        outputs = [o.name for o in self._session.get_outputs()]
         if outputs != [OUTPUT_NAME]:
             raise BundleError(f"{self.source}: {ONNX_MEMBER} has outputs {outputs}, expected ['{OUTPUT_NAME}']")
 

@@ -9,6 +9,7 @@ hardened (docs/reliability.md): each raised something other than BundleError or 
 
 from __future__ import annotations
 
+import hashlib
 import io
 import json
 import warnings
@@ -131,3 +132,23 @@ def test_corrupt_deflate_stream_is_a_damaged_archive(tmp_path: Path) -> None:
     bad.write_bytes(bytes(data))
     with pytest.raises(BundleError, match=r"deflate\.snakefly: the bundle archive is damaged"):
         ActorBundle.load(bad)
+
+
+def test_onnx_with_names_that_are_not_utf8_gives_a_bundle_error(tmp_path: Path) -> None:
+    """Found by the 100,000-input run: onnxruntime loads such a graph, then raises UnicodeDecodeError on `.name`."""
+    from bridge.fuzz_target import tiny_bundle_bytes
+
+    data = tiny_bundle_bytes()
+    if data is None:
+        pytest.fail("the onnx package (in the test extra) is needed to build the tiny bundle")
+    with zipfile.ZipFile(io.BytesIO(data)) as zf:
+        manifest, onnx_bytes = json.loads(zf.read(MANIFEST_MEMBER)), zf.read(ONNX_MEMBER)
+    assert onnx_bytes.count(b"depth") >= 1
+    broken = onnx_bytes.replace(b"depth", b"\xe1\x80pth")  # same length: the protobuf framing stays intact
+    manifest["onnx"]["sha256"] = hashlib.sha256(broken).hexdigest()
+    path = tmp_path / "names.snakefly"
+    with zipfile.ZipFile(path, "w") as zf:
+        zf.writestr(MANIFEST_MEMBER, json.dumps(manifest))
+        zf.writestr(ONNX_MEMBER, broken)
+    with pytest.raises(BundleError, match="not UTF-8"):
+        ActorBundle.load(path)

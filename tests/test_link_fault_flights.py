@@ -141,6 +141,10 @@ def test_ts1_flight_survives_10_percent_loss_and_50_ms_delay(tmp_path: Path) -> 
         assert 0 <= c["delayed"] - c["forwarded"] <= 50, (direction, c)
 
 
+POLICY_PERIOD_S = 0.1
+"""The shipped actor's policy period (10 Hz): the spacing of the bridge's setpoints."""
+
+
 def _blackout_during_actor_phase(proxy: FaultProxy, log_dir: Path, *, proc: subprocess.Popen | None = None,
                                  thread: threading.Thread | None = None) -> tuple[float, float]:
     """Black the link out both ways once the actor has flown a second; (monotonic start, end) of the window."""
@@ -157,7 +161,10 @@ def _check_vehicle_failsafe(truth: TruthLog, last_setpoint_vehicle_s: float, bla
     assert failsafe[1] == NAV_AUTO_LOITER, changes
     delay_s = failsafe[0] - last_setpoint_vehicle_s
     # The commander runs at 50 Hz; the setpoint reached the SITL a few ms after the bridge read the telemetry.
-    assert COM_OF_LOSS_T_S - 0.05 <= delay_s <= COM_OF_LOSS_T_S + 0.3, (delay_s, changes)
+    # The bridge's last setpoint may itself have been swallowed by the blackout's first instants (sent as the
+    # window opened), so the vehicle's last one can be a policy period (0.1 s at 10 Hz) older: hence the
+    # lower bound. Later than COM_OF_LOSS_T + 0.3 s would be a failsafe that waited too long.
+    assert COM_OF_LOSS_T_S - 0.05 - POLICY_PERIOD_S <= delay_s <= COM_OF_LOSS_T_S + 0.3, (delay_s, changes)
     # Holding: braked within a second, then (nearly) still until the link came back.
     window = (truth.t_s >= failsafe[0] + 1.0) & (truth.t_s <= blackout_end_vehicle_s)
     assert np.count_nonzero(window) > 10

@@ -21,6 +21,7 @@ import pytest
 import yaml
 from bundles import write_constant_bundle, write_open_mission
 
+from bridge.mission_log import read_tlog
 from bridge.replay import SETPOINT_TOLERANCE_MPS, replay_log, replay_tlog
 from bridge.report import write_log_report
 from policy.bundle import ActorBundle
@@ -120,7 +121,14 @@ def test_truncated_and_garbage_tlogs_replay_up_to_their_end(forward_flight: Path
     cut = workdir / "cut"
     shutil.copytree(forward_flight, cut)
     tlog = (cut / "flight.tlog").read_bytes()
-    (cut / "flight.tlog").write_bytes(tlog[:len(tlog) // 2 + 5])  # mid-record, as a crash leaves it
+    # Cut 5 bytes into the frame of the record that holds the file's middle (mid-record, as a crash leaves
+    # it); a cut at a fixed offset landed on a record boundary now and then, leaving a clean, shorter tlog.
+    offset = 0
+    for record in read_tlog(forward_flight / "flight.tlog"):
+        if offset + 8 + len(record.frame) > len(tlog) // 2:
+            break
+        offset += 8 + len(record.frame)
+    (cut / "flight.tlog").write_bytes(tlog[:offset + 8 + 5])
     replay = replay_log(cut)
     assert 0 < len(replay.steps) < replay.recorded_steps
     assert all(s.reproduced for s in replay.steps)
