@@ -39,7 +39,7 @@ def free_udp_port() -> int:
 
 
 def start_sitl(mission: str | Path, log_dir: Path, *, offboard_port: int = 0, remote_port: int | None = None,
-               speed: str = "1", lockstep: bool = False, faults: tuple[str, ...] = ()) -> Any:
+               speed: str = "1", lockstep: bool = False, faults: tuple[str, ...] = (), seed: int | None = None) -> Any:
     """`python -m sim.sitl` with a truth log in `log_dir`, the offboard link only, faults injected; started."""
     from sim.sitl import SitlProcess
 
@@ -48,6 +48,8 @@ def start_sitl(mission: str | Path, log_dir: Path, *, offboard_port: int = 0, re
             "--no-gcs", "--log", str(log_dir)]
     if lockstep:
         args.append("--lockstep")
+    if seed is not None:
+        args += ["--seed", str(seed)]
     for spec in faults:
         args += ["--fault", spec]
     return SitlProcess(args).start()
