@@ -197,14 +197,16 @@ def _percentiles(values: list[float], scale: float) -> dict[str, float | None]:
     return {"p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99))}
 
 
-def truth_segment(truth_path: Path, result: FlightResult) -> tuple[Any, Any] | tuple[None, None]:
+def truth_segment(truth_path: Path, result: FlightResult, route: Any = None) -> tuple[Any, Any] | tuple[None, None]:
     """(route-following Trajectory, whole-flight mission-frame positions) from the SITL's truth log.
 
     The segment runs from the actor's first step to the end of the route phase, extended to a
-    collision recorded in the truth log.
+    collision recorded in the truth log. With the mission's `route`, it ends where the truth first
+    enters the goal ball (before any collision), as an env episode does: what the vehicle does after
+    arriving (braking, holding) is not route following.
     """
     from sim.frames import ned_to_mission
-    from sim.metrics import Trajectory
+    from sim.metrics import Trajectory, arrival_time_s
     from sim.truth_log import read_truth_log
 
     truth = read_truth_log(truth_path)
@@ -225,7 +227,14 @@ def truth_segment(truth_path: Path, result: FlightResult) -> tuple[Any, Any] | t
         return None, whole
     if collision is not None:
         collision = min(max(collision, float(t[0])), float(t[-1]))
-    return Trajectory.from_ned(t, p, collision), whole
+    trajectory = Trajectory.from_ned(t, p, collision)
+    arrived_s = arrival_time_s(trajectory, route) if route is not None else None
+    if arrived_s is not None and (collision is None or arrived_s < collision):
+        last = min(int(np.searchsorted(t, arrived_s, side="left")), len(t) - 1)  # the first sample inside
+        until = np.arange(len(t)) <= last
+        if np.count_nonzero(until) >= 2:
+            trajectory = Trajectory.from_ned(t[until], p[until], None)
+    return trajectory, whole
 
 
 def estimate_segment(log_dir: Path, result: FlightResult) -> Any:
@@ -433,7 +442,7 @@ def run_fly(args: argparse.Namespace) -> int:
     if result is None:
         return 1
     truth_path = _truth_log_path(sitl.output, log_dir)
-    trajectory, whole = truth_segment(truth_path, result) if truth_path is not None else (None, None)
+    trajectory, whole = truth_segment(truth_path, result, mission.route) if truth_path is not None else (None, None)
     plot = None
     if whole is not None and len(whole) >= 2:
         from sim.scene_plot import plot_scene

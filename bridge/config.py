@@ -261,7 +261,10 @@ class FlightConfig:
     altitude_tolerance_m: float = 0.3
     """Take-off is done when the altitude is within this of the route start's and the vehicle holds."""
     arrival_margin_m: float = 0.3
-    """The route ends when the estimate is this far inside the goal ball: success is judged on the truth."""
+    """The route ends when the estimate is this far inside the goal ball: success is judged on the truth.
+    A known weakness (docs/results.md): the actor flies by the ball's edge, and in 66 of 100 full-pipeline
+    ts1 trials the estimate never entered the smaller ball although the truth entered the goal ball;
+    with 0 the flight ended on the estimate's word while the truth stayed outside in 31 of 100."""
     goto_start_timeout_s: float = 30.0
     start_tolerance_m: float = 0.4
     """At the start point when within this distance of it ..."""

@@ -295,7 +295,7 @@ def _fly_trial(spec: TrialSpec, state: _WorkerState, log_dir: Path, t0: float) -
             sitl.stop(timeout_s=SITL_STOP_TIMEOUT_S)
             (log_dir / cli.SITL_OUTPUT_NAME).write_text("".join(sitl.output), encoding="utf-8")
     truth_path = cli._truth_log_path(sitl.output, log_dir)
-    trajectory = cli.truth_segment(truth_path, result)[0] if truth_path is not None else None
+    trajectory = cli.truth_segment(truth_path, result, mission.route)[0] if truth_path is not None else None
     row = _empty_row(spec, result.outcome, result.reason, time.monotonic() - t0)
     row["steps"] = result.steps
     row["collided"] = result.collided

@@ -106,7 +106,7 @@ def log_trajectories(replay: LogReplay) -> tuple[Trajectory | None, NDArray[np.f
     truth_path = _truth_log_in(replay.log_dir)
     if truth_path is not None:
         result = FlightResult(route_start_vehicle_s=start, route_end_vehicle_s=end)
-        segment, whole = truth_segment(truth_path, result)
+        segment, whole = truth_segment(truth_path, result, replay.mission.route)  # as `fly` measured it
         return segment, whole, f"SITL ground truth ({truth_path.name})"
     t, p, _v = replay.ekf_track.arrays()
     whole = ned_to_mission(p) if len(t) else None
