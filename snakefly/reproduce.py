@@ -367,7 +367,7 @@ def resolve_shipped(config: ReproduceConfig, entries: Sequence[ModelEntry]) -> N
             e.bundle = path
             e.facts = {"source": "shipped", **bundle_facts(path, e.name)}
         else:
-            e.status, e.note = "missing", f"no shipped actor {path}"
+            e.status, e.note = "missing", f"no shipped actor {_display_path(str(path))}"
             e.facts = {"source": "shipped", "bundle": str(path)}
 
 

@@ -174,6 +174,15 @@ def test_unsigned_and_wrongly_signed_arm_commands_are_never_acted_on(tmp_path: P
     assert 1 <= len(lines) <= math.ceil(elapsed_s) + 1, (len(lines), elapsed_s)
 
 
+def _arm_and_disarm_signed(c: WireClient, address: tuple[str, int]) -> bytes:
+    """Arm and disarm with signed commands, both ACCEPTED; the arm frame as sent (for replaying it)."""
+    capture = _send_signed(c, _arm_msg(True), address)
+    assert _ack(c, ARM) == M.MAV_RESULT_ACCEPTED
+    _send_signed(c, _arm_msg(False), address)
+    assert _ack(c, ARM) == M.MAV_RESULT_ACCEPTED
+    return capture
+
+
 def test_replayed_signed_arm_is_rejected(tmp_path: Path, key_file: Path) -> None:
     remote = free_udp_port()
     with SitlServer(_config(tmp_path, remote, key_file)) as sitl:
@@ -182,10 +191,7 @@ def test_replayed_signed_arm_is_rejected(tmp_path: Path, key_file: Path) -> None
             address = ("127.0.0.1", sitl.offboard_port)
             c.wait_heartbeat(20)
             _wait_armable(c)
-            capture = _send_signed(c, _arm_msg(True), address)
-            assert _ack(c, ARM) == M.MAV_RESULT_ACCEPTED
-            _send_signed(c, _arm_msg(False), address)
-            assert _ack(c, ARM) == M.MAV_RESULT_ACCEPTED
+            capture = _arm_and_disarm_signed(c, address)
             c.wait_for(lambda m: m.get_type() == "HEARTBEAT" and not m.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED,
                        5, "disarmed")
             for _ in range(3):
@@ -207,10 +213,7 @@ def test_signing_timestamps_survive_a_sitl_restart(tmp_path: Path, key_file: Pat
             address = ("127.0.0.1", sitl.offboard_port)
             c.wait_heartbeat(20)
             _wait_armable(c)
-            capture = _send_signed(c, _arm_msg(True), address)
-            assert _ack(c, ARM) == M.MAV_RESULT_ACCEPTED
-            _send_signed(c, _arm_msg(False), address)
-            assert _ack(c, ARM) == M.MAV_RESULT_ACCEPTED
+            capture = _arm_and_disarm_signed(c, address)
         state_file = state_dir / f"{key_file.name}.offboard.timestamp.json"
         assert state_file.is_file()
         # The same key and state folder: a new process would read the same files.
