@@ -1,10 +1,10 @@
 """Bridge timing over a real flight against the SITL: telemetry -> setpoint latency, inference, EKF, CPU.
 
-Run: `python benchmarks/bridge.py [--speed 1|max] [--rate-hz 20] [--route-s 30] [--realtime 10]` (about a minute at
-real time). The SITL runs as its own process (`python -m sim.sitl`, lockstep), the bridge in this one,
-exactly as `snakefly fly` runs them; the actor is the untrained LSTM actor of `policy.export` (made in a
-child process, so this process never imports torch), flown at `--rate-hz` on ts1 until the route time
-runs out (an untrained actor hovers, so the flight is long and safe).
+Run: `python benchmarks/bridge.py [--speed 1|max] [--rate-hz 20] [--route-s 30] [--realtime 10] [--slice-ms 2]
+[--sitl-cpu 1]` (about a minute at real time). The SITL runs as its own process (`python -m sim.sitl`,
+lockstep), the bridge in this one, exactly as `snakefly fly` runs them; the actor is the untrained LSTM
+actor of `policy.export` (made in a child process, so this process never imports torch), flown at
+`--rate-hz` on ts1 until the route time runs out (an untrained actor hovers, so the flight is long and safe).
 
 Prints the machine, then over the route-following phase:
 * latency from reading the telemetry message that triggers a policy step to sending its setpoint
@@ -45,7 +45,7 @@ from bridge.config import FlightConfig
 from bridge.depth_source import RenderedDepthSource
 from bridge.ekf import PositionVelocityEkf, TelemetryFusion
 from bridge.mission_log import MissionLog, read_tlog
-from bridge.realtime import request_realtime, scheduler_name
+from bridge.realtime import DEFAULT_LATENCY_SLICE_S, request_realtime, scheduler_name
 from bridge.runtime import PolicyRuntime, bundle_camera
 from bridge.sequence import MissionFlight
 from policy.bundle import ActorBundle
@@ -107,6 +107,13 @@ def main() -> int:
     parser.add_argument("--realtime", type=int, default=None, metavar="PRIORITY",
                         help="run the bridge under SCHED_FIFO at this priority (1-99; needs CAP_SYS_NICE; "
                              "bridge/realtime.py); the SITL child stays a normal process")
+    parser.add_argument("--slice-ms", type=float, default=1e3 * DEFAULT_LATENCY_SLICE_S,
+                        help="FlightConfig.scheduler_slice_s in ms: the EEVDF slice the flight loop asks for under the "
+                             f"normal scheduler (Linux 6.12+, no privilege; default {1e3 * DEFAULT_LATENCY_SLICE_S:g} "
+                             "ms; 0 = the kernel's default)")
+    parser.add_argument("--sitl-cpu", type=int, default=None, metavar="CPU",
+                        help="pin the SITL to this CPU and the bridge to the others, as if the autopilot were hardware "
+                             "of its own (default: both free to run anywhere)")
     args = parser.parse_args()
     print(f"machine: {describe_machine()}")
     if args.realtime is not None:
@@ -123,17 +130,25 @@ def main() -> int:
     port = cli._free_udp_port()
     log = MissionLog(work)
     flight = MissionFlight(f"udpin:127.0.0.1:{port}", mission, runtime, depth, log,
-                           flight=FlightConfig(policy_rate_hz=args.rate_hz, route_timeout_s=args.route_s))
+                           flight=FlightConfig(policy_rate_hz=args.rate_hz, route_timeout_s=args.route_s,
+                                               scheduler_slice_s=args.slice_ms * 1e-3 if args.slice_ms > 0 else None))
     log.start_policy_log(cli._flight_meta(mission, runtime, flight, "untrained (benchmark)"), runtime.spec.depth_shape)
     flight.open_link()
     gc_events = _GcWatch(flight)
     sitl_args = ["--mission", args.mission, "--speed", args.speed, "--lockstep", "--offboard-port", "0",
                  "--offboard-remote-port", str(port), "--no-gcs", "--log", str(work)]
     sitl = cli.start_sitl_process(sitl_args)
+    if args.sitl_cpu is not None:
+        others = os.sched_getaffinity(0) - {args.sitl_cpu}
+        os.sched_setaffinity(sitl.proc.pid, {args.sitl_cpu})
+        os.sched_setaffinity(0, others)
+        print(f"pinned: SITL to CPU {args.sitl_cpu}, bridge to CPU {', '.join(map(str, sorted(others)))}")
+    print(f"load average before: {', '.join(f'{v:.2f}' for v in os.getloadavg())}")
     cpu0, wall0 = _cpu_s(), time.monotonic()
     try:
         result = flight.run()
     finally:
+        print(f"bridge slice: {flight.scheduler_slice or 'kernel default'}")
         gc_events.close()
         log.close()
         sitl.stop()

@@ -12,6 +12,7 @@ from types import MappingProxyType
 
 from pymavlink.dialects.v20 import common as mavlink2
 
+from bridge.realtime import DEFAULT_LATENCY_SLICE_S
 from sim.signing import SigningSetup
 
 # The messages the bridge needs and the rates it asks for with SET_MESSAGE_INTERVAL. The EKF predicts
@@ -200,9 +201,11 @@ class SafetyConfig:
     """Clamp on the commanded horizontal speed (above the actor's 2 m/s full scale, so it only catches faults)."""
     max_vertical_speed_mps: float = 1.0
     """Clamp on the commanded climb/sink rate (the altitude hold's own limit)."""
-    max_acceleration_mps2: float = 6.0
-    """Rate limit of the commanded velocity: |v_k - v_{k-1}| <= this * dt. Above PX4's MPC_ACC_HOR_MAX
-    (5 m/s^2), which the vehicle applies anyway, so it changes only what the vehicle could not follow."""
+    max_acceleration_mps2: float | None = None
+    """Rate limit of the commanded velocity, |v_k - v_{k-1}| <= this * dt; None (default): none, as in the env
+    the actors trained in, where the vehicle's tilt limit alone bounds the acceleration. The shipped actors
+    reverse their 2 m/s command within one 0.1 s step; 6 m/s^2 changed 62 % of their setpoints and cost 20
+    points of ts1 success in the full pipeline (benchmarks/pipeline_gap.py, docs/results.md)."""
     corridor_half_width_m: float = 6.5
     """Distance from the route segment beyond which the vehicle is out of its corridor -> HOLD. The actors
     train in 15 m wide scenes whose only limit is the vehicle's geofence (the container less 1 m), so a
@@ -237,8 +240,11 @@ class SafetyConfig:
                      "max_acceleration_mps2", "corridor_half_width_m", "max_position_sigma_m",
                      "link_return_timeout_s"):
             value = getattr(self, name)
+            if name == "max_acceleration_mps2" and value is None:
+                continue
             if isinstance(value, bool) or not (isinstance(value, int | float) and 0.0 < value < float("inf")):
-                raise ValueError(f"SafetyConfig.{name} = {value!r}: must be a positive finite number")
+                none = " or None (no rate limit)" if name == "max_acceleration_mps2" else ""
+                raise ValueError(f"SafetyConfig.{name} = {value!r}: must be a positive finite number{none}")
         if isinstance(self.max_consecutive_bad_actions, bool) or not (
                 isinstance(self.max_consecutive_bad_actions, int) and self.max_consecutive_bad_actions >= 1):
             raise ValueError(f"SafetyConfig.max_consecutive_bad_actions = {self.max_consecutive_bad_actions!r}: "
@@ -260,11 +266,10 @@ class FlightConfig:
     takeoff_timeout_s: float = 40.0
     altitude_tolerance_m: float = 0.3
     """Take-off is done when the altitude is within this of the route start's and the vehicle holds."""
-    arrival_margin_m: float = 0.3
-    """The route ends when the estimate is this far inside the goal ball: success is judged on the truth.
-    A known weakness (docs/results.md): the actor flies by the ball's edge, and in 66 of 100 full-pipeline
-    ts1 trials the estimate never entered the smaller ball although the truth entered the goal ball;
-    with 0 the flight ended on the estimate's word while the truth stayed outside in 31 of 100."""
+    arrival_margin_m: float = 0.15
+    """Goal radius less the acceptance radius within which the estimate ends the route (bridge.step.GoalAcceptance).
+    Covers the estimate's error against the truth, on which success is judged: 0.15 m is 2.5 times its 0.06 m
+    horizontal standard deviation in full-pipeline ts1 trials (docs/bridge.md, "Arrival")."""
     goto_start_timeout_s: float = 30.0
     start_tolerance_m: float = 0.4
     """At the start point when within this distance of it ..."""
@@ -282,6 +287,9 @@ class FlightConfig:
     """Vehicle seconds from the LAND command to the disarm."""
     loop_wake_s: float = 0.02
     """Longest local wait for telemetry in one loop turn, so the watchdog runs at least this often."""
+    scheduler_slice_s: float | None = DEFAULT_LATENCY_SLICE_S
+    """EEVDF slice the flight loop's thread asks for under the normal scheduler (bridge.realtime, Linux 6.12+, no
+    privilege): about the p99 of a loop turn's CPU, so a step is not preempted half way; None = kernel default."""
 
     def __post_init__(self) -> None:
         for name in ("connect_timeout_s", "health_timeout_s", "takeoff_timeout_s", "altitude_tolerance_m",
@@ -295,6 +303,13 @@ class FlightConfig:
             if value is not None and (isinstance(value, bool) or not (isinstance(value, int | float)
                                                                       and 0.0 < value < float("inf"))):
                 raise ValueError(f"FlightConfig.{name} = {value!r}: must be a positive finite number or None")
+        if self.scheduler_slice_s is not None and (isinstance(self.scheduler_slice_s, bool) or not (
+                isinstance(self.scheduler_slice_s, int | float) and 0.0001 <= self.scheduler_slice_s <= 0.1)):
+            raise ValueError(f"FlightConfig.scheduler_slice_s = {self.scheduler_slice_s!r}: must be seconds from "
+                             f"0.0001 to 0.1 (the kernel's range), or None for the kernel's default")
+        margin = self.arrival_margin_m
+        if isinstance(margin, bool) or not (isinstance(margin, int | float) and 0.0 <= margin < float("inf")):
+            raise ValueError(f"FlightConfig.arrival_margin_m = {margin!r}: must be a finite number of metres >= 0")
 
 
 DEFAULT_SAFETY_CONFIG = SafetyConfig()

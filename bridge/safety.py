@@ -10,7 +10,7 @@ actor, or it is zero, or there is none.
   which state check tripped last (`StateTrip`), so the sequence can tell a link loss from the rest.
 * `ActionGuard`: rejects NaN / out-of-range actions (each -> zero velocity) and asks for HOLD when they
   persist.
-* `VelocityLimiter`: clamps the commanded speed and rate-limits its change (an acceleration clamp).
+* `VelocityLimiter`: clamps the commanded speed and, if configured, rate-limits its change (off by default).
 * `Corridor`: a geofence around the route segment.
 * `VehicleMonitor`: the vehicle's side: leaving OFFBOARD without being told (its failsafe), a crash
   (STATUSTEXT "Crash ..." or a disarm the bridge did not ask for), and the HEARTBEAT mode.
@@ -151,10 +151,13 @@ class ActionGuard:
 
 
 class VelocityLimiter:
-    """Clamps a commanded NED velocity: horizontal speed, vertical speed, and change per step.
+    """Clamps a commanded NED velocity: horizontal speed, vertical speed, and (if configured) change per step.
 
-    The change is limited to `max_acceleration_mps2 * dt` (vector norm) from the previous command, so
-    the limiter's output, not the actor's raw output, is what the next step starts from.
+    The speed clamps sit above what `policy.action.action_to_setpoint` can command, so they only catch
+    faults. With `max_acceleration_mps2` set, the change is limited to `max_acceleration_mps2 * dt` (vector
+    norm) from the previous command, so the limiter's output, not the actor's raw output, is what the next
+    step starts from; by default there is no such limit, because the env the actors trained in sends every
+    setpoint unchanged and they rely on it (docs/results.md, "Full pipeline, TS1").
     """
 
     def __init__(self, config: SafetyConfig = DEFAULT_SAFETY_CONFIG) -> None:
@@ -177,7 +180,7 @@ class VelocityLimiter:
         if abs(v[2]) > cfg.max_vertical_speed_mps:
             v[2] = math.copysign(cfg.max_vertical_speed_mps, v[2])
             clamped = True
-        if self._previous is not None and dt_s > 0.0:
+        if cfg.max_acceleration_mps2 is not None and self._previous is not None and dt_s > 0.0:
             dv = v - self._previous
             step = float(np.linalg.norm(dv))
             max_step = cfg.max_acceleration_mps2 * dt_s

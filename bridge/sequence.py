@@ -67,6 +67,7 @@ from bridge.link import (
     px4_mode_parts,
 )
 from bridge.mission_log import MissionLog, frame_source
+from bridge.realtime import request_scheduler_slice
 from bridge.runtime import PolicyRuntime
 from bridge.safety import ActionGuard, Corridor, StateTrip, VehicleMonitor, VelocityLimiter, Watchdog
 from bridge.step import PolicyStep, StepSchedule, step_record
@@ -227,11 +228,16 @@ class MissionFlight:
         self._turn_cpu_ns = 0
         self._last_progress_s = -math.inf
         self._holding = False
+        self.scheduler_slice: str | None = None
+        """What `run()` got from its scheduler-slice request (FlightConfig.scheduler_slice_s), None before."""
 
     # ---- the checklist ------------------------------------------------------------------------------
 
     def run(self) -> FlightResult:
         """Fly the mission: connect, health, arm, take off, start, route, hold, land."""
+        if self.flight.scheduler_slice_s is not None:  # this thread runs the loop; children started before keep theirs
+            self.scheduler_slice = request_scheduler_slice(self.flight.scheduler_slice_s)
+            self._event("scheduler", slice=self.scheduler_slice)
         try:
             self.connect()
             self.wait_for_health()
@@ -505,9 +511,12 @@ class MissionFlight:
             self._command_hold()
             self._route_active = False
             self._route_stop = _PhaseEnd("stopped", out.trip)
-        elif out.arrived:
+        elif out.arrival is not None:
             self._route_active = False
-            self._route_stop = _PhaseEnd("arrived", "within the goal radius")
+            distance_m = float(np.linalg.norm(ned_to_mission(out.position_ned_m) - self._goal_m))
+            radius_m = self.policy_step.acceptance.acceptance_radius_m
+            self._route_stop = _PhaseEnd("arrived", f"{out.arrival} ({radius_m:g} m; the estimate "
+                                                    f"{distance_m:.2f} m from the goal)")
         step = self.result.steps
         self.result.latencies_us.append(sent_us - read_us)
         self.result.step_cpu_us.append(cpu_us)

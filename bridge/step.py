@@ -12,7 +12,8 @@ A step at vehicle time t, right after the EKF took the message whose stamp reach
 3. unless tripped: depth rendered at that pose, the observation (policy.observation, as the env builds
    it), the actor, the inference-time check, the action guard (NaN / out of range, persistent ->
    trip), the route corridor;
-4. arrival (the estimate inside the goal ball);
+4. arrival (`GoalAcceptance`: the estimate within the acceptance radius of the goal, or past the goal
+   within it);
 5. the setpoint: zero after a trip, a rejected action or arrival (the limiter restarts from zero),
    else the actor's velocity (`policy.action.action_to_setpoint`) through the `VelocityLimiter`.
 
@@ -39,6 +40,7 @@ from bridge.depth_source import DepthSource
 from bridge.ekf import STATE_NAMES, EkfHealth, EkfState, PositionVelocityEkf, TelemetryFusion
 from bridge.runtime import ActorOutput, PolicyRuntime
 from bridge.safety import ActionGuard, Corridor, VelocityLimiter, Watchdog, WatchdogState
+from sim.errors import UserInputError
 from sim.frames import ned_to_mission
 
 SETPOINT_ACTOR = "actor"
@@ -48,14 +50,68 @@ SETPOINT_ZERO = "zero"
 NO_ATTITUDE_TRIP = "no attitude received yet"
 
 
-def estimate_arrived(position_ned_m: ArrayLike, goal_m: ArrayLike, goal_radius_m: float, flight: FlightConfig) -> bool:
-    """Has the estimated position reached the goal? (The flight loop and its replay decide alike.)
+ARRIVAL_ACCEPTANCE_RADIUS = "within the acceptance radius"
+"""Arrival rule that fired: the estimate is within the acceptance radius of the goal."""
+ARRIVAL_PASSED_GOAL = "passed the goal"
+"""Arrival rule that fired: the estimate's progress along the route leg reached the goal, laterally within the
+acceptance radius, between two steps."""
 
-    Arrival is judged on the estimate but success on the truth: the route ends a little inside the goal
-    ball (`flight.arrival_margin_m`), so that the estimate's error does not end it just outside.
+
+class ArrivalRuleError(UserInputError):
+    """The mission's goal ball is too small for the flight's arrival margin (no acceptance radius is left)."""
+
+
+@dataclass(frozen=True)
+class GoalAcceptance:
+    """When the route ends, judged on the estimate: PX4's acceptance radius, plus "passed the goal".
+
+    Success is judged on the truth (the goal ball of radius `route.goal_radius_m`), the bridge only has its
+    estimate, which is a few centimetres off. So the bridge accepts the goal within an acceptance radius,
+    the goal radius less `FlightConfig.arrival_margin_m` (as a PX4 waypoint within its acceptance radius,
+    NAV_ACC_RAD), and, so that a step period cannot jump over the ball, when the estimate passed the goal
+    between two steps: its progress along the route leg (start -> goal) reached the goal's, and where it did
+    it was within the acceptance radius of the route line. Pure geometry in the mission frame; the flight and
+    its replay call it alike (PolicyStep).
     """
-    distance = float(np.linalg.norm(ned_to_mission(position_ned_m) - np.asarray(goal_m, dtype=np.float64)))
-    return distance <= goal_radius_m - flight.arrival_margin_m
+
+    goal_m: NDArray[np.float64]
+    leg_direction: NDArray[np.float64]
+    """Unit vector along the route leg, start -> goal (mission frame)."""
+    acceptance_radius_m: float
+
+    @classmethod
+    def for_route(cls, start_m: ArrayLike, goal_m: ArrayLike, goal_radius_m: float,
+                  flight: FlightConfig) -> GoalAcceptance:
+        """The rule for a route; ArrivalRuleError when the margin leaves no acceptance radius."""
+        start = np.asarray(start_m, dtype=np.float64)
+        goal = np.asarray(goal_m, dtype=np.float64)
+        radius = float(goal_radius_m) - flight.arrival_margin_m
+        if not radius > 0.0:
+            raise ArrivalRuleError(f"route.goal_radius_m = {goal_radius_m:g} m is not larger than "
+                                   f"FlightConfig.arrival_margin_m = {flight.arrival_margin_m:g} m: no acceptance "
+                                   f"radius is left; give the mission a larger goal radius or the flight a smaller "
+                                   f"margin")
+        leg = goal - start
+        return cls(goal, leg / float(np.linalg.norm(leg)), radius)
+
+    def check(self, position_m: ArrayLike, previous_m: ArrayLike | None = None) -> str | None:
+        """Which rule says the goal is reached at `position_m` (mission frame), else None.
+
+        `previous_m`: the estimate at the previous step (None at the first step of an actor phase); the
+        "passed" rule needs it.
+        """
+        rel = np.asarray(position_m, dtype=np.float64) - self.goal_m
+        r = self.acceptance_radius_m
+        if float(rel @ rel) <= r * r:
+            return ARRIVAL_ACCEPTANCE_RADIUS
+        if previous_m is None:
+            return None
+        prev = np.asarray(previous_m, dtype=np.float64) - self.goal_m
+        s0, s1 = float(prev @ self.leg_direction), float(rel @ self.leg_direction)
+        if not s0 < 0.0 <= s1:  # only a crossing of the goal's plane forwards passes the goal
+            return None
+        crossing = prev + (s0 / (s0 - s1)) * (rel - prev)  # on the goal's plane: its norm is the lateral offset
+        return ARRIVAL_PASSED_GOAL if float(crossing @ crossing) <= r * r else None
 
 
 class StepSchedule:
@@ -100,12 +156,18 @@ class StepResult:
     """Why the action was rejected (zero velocity sent), else None."""
     trip: str | None
     """Why this step stops the vehicle (zero, then HOLD), else None."""
-    arrived: bool
+    arrival: str | None
+    """The arrival rule that ended the route (ARRIVAL_*), else None."""
     kind: str
     """SETPOINT_ACTOR or SETPOINT_ZERO."""
     velocity_ned_mps: NDArray[np.float64]
     clamped: bool
     yaw_ned_rad: float
+
+    @property
+    def arrived(self) -> bool:
+        """Whether this step ended the route at the goal."""
+        return self.arrival is not None
 
     @property
     def position_ned_m(self) -> NDArray[np.float64]:
@@ -144,13 +206,16 @@ class PolicyStep:
         self.flight = flight
         self.period_s = 1.0 / float(policy_rate_hz)
         self.goal_m = runtime.route.goal_m
+        self.acceptance = GoalAcceptance.for_route(runtime.route.start_m, runtime.route.goal_m, goal_radius_m, flight)
         self.yaw_ned_rad = runtime.route_yaw_ned_rad
         self._zero = np.zeros(3)
+        self._previous_m: NDArray[np.float64] | None = None
 
     def start(self, velocity_ned_mps: ArrayLike | None) -> None:
         """The actor phase begins: forget the depth history, start the limiter from this velocity (None: free)."""
         self.runtime.reset()
         self.limiter.reset(velocity_ned_mps)
+        self._previous_m = None  # "passed the goal" looks at steps of this actor phase only
 
     def run(self, fusion: TelemetryFusion, t_s: float, now_local_s: float) -> StepResult:
         """One step at vehicle time t_s (local clock `now_local_s`); nothing is sent or logged here."""
@@ -173,8 +238,10 @@ class PolicyStep:
             trip = trip or self.corridor.check(pos)
         elif trip is None:
             trip = NO_ATTITUDE_TRIP
-        arrived = trip is None and estimate_arrived(pos, self.goal_m, self.goal_radius_m, self.flight)
-        if trip is not None or rejected is not None or arrived or out is None or out.action is None:
+        position_m = ned_to_mission(pos)
+        arrival = None if trip is not None else self.acceptance.check(position_m, self._previous_m)
+        self._previous_m = position_m
+        if trip is not None or rejected is not None or arrival is not None or out is None or out.action is None:
             velocity = self._zero.copy()
             kind, clamped = SETPOINT_ZERO, False
             self.limiter.reset(velocity)
@@ -182,7 +249,7 @@ class PolicyStep:
             setpoint = self.runtime.setpoint(out.action, pos)
             velocity, clamped = self.limiter.limit(setpoint.velocity_ned_mps, self.period_s)
             kind = SETPOINT_ACTOR
-        return StepResult(t_s, now_local_s, state, health, quaternion, obs, out, rejected, trip, arrived, kind,
+        return StepResult(t_s, now_local_s, state, health, quaternion, obs, out, rejected, trip, arrival, kind,
                           velocity, clamped, self.yaw_ned_rad)
 
 
@@ -215,6 +282,7 @@ def step_record(result: StepResult, *, ekf: PositionVelocityEkf, watchdog: Watch
         "setpoint": {"kind": result.kind, "velocity_ned_mps": result.velocity_ned_mps,
                      "yaw_ned_rad": result.yaw_ned_rad, "clamped": result.clamped, "sent_unix_us": sent_us},
         "rejected_action": result.rejected,
+        "arrival": result.arrival,
         "watchdog": WatchdogState(watchdog.state_age_s(result.now_local_s), health.healthy,
                                   None if out is None else out.inference_s, guard.consecutive_rejections,
                                   corridor.deviation_m(state.position_ned_m), result.trip).as_dict(),

@@ -50,6 +50,12 @@ CHECKPOINT_FORMAT = "snakefly-ddpg-checkpoint"
 CHECKPOINT_VERSION = 1
 
 
+NETWORK_SHAPE_FIELDS: tuple[str, ...] = ("stack_k", "depth_height_px", "depth_width_px", "velocity_dim", "target_dim",
+                                         "velocity_scale_mps", "target_scale", "encoder", "lstm_hidden", "head_hidden",
+                                         "shared_encoder", "twin_critics")
+"""DDPGConfig fields that fix the networks' inputs and layers: two runs sharing them can share weights."""
+
+
 @dataclass(frozen=True)
 class DDPGConfig:
     """Every hyperparameter of the agent, with the observation sizes it is built for.
@@ -263,6 +269,8 @@ class DDPGAgent:
         self.env_steps = 0
         """Actions taken through `explore` (the env steps of training)."""
         self.update_steps = 0
+        self.warm_started = False
+        """True once `load_weights` gave the networks a trained start: exploration then never acts at random."""
         """Critic updates done."""
 
     # ---- acting -------------------------------------------------------------------------------------
@@ -274,7 +282,7 @@ class DDPGAgent:
 
     def explore(self, obs: Observation) -> np.ndarray:
         """A training action: uniform random before learning_starts, then actor + decaying noise, clipped."""
-        if self.env_steps < self.cfg.learning_starts:
+        if self.env_steps < self.cfg.learning_starts and not self.warm_started:
             action = self.rng.uniform(-1.0, 1.0, ACTION_DIM)
         else:
             action = np.clip(self.act(obs) + self.noise.sample(self.env_steps), -1.0, 1.0)
@@ -381,6 +389,7 @@ class DDPGAgent:
             "critic_optimizer": self.critic_optimizer.state_dict(),
             "env_steps": self.env_steps,
             "update_steps": self.update_steps,
+            "warm_started": self.warm_started,
             "rng_state": self.rng.bit_generator.state,
             "ou_state": self.noise.ou_state.tolist(),
         }
@@ -388,6 +397,23 @@ class DDPGAgent:
         tmp = path.with_name(path.name + ".tmp")
         torch.save(state, tmp)
         os.replace(tmp, path)  # a crash mid-write leaves the previous checkpoint intact
+
+    def load_weights(self, path: str | Path) -> None:
+        """Start from the networks (online and target) of another run's checkpoint, for fine-tuning.
+
+        Only the weights come over: the optimizers start fresh at this config's learning rates, the counters
+        at zero, and the exploration noise follows this config. The two configs must describe the same
+        networks (inputs and layer sizes); ValueError names the first field that differs.
+        """
+        source = DDPGAgent.load(path)
+        for name in NETWORK_SHAPE_FIELDS:
+            if getattr(source.cfg, name) != getattr(self.cfg, name):
+                raise ValueError(f"checkpoint {path}: its networks have {name} = {getattr(source.cfg, name)!r}, this "
+                                 f"run's {getattr(self.cfg, name)!r}; fine-tune from a run with the same network "
+                                 f"settings")
+        self.online.load_state_dict(source.online.state_dict())
+        self.target.load_state_dict(source.target.state_dict())
+        self.warm_started = True
 
     @classmethod
     def load(cls, path: str | Path) -> DDPGAgent:
@@ -412,6 +438,7 @@ class DDPGAgent:
         agent.critic_optimizer.load_state_dict(state["critic_optimizer"])
         agent.env_steps = int(state["env_steps"])
         agent.update_steps = int(state["update_steps"])
+        agent.warm_started = bool(state.get("warm_started", False))  # absent in checkpoints before fine-tuning
         agent.rng.bit_generator.state = state["rng_state"]
         agent.noise.ou_state = np.asarray(state["ou_state"], dtype=np.float64)
         return agent

@@ -89,7 +89,14 @@ class TrainConfig:
     eval_episodes: int = 10
     """Seeded episodes without noise per mission at each evaluation."""
     eval_missions: tuple[str, ...] = ()
-    """Missions evaluated besides the training mission (comma-separated on the command line, e.g. ts1,ts2,ts3)."""
+    """Missions evaluated besides the training mission (comma-separated on the command line, e.g. ts1,ts2,ts3;
+    "generated": held-out generated scenes, episode i's scene drawn from seed eval_seed + i)."""
+    select_missions: tuple[str, ...] = ()
+    """Evaluation missions whose mean success (then CAC) picks the best checkpoint (e.g. generated, so that the
+    test scenes stay unseen); empty: all evaluated missions."""
+    init_from: str = ""
+    """Checkpoint (.pt) whose networks start this run, to fine-tune them (fresh optimizers, counters and
+    replay buffer; the network settings must match); empty: random initialisation."""
     eval_seed: int = 10_000
     """Evaluation episode i uses env seed eval_seed + i (the same episodes at every evaluation)."""
     checkpoint_every_steps: int = 5_000
@@ -140,6 +147,10 @@ class TrainConfig:
                                  f"log_every_steps = {self.log_every_steps}")
         if not all(isinstance(m, str) and m for m in self.eval_missions):
             raise ValueError(f"TrainConfig.eval_missions = {self.eval_missions!r}: give mission names or paths")
+        unknown = [m for m in self.select_missions if m not in self.eval_missions]
+        if unknown:
+            raise ValueError(f"TrainConfig.select_missions = {self.select_missions!r}: {', '.join(unknown)} not in "
+                             f"eval_missions {self.eval_missions!r}; select on evaluated missions")
         if self.mission == GENERATED_MISSION and not self.eval_missions:
             raise ValueError("TrainConfig.mission = 'generated' needs eval_missions (e.g. --eval-missions "
                              "train,ts1,ts2,ts3): the best actor is chosen on them")
@@ -539,7 +550,19 @@ def train(run_dir: Path, run: RunConfig, resume: bool = False, command: Sequence
         training_mission = load_mission(cfg.mission)  # before anything is written: a bad name leaves no directory
         eval_missions = {training_mission.name: cfg.mission}
     for name in cfg.eval_missions:
-        eval_missions.setdefault(load_mission(name).name, name)  # keyed by the mission's own name
+        # keyed by the mission's own name; held-out generated scenes by that word
+        eval_missions.setdefault(name if name == GENERATED_MISSION else load_mission(name).name, name)
+    select_labels = [label for label, name in eval_missions.items() if name in cfg.select_missions]
+    fine_tuned: DDPGAgent | None = None
+    if cfg.init_from and not resume:  # before anything is written: a checkpoint that does not fit leaves no directory
+        if not Path(cfg.init_from).is_file():
+            raise UserInputError(f"train.init_from = {cfg.init_from!r}: no such checkpoint file; give a run's "
+                                 f"checkpoints/best.pt or latest.pt")
+        fine_tuned = DDPGAgent(ddpg)
+        try:
+            fine_tuned.load_weights(cfg.init_from)
+        except ValueError as exc:
+            raise UserInputError(f"train.init_from: {exc}") from None
     if resume:
         if not paths.checkpoint("latest").is_file() or not paths.state("latest").is_file():
             raise UserInputError(f"run directory {run_dir}: no checkpoints/latest.pt and latest.json to resume from; "
@@ -569,7 +592,7 @@ def train(run_dir: Path, run: RunConfig, resume: bool = False, command: Sequence
                                  f"the run directory was edited")
         state = RunState(**json.loads(paths.state("latest").read_text(encoding="utf-8")))
     else:
-        agent = DDPGAgent(ddpg)
+        agent = fine_tuned if fine_tuned is not None else DDPGAgent(ddpg)
         state = RunState()
     start_step = agent.env_steps
     buffer = ReplayBuffer(ddpg.buffer_size, ddpg.depth_shape, ddpg.velocity_dim, ddpg.target_dim,
@@ -659,7 +682,7 @@ def train(run_dir: Path, run: RunConfig, resume: bool = False, command: Sequence
                     eval_start = time.perf_counter()
                     reports = run_evaluation(agent, eval_envs, cfg)
                     eval_s = time.perf_counter() - eval_start
-                    score = eval_score(reports)
+                    score = eval_score({m: reports[m] for m in select_labels} if select_labels else reports)
                     row["eval_score"] = score[0]
                     for label, report in reports.items():
                         for key in EVAL_FIELDS:

@@ -293,3 +293,35 @@ def test_replay_rejects_a_broken_sequence() -> None:
                    False, False)
     with pytest.raises(ValueError, match="no transition"):
         ReplayBuffer(10, (2, 3, 4), 2, 1).sample(4)
+
+
+def test_load_weights_starts_a_fine_tune_from_another_runs_networks(tmp_path: Path) -> None:
+    source = DDPGAgent(TINY)
+    rng = np.random.default_rng(5)
+    train, _ = toy_batch(TINY, 256, rng)
+    for _ in range(5):
+        source.update(subset(train, rng.integers(0, 256, TINY.batch_size)))
+    path = tmp_path / "source.pt"
+    source.save(path)
+
+    # Other learning rates and noise, same networks: the weights come over, the counters and optimizers do not.
+    tuned = DDPGAgent(replace(TINY, actor_lr=1e-5, critic_lr=2e-5, noise_sigma_start=0.1, learning_starts=50,
+                              seed=8))
+    assert not tuned.warm_started
+    tuned.load_weights(path)
+    assert tuned.warm_started and (tuned.env_steps, tuned.update_steps) == (0, 0)
+    assert tuned.actor_optimizer.param_groups[0]["lr"] == 1e-5
+    for o in (random_observation(TINY, rng) for _ in range(20)):
+        np.testing.assert_array_equal(tuned.act(o), source.act(o))
+    for a, b in zip(source.target.state_dict().values(), tuned.target.state_dict().values(), strict=True):
+        assert torch.equal(a, b)
+    # A warm start explores around its actor from the first step (no uniform-random warm-up) ...
+    obs = random_observation(TINY, rng)
+    steps = np.stack([tuned.explore(obs) for _ in range(30)])
+    assert np.abs(steps - tuned.act(obs)).max() < 0.6  # sigma 0.1 noise, not uniform on [-1, 1]
+    # ... and keeps doing so after a save and load (a resumed fine-tune).
+    tuned.save(tmp_path / "tuned.pt")
+    assert DDPGAgent.load(tmp_path / "tuned.pt").warm_started
+
+    with pytest.raises(ValueError, match=r"lstm_hidden = 16.*32"):
+        DDPGAgent(replace(TINY, lstm_hidden=32)).load_weights(path)

@@ -73,9 +73,11 @@ def test_replay_reproduces_every_setpoint_of_a_fly_flight(forward_flight: Path, 
     assert all(s.recorded_kind == s.replayed_kind for s in replay.steps)
     assert all(s.depth_equal for s in replay.steps)  # the same renderer at the same EKF pose
     assert max(s.position_diff_m for s in replay.steps) <= 1e-9
-    # The setpoints are not trivially equal: the actor accelerates (limited), then flies, then stops at the goal.
+    # The setpoints are not trivially equal: the actor flies its 1.5 m/s from the first step (unchanged by the
+    # bridge, as in the env), then stops at the goal.
     speeds = [float(np.linalg.norm(s.replayed_velocity_ned_mps[:2])) for s in replay.steps]  # horizontal
-    assert speeds[0] < speeds[10] and max(speeds) == pytest.approx(1.5, abs=1e-6) and speeds[-1] == 0.0
+    assert speeds[0] == pytest.approx(1.5, abs=1e-6) and max(speeds) == pytest.approx(1.5, abs=1e-6)
+    assert speeds[-1] == 0.0
     report = write_log_report(replay, workdir / "report_forward")
     assert report.metrics is not None and report.metrics.success
     flown = json.loads((forward_flight / "summary.json").read_text())
@@ -271,11 +273,11 @@ def test_tlog_written_by_pymavlink_replays_with_tlog(workdir: Path, open_mission
     duration_s = replay.segment_s[1] - replay.segment_s[0]
     assert 2.0 < duration_s < 6.0, duration_s
     # 10 Hz over the OFFBOARD segment; the forward actor would have asked for 1.5 m/s along the route
-    # (north), rate-limited from the hover; the script flew 1 m/s north.
+    # (north) from its first step on (the bridge sends the actor's setpoints unchanged, as the env does);
+    # the script flew 1 m/s north.
     assert abs(len(replay.would_be) - 10 * duration_s) <= 2
     commands = np.array([s.command_ned_mps for s in replay.would_be])
-    assert commands[-1, 0] == pytest.approx(1.5, abs=1e-6) and np.all(commands[:, 0] >= 0.0)
-    assert commands[0, 0] < commands[-1, 0]
+    assert commands[:, 0] == pytest.approx(np.full(len(commands), 1.5), abs=1e-6)
     out = workdir / "pymavlink_replay"
     code, stdout, err = run_cli("replay", "--tlog", str(tlog), "--mission", str(open_mission), "--policy",
                                 str(forward_bundle), "-o", str(out))

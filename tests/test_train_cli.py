@@ -146,6 +146,24 @@ def test_wall_time_budget_ends_the_run_normally(smoke_run: Path, tmp_path: Path,
     assert (run_dir / "actor.snakefly").is_file()
 
 
+def test_fine_tune_from_a_checkpoint_selecting_on_held_out_generated_scenes(smoke_run: Path,
+                                                                           tmp_path: Path) -> None:
+    run_dir = tmp_path / "fine_tune"
+    options = list(SMOKE_OPTIONS)
+    options[options.index("--steps") + 1] = "200"
+    options[options.index("--eval-every-steps") + 1] = "100"
+    assert snakefly("train", "--mission", "generated", "--out", run_dir, *options, "--init-from",
+                    smoke_run / "checkpoints" / "latest.pt", "--actor-lr", "1e-5", "--eval-missions",
+                    "generated,ts1", "--select-missions", "generated") == 0
+    rows = _rows(run_dir)
+    assert rows[0]["eval_generated_success_rate"] != "" and rows[0]["eval_ts1_success_rate"] != ""
+    best = json.loads((run_dir / "checkpoints" / "best.json").read_text())
+    assert set(best["reports"]) == {"generated", "ts1"}
+    # The best checkpoint is chosen on the generated scenes alone: its score is theirs, not the mean with ts1.
+    assert best["score"] == [best["reports"]["generated"]["success_rate"], best["reports"]["generated"]["cac_percent"]]
+    assert DDPGAgent.load(run_dir / "checkpoints" / "latest.pt").warm_started
+
+
 def _error(capsys: pytest.CaptureFixture[str], *argv: str) -> str:
     capsys.readouterr()
     assert snakefly(*argv) == 2
@@ -178,6 +196,13 @@ def test_bad_inputs_exit_2_with_a_clear_message(tmp_path: Path, smoke_run: Path,
     assert "train.steps" in _error(capsys, "train", "--config", bad_value, "--out", out)
     err = _error(capsys, "train", "--config", tmp_path / "none.yaml", "--out", out)
     assert "none.yaml" in err and "cannot read" in err
+    err = _error(capsys, "train", "--out", out, "--eval-missions", "ts1", "--select-missions", "ts2")
+    assert "select_missions" in err and "ts2" in err
+    err = _error(capsys, "train", "--out", out, "--init-from", tmp_path / "nothing.pt")
+    assert "init_from" in err and "nothing.pt" in err
+    err = _error(capsys, "train", "--out", out, "--init-from", smoke_run / "checkpoints" / "latest.pt",
+                 "--lstm-hidden", "64")
+    assert "lstm_hidden" in err and "same network settings" in err
     assert not out.exists()  # nothing was created by a refused command
 
     # This test drives policy/cli.py's parser alone; the full pipeline is routed by `snakefly evaluate`.
