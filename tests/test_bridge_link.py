@@ -240,7 +240,9 @@ def test_discovers_the_sitl_sets_rates_and_syncs_time(sitl_link) -> None:
     assert link.timesync.synced and link.timesync.samples >= 3
     assert link.timesync.last_rtt_s is not None and link.timesync.last_rtt_s < TEST_LINK_CONFIG.timesync_max_rtt_s
     lag_s = link.vehicle_time_now_s() - link.status.latest_vehicle_time_s
-    assert -0.02 < lag_s < 0.1, lag_s
+    # Within 0.1 s either way: a real-time SITL that stalled on a loaded machine catches up in a burst, so
+    # its clock runs ahead of the wall clock for a moment (-35 ms seen); a wrong sync is off by seconds.
+    assert -0.1 < lag_s < 0.1, (lag_s, link.timesync.last_rtt_s)
     assert link.connected and not link.link_lost
     assert link.time_since_heartbeat_s() < 1.5
     # The SITL saw our heartbeat as a client (it learnt our address from it and sends to us).
