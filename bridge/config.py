@@ -266,10 +266,14 @@ class FlightConfig:
     takeoff_timeout_s: float = 40.0
     altitude_tolerance_m: float = 0.3
     """Take-off is done when the altitude is within this of the route start's and the vehicle holds."""
-    arrival_margin_m: float = 0.15
+    arrival_margin_m: float = 0.3
     """Goal radius less the acceptance radius within which the estimate ends the route (bridge.step.GoalAcceptance).
-    Covers the estimate's error against the truth, on which success is judged: 0.15 m is 2.5 times its 0.06 m
-    horizontal standard deviation in full-pipeline ts1 trials (docs/bridge.md, "Arrival")."""
+    Covers the estimate's error against the truth, on which success is judged: 0.3 m is 5 times its 0.06 m
+    horizontal standard deviation in full-pipeline ts1 trials (0.15 m left 3 of 100 just outside); the capture
+    setpoint carries the vehicle from the ball's edge to it (docs/bridge.md, "Arrival")."""
+    capture_speed_mps: float = 0.5
+    """Speed of the final approach, straight at the goal, once the estimate is inside the goal ball but not yet
+    within the acceptance radius (the actors stop at the ball's edge, where their training episodes ended)."""
     goto_start_timeout_s: float = 30.0
     start_tolerance_m: float = 0.4
     """At the start point when within this distance of it ..."""
@@ -294,7 +298,7 @@ class FlightConfig:
     def __post_init__(self) -> None:
         for name in ("connect_timeout_s", "health_timeout_s", "takeoff_timeout_s", "altitude_tolerance_m",
                      "goto_start_timeout_s", "start_tolerance_m", "start_max_speed_mps", "setpoint_rate_hz",
-                     "hold_settle_s", "land_timeout_s", "loop_wake_s"):
+                     "hold_settle_s", "land_timeout_s", "loop_wake_s", "capture_speed_mps"):
             value = getattr(self, name)
             if isinstance(value, bool) or not (isinstance(value, int | float) and 0.0 < value < float("inf")):
                 raise ValueError(f"FlightConfig.{name} = {value!r}: must be a positive finite number")

@@ -41,12 +41,14 @@ from bridge.ekf import STATE_NAMES, EkfHealth, EkfState, PositionVelocityEkf, Te
 from bridge.runtime import ActorOutput, PolicyRuntime
 from bridge.safety import ActionGuard, Corridor, VelocityLimiter, Watchdog, WatchdogState
 from sim.errors import UserInputError
-from sim.frames import ned_to_mission
+from sim.frames import mission_to_ned, ned_to_mission
 
 SETPOINT_ACTOR = "actor"
 """Setpoint kind: the actor's velocity through the limiter."""
 SETPOINT_ZERO = "zero"
 """Setpoint kind: zero velocity (a trip, a rejected action, arrival)."""
+SETPOINT_CAPTURE = "capture"
+"""Setpoint kind: straight at the goal, the estimate inside the goal ball but not yet within the acceptance radius."""
 NO_ATTITUDE_TRIP = "no attitude received yet"
 
 
@@ -93,6 +95,11 @@ class GoalAcceptance:
                                    f"margin")
         leg = goal - start
         return cls(goal, leg / float(np.linalg.norm(leg)), radius)
+
+    def in_goal_ball(self, position_m: ArrayLike, goal_radius_m: float) -> bool:
+        """The estimate is inside the goal ball itself (not only the acceptance radius)."""
+        rel = np.asarray(position_m, dtype=np.float64) - self.goal_m
+        return float(rel @ rel) <= goal_radius_m * goal_radius_m
 
     def check(self, position_m: ArrayLike, previous_m: ArrayLike | None = None) -> str | None:
         """Which rule says the goal is reached at `position_m` (mission frame), else None.
@@ -159,7 +166,7 @@ class StepResult:
     arrival: str | None
     """The arrival rule that ended the route (ARRIVAL_*), else None."""
     kind: str
-    """SETPOINT_ACTOR or SETPOINT_ZERO."""
+    """SETPOINT_ACTOR, SETPOINT_CAPTURE or SETPOINT_ZERO."""
     velocity_ned_mps: NDArray[np.float64]
     clamped: bool
     yaw_ned_rad: float
@@ -247,8 +254,21 @@ class PolicyStep:
             self.limiter.reset(velocity)
         else:
             setpoint = self.runtime.setpoint(out.action, pos)
-            velocity, clamped = self.limiter.limit(setpoint.velocity_ned_mps, self.period_s)
             kind = SETPOINT_ACTOR
+            if self.acceptance.in_goal_ball(position_m, self.goal_radius_m):
+                # The actors learned to stop at the ball's edge (env episodes end there, on the truth), so the
+                # estimate may never reach the acceptance radius: the last few centimetres go straight at the goal.
+                setpoint = self.runtime.setpoint(np.zeros(2), pos)  # altitude hold and yaw as the actor's
+                toward = mission_to_ned(self.goal_m - position_m)
+                toward[2] = 0.0
+                distance = float(np.linalg.norm(toward))
+                speed = min(self.flight.capture_speed_mps, distance / self.period_s)
+                horizontal = toward * (speed / distance) if distance > 0.0 else toward
+                setpoint_velocity = np.array([horizontal[0], horizontal[1], setpoint.velocity_ned_mps[2]])
+                velocity, clamped = self.limiter.limit(setpoint_velocity, self.period_s)
+                kind = SETPOINT_CAPTURE
+            else:
+                velocity, clamped = self.limiter.limit(setpoint.velocity_ned_mps, self.period_s)
         return StepResult(t_s, now_local_s, state, health, quaternion, obs, out, rejected, trip, arrival, kind,
                           velocity, clamped, self.yaw_ned_rad)
 

@@ -153,6 +153,28 @@ def test_policy_log_has_every_step(success_flight: tuple[int, dict, Path]) -> No
         assert s["setpoint"]["velocity_ned_mps"] == pytest.approx(expected.velocity_ned_mps.tolist(), abs=1e-9)
 
 
+def test_capture_steps_head_straight_at_the_goal(success_flight: tuple[int, dict, Path]) -> None:
+    """Inside the goal ball but outside the acceptance radius the setpoint goes straight at the goal, slowly."""
+    from bridge.config import FlightConfig
+    from sim.frames import mission_to_ned
+
+    _, _, log_dir = success_flight
+    plog = read_policy_log(log_dir)
+    route = plog.meta["mission"]["route"]
+    goal_ned = mission_to_ned(route["goal"])
+    flight = FlightConfig()
+    capture = [s for s in plog.steps if s["setpoint"]["kind"] == "capture"]
+    for s in capture:
+        rel = goal_ned - np.asarray(s["ekf"]["position_ned_m"])
+        distance = float(np.linalg.norm(rel))
+        assert route["goal_radius_m"] - flight.arrival_margin_m < distance <= route["goal_radius_m"]
+        v = np.asarray(s["setpoint"]["velocity_ned_mps"][:2])
+        assert float(np.linalg.norm(v)) <= flight.capture_speed_mps + 1e-9
+        assert float(v @ rel[:2]) / (float(np.linalg.norm(v)) * float(np.linalg.norm(rel[:2]))) > 0.999
+    # The route ends on arrival, never on a capture step.
+    assert plog.steps[-1]["arrival"] is not None and plog.steps[-1]["setpoint"]["kind"] == "zero"
+
+
 def test_tlog_reads_with_mavlogdump(success_flight: tuple[int, dict, Path]) -> None:
     _, summary, _ = success_flight
     tlog = summary["tlog"]
