@@ -12,7 +12,7 @@ from types import MappingProxyType
 
 from pymavlink.dialects.v20 import common as mavlink2
 
-from bridge.realtime import DEFAULT_LATENCY_SLICE_S
+from bridge.realtime import DEFAULT_LATENCY_SLICE_S, SLICE_RANGE_S
 from sim.signing import SigningSetup
 
 # The messages the bridge needs and the rates it asks for with SET_MESSAGE_INTERVAL. The EKF predicts
@@ -307,10 +307,11 @@ class FlightConfig:
             if value is not None and (isinstance(value, bool) or not (isinstance(value, int | float)
                                                                       and 0.0 < value < float("inf"))):
                 raise ValueError(f"FlightConfig.{name} = {value!r}: must be a positive finite number or None")
+        low, high = SLICE_RANGE_S
         if self.scheduler_slice_s is not None and (isinstance(self.scheduler_slice_s, bool) or not (
-                isinstance(self.scheduler_slice_s, int | float) and 0.0001 <= self.scheduler_slice_s <= 0.1)):
+                isinstance(self.scheduler_slice_s, int | float) and low <= self.scheduler_slice_s <= high)):
             raise ValueError(f"FlightConfig.scheduler_slice_s = {self.scheduler_slice_s!r}: must be seconds from "
-                             f"0.0001 to 0.1 (the kernel's range), or None for the kernel's default")
+                             f"{low:g} to {high:g} (the kernel's range), or None for the kernel's default")
         margin = self.arrival_margin_m
         if isinstance(margin, bool) or not (isinstance(margin, int | float) and 0.0 <= margin < float("inf")):
             raise ValueError(f"FlightConfig.arrival_margin_m = {margin!r}: must be a finite number of metres >= 0")

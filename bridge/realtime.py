@@ -65,7 +65,7 @@ DEFAULT_LATENCY_SLICE_S = 0.002
 p99 of one loop turn's CPU time in flight (1.6-1.9 ms, benchmarks/bridge.py), as the kernel asks of a
 latency-sensitive task ("its periodic runtime at a high confidence interval"); shorter slices let other tasks
 preempt the step half way (measured)."""
-_SLICE_RANGE_S = (0.0001, 0.1)
+SLICE_RANGE_S = (0.0001, 0.1)
 """The kernel clamps a requested fair-task slice to 0.1-100 ms."""
 _SYS_SCHED_SETATTR = {"x86_64": 314, "aarch64": 274, "armv7l": 380, "armv6l": 380}
 """sched_setattr's system call number by machine (Python has no wrapper for it)."""
@@ -107,7 +107,7 @@ def request_scheduler_slice(slice_s: float = DEFAULT_LATENCY_SLICE_S) -> str:
     would inherit it). Raises ValueError for a slice outside 0.1-100 ms; a kernel without per-task slices
     or a real-time scheduler is not an error: the line says so.
     """
-    low, high = _SLICE_RANGE_S
+    low, high = SLICE_RANGE_S
     if isinstance(slice_s, bool) or not isinstance(slice_s, int | float) or not low <= slice_s <= high:
         raise ValueError(f"scheduler slice {slice_s!r} s: give a number of seconds from {low:g} to {high:g}")
     if scheduler_name() != "normal":

@@ -14,8 +14,9 @@ A step at vehicle time t, right after the EKF took the message whose stamp reach
    trip), the route corridor;
 4. arrival (`GoalAcceptance`: the estimate within the acceptance radius of the goal, or past the goal
    within it);
-5. the setpoint: zero after a trip, a rejected action or arrival (the limiter restarts from zero),
-   else the actor's velocity (`policy.action.action_to_setpoint`) through the `VelocityLimiter`.
+5. the setpoint: zero after a trip, a rejected action or arrival (the limiter restarts from zero);
+   inside the goal ball short of the acceptance radius, straight at the goal (capture); else the actor's
+   velocity (`policy.action.action_to_setpoint`); both through the `VelocityLimiter`.
 
 What the caller does with the result -- send it, command HOLD, log it -- is the caller's: the flight
 sends first and logs after (`step_record`), so logging never adds to the setpoint's latency.
@@ -80,6 +81,8 @@ class GoalAcceptance:
     leg_direction: NDArray[np.float64]
     """Unit vector along the route leg, start -> goal (mission frame)."""
     acceptance_radius_m: float
+    goal_radius_m: float
+    """The route's goal ball, on which success is judged (the capture zone lies between it and the acceptance)."""
 
     @classmethod
     def for_route(cls, start_m: ArrayLike, goal_m: ArrayLike, goal_radius_m: float,
@@ -94,12 +97,23 @@ class GoalAcceptance:
                                    f"radius is left; give the mission a larger goal radius or the flight a smaller "
                                    f"margin")
         leg = goal - start
-        return cls(goal, leg / float(np.linalg.norm(leg)), radius)
+        return cls(goal, leg / float(np.linalg.norm(leg)), radius, float(goal_radius_m))
 
-    def in_goal_ball(self, position_m: ArrayLike, goal_radius_m: float) -> bool:
-        """The estimate is inside the goal ball itself (not only the acceptance radius)."""
-        rel = np.asarray(position_m, dtype=np.float64) - self.goal_m
-        return float(rel @ rel) <= goal_radius_m * goal_radius_m
+    def capture_velocity_mps(self, position_m: ArrayLike, speed_mps: float,
+                              period_s: float) -> NDArray[np.float64] | None:
+        """Horizontal velocity (mission frame) straight at the goal, if the estimate is inside the goal ball.
+
+        The actors learned to stop at the ball's edge (env episodes end there, on the truth), so the
+        estimate may never reach the acceptance radius: the last few centimetres go straight at the goal, at
+        `speed_mps` and no faster than reaches it in one step. None outside the ball.
+        """
+        rel = self.goal_m - np.asarray(position_m, dtype=np.float64)
+        if float(rel @ rel) > self.goal_radius_m * self.goal_radius_m:
+            return None
+        rel[2] = 0.0
+        distance = float(np.linalg.norm(rel))
+        speed = min(speed_mps, distance / period_s)
+        return rel * (speed / distance) if distance > 0.0 else rel
 
     def check(self, position_m: ArrayLike, previous_m: ArrayLike | None = None) -> str | None:
         """Which rule says the goal is reached at `position_m` (mission frame), else None.
@@ -253,22 +267,15 @@ class PolicyStep:
             kind, clamped = SETPOINT_ZERO, False
             self.limiter.reset(velocity)
         else:
-            setpoint = self.runtime.setpoint(out.action, pos)
-            kind = SETPOINT_ACTOR
-            if self.acceptance.in_goal_ball(position_m, self.goal_radius_m):
-                # The actors learned to stop at the ball's edge (env episodes end there, on the truth), so the
-                # estimate may never reach the acceptance radius: the last few centimetres go straight at the goal.
-                setpoint = self.runtime.setpoint(np.zeros(2), pos)  # altitude hold and yaw as the actor's
-                toward = mission_to_ned(self.goal_m - position_m)
-                toward[2] = 0.0
-                distance = float(np.linalg.norm(toward))
-                speed = min(self.flight.capture_speed_mps, distance / self.period_s)
-                horizontal = toward * (speed / distance) if distance > 0.0 else toward
-                setpoint_velocity = np.array([horizontal[0], horizontal[1], setpoint.velocity_ned_mps[2]])
-                velocity, clamped = self.limiter.limit(setpoint_velocity, self.period_s)
+            capture_mps = self.acceptance.capture_velocity_mps(position_m, self.flight.capture_speed_mps, self.period_s)
+            if capture_mps is None:
+                commanded = self.runtime.setpoint(out.action, pos).velocity_ned_mps
+                kind = SETPOINT_ACTOR
+            else:  # altitude hold and yaw as the actor's setpoint has them, the horizontal straight at the goal
+                commanded = self.runtime.setpoint(np.zeros(2), pos).velocity_ned_mps.copy()
+                commanded[:2] = mission_to_ned(capture_mps)[:2]
                 kind = SETPOINT_CAPTURE
-            else:
-                velocity, clamped = self.limiter.limit(setpoint.velocity_ned_mps, self.period_s)
+            velocity, clamped = self.limiter.limit(commanded, self.period_s)
         return StepResult(t_s, now_local_s, state, health, quaternion, obs, out, rejected, trip, arrival, kind,
                           velocity, clamped, self.yaw_ned_rad)
 

@@ -269,9 +269,9 @@ class DDPGAgent:
         self.env_steps = 0
         """Actions taken through `explore` (the env steps of training)."""
         self.update_steps = 0
+        """Critic updates done."""
         self.warm_started = False
         """True once `load_weights` gave the networks a trained start: exploration then never acts at random."""
-        """Critic updates done."""
 
     # ---- acting -------------------------------------------------------------------------------------
 

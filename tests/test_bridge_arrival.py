@@ -101,3 +101,13 @@ def test_zero_margin_is_the_goal_ball_itself() -> None:
     rule = GoalAcceptance.for_route(START, GOAL, 1.0, FlightConfig(arrival_margin_m=0.0))
     assert rule.check(at(-1.0, 0.0)) == ARRIVAL_ACCEPTANCE_RADIUS
     assert rule.check(at(-1.001, 0.0)) is None
+
+
+def test_capture_goes_straight_at_the_goal_inside_the_ball_only() -> None:
+    rule = GoalAcceptance.for_route(START, GOAL, 1.0, FlightConfig())
+    assert rule.capture_velocity_mps(at(-1.01, 0.0), 0.5, 0.1) is None  # outside the goal ball: the actor flies
+    v = rule.capture_velocity_mps(at(-0.6, -0.6, 0.2), 0.5, 0.1)  # 0.87 m off, outside the 0.7 m acceptance
+    assert v is not None and rule.check(at(-0.6, -0.6, 0.2)) is None
+    np.testing.assert_allclose(v, [0.5 / math.sqrt(2), 0.5 / math.sqrt(2), 0.0])  # horizontal, at the goal
+    near = rule.capture_velocity_mps(at(0.0, 0.02, 0.9), 0.5, 0.1)  # right above it: no faster than one step
+    assert near is not None and np.allclose(near, [0.0, -0.2, 0.0])
