@@ -82,8 +82,9 @@ class SceneGenConfig:
     """Least gap between two obstacles' bounding circles: they never overlap (the flyability check does the rest)."""
     end_clearance_m: float = 2.0
     """Least gap between an obstacle's bounding circle and the route start or goal (room to react)."""
-    door_gap_m: float = 2.5
-    """Least x gap between a door panel and another obstacle's bounding circle: room to move to the opening."""
+    door_gap_m: float = 1.5
+    """Least x gap between a door panel and another obstacle's bounding circle (ts3: 2.05 m before its door, so
+    2.5 m, the value until session 4, never drew a layout that tight); the flyability check keeps it passable."""
     door_thickness_m: float = 0.3
     """Door panel thickness (ts3: 0.3 m)."""
     door_opening_size_range_m: tuple[float, float] = (2.8, 4.0)

@@ -200,3 +200,24 @@ def test_generator_with_an_explicit_mission_is_refused() -> None:
     with pytest.raises(ValueError, match="SceneGenConfig"):
         EnvConfig(scene_generator={"length_range_m": (16.0, 20.0)})  # type: ignore[arg-type]
     assert EnvConfig().generator is None
+
+
+def test_obstacles_stand_as_close_to_a_door_as_in_ts3(scenes: list[Mission]) -> None:
+    # ts3's cylinder stands 2.05 m before its door panel; a generator that never draws a layout that tight
+    # never trains the turn towards an off-route opening right after a detour (the door_gap_m of session 3).
+    gaps = []
+    for mission in scenes:
+        doors = [o for o in mission.obstacles if o.shape == "door"]
+        others = [o for o in mission.obstacles if o.shape != "door"]
+        if not doors or not others:
+            continue
+        rest = Scene.from_mission(mission.model_copy(update={"obstacles": others}))
+        half_room = mission.container.width_m / 2 - 3.0  # the side walls are surfaces too: keep 3 m from them
+        ys = np.linspace(-half_room, half_room, 301)
+        for door in doors:
+            for face_x in (door.center[0] - door.thickness_m / 2, door.center[0] + door.thickness_m / 2):
+                panel = np.column_stack([np.full_like(ys, face_x), ys, np.full_like(ys, mission.route.start[2])])
+                gaps.append(float(rest.distances(panel).min()))
+    assert len(gaps) >= 10
+    assert min(gaps) >= CONFIG.door_gap_m - 1e-6  # bounding circles keep at least the configured gap
+    assert sum(g < 2.05 for g in gaps) >= 3
