@@ -1,0 +1,107 @@
+"""Where an actor collides: for each collided env trial, the collision point and the obstacle it touched.
+
+    python benchmarks/collision_sites.py --policy w_smooth --mission ts3 --trials 30
+    python benchmarks/collision_sites.py --policy runs/NAME/actor.snakefly --mission ts1 --trials 100 --json
+
+A trial's collision point is the last true position of its trajectory (the env ends an episode at the
+first contact); the obstacle touched is the one nearest that point (each obstacle's exact distance on its
+own, sim.geometry), with the side it was passed on (y of the point against y of the obstacle's centre,
+mission frame). Seeds are the `snakefly evaluate` seeds (trial i: seed S + i), so a site found here is
+the one behind that command's `collided` count. A diagnostic, not a benchmark: it prints no timing.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections import Counter
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from policy.bundle import ActorBundle
+from policy.evaluate import evaluation_env, run_trial
+from policy.shipped import resolve_actor
+from sim.geometry import Scene
+
+
+@dataclass(frozen=True)
+class CollisionSite:
+    """One collided trial: where (mission frame, metres) and against which obstacle (index in the file)."""
+
+    seed: int
+    point_m: tuple[float, float, float]
+    obstacle_index: int
+    """-1: the container's wall."""
+    obstacle_shape: str
+    distance_m: float
+    """The point's distance to that obstacle's surface: about the vehicle's collision radius."""
+    side: str
+    """"+y" or "-y": the side of the obstacle's centre the vehicle was on ("" for a wall)."""
+
+
+def _rounded(point: np.ndarray) -> tuple[float, float, float]:
+    x, y, z = (round(float(v), 3) for v in point)
+    return x, y, z
+
+
+def collision_sites(policy: str, mission: str, trials: int, seed: int = 0) -> tuple[list[CollisionSite], Counter]:
+    """Fly `trials` seeded env trials; the sites of the collided ones and the count of every outcome."""
+    bundle = ActorBundle.load(resolve_actor(policy))
+    env = evaluation_env(bundle, mission)
+    obstacles = env.mission.obstacles
+    # Scene always holds the container's walls: a scene of one obstacle measures min(obstacle, walls), so
+    # the walls alone are measured too and win only where they are nearer than every obstacle.
+    walls = Scene.from_mission(env.mission.model_copy(update={"obstacles": []}))
+    singles = [Scene.from_mission(env.mission.model_copy(update={"obstacles": [o]})) for o in obstacles]
+    sites: list[CollisionSite] = []
+    outcomes: Counter = Counter()
+    for i in range(trials):
+        result = run_trial(bundle, env, seed + i, mission)
+        outcomes[result.outcome] += 1
+        if result.outcome != "collided":
+            continue
+        point = result.trajectory.position_m[-1]
+        wall_m = float(walls.distances(point[None, :])[0])
+        distances = [float(s.distances(point[None, :])[0]) for s in singles]
+        k = int(np.argmin(distances)) if distances else -1
+        if k < 0 or wall_m < distances[k] - 1e-9:
+            site = CollisionSite(seed + i, _rounded(point), -1, "container wall", round(wall_m, 3), "")
+        else:
+            side = "+y" if point[1] >= float(obstacles[k].center[1]) else "-y"
+            site = CollisionSite(seed + i, _rounded(point), k, obstacles[k].shape, round(distances[k], 3), side)
+        sites.append(site)
+    return sites, outcomes
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--policy", default="w_smooth", help="a shipped actor's name or a bundle file")
+    parser.add_argument("--mission", default="ts3", help="a bundled mission name or a mission YAML path")
+    parser.add_argument("--trials", type=int, default=30, help="seeded trials (seeds S, S + 1, ...)")
+    parser.add_argument("--seed", type=int, default=0, help="seed S of the first trial")
+    parser.add_argument("--json", action="store_true", help="print one JSON object instead of lines")
+    args = parser.parse_args(argv)
+    sites, outcomes = collision_sites(args.policy, args.mission, args.trials, args.seed)
+    by_obstacle = Counter(f"{s.obstacle_index} {s.obstacle_shape} {s.side}" for s in sites)
+    if args.json:
+        print(json.dumps({"policy": args.policy, "mission": args.mission, "trials": args.trials,
+                          "outcomes": dict(outcomes), "by_obstacle": dict(by_obstacle),
+                          "sites": [asdict(s) for s in sites]}, indent=2))
+        return 0
+    print(f"{args.policy} on {args.mission}, {args.trials} trials from seed {args.seed}: {dict(outcomes)}")
+    for s in sites:
+        x, y, z = s.point_m
+        print(f"  seed {s.seed}: ({x:.2f}, {y:.2f}, {z:.2f}) m, obstacle {s.obstacle_index} ({s.obstacle_shape}), "
+              f"{s.side or 'no'} side, {s.distance_m:.2f} m from its surface")
+    for key, n in by_obstacle.most_common():
+        print(f"obstacle {key} side: {n} collision(s)")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
