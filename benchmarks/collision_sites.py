@@ -4,10 +4,10 @@
     python benchmarks/collision_sites.py --policy runs/NAME/actor.snakefly --mission ts1 --trials 100 --json
 
 A trial's collision point is the last true position of its trajectory (the env ends an episode at the
-first contact); the obstacle touched is the one nearest that point (each obstacle's exact distance on its
-own, sim.geometry), with the side it was passed on (y of the point against y of the obstacle's centre,
-mission frame). Seeds are the `snakefly evaluate` seeds (trial i: seed S + i), so a site found here is
-the one behind that command's `collided` count. A diagnostic, not a benchmark: it prints no timing.
+first contact); the obstacle touched is the one nearest that point (`Scene.distance_and_obstacle`, exact),
+with the side it was passed on (y of the point against y of the obstacle's centre, mission frame). Seeds
+are the `snakefly evaluate` seeds (trial i: seed S + i), so a site found here is the one behind that
+command's `collided` count. A diagnostic, not a benchmark: it prints no timing.
 """
 
 from __future__ import annotations
@@ -26,7 +26,6 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from policy.bundle import ActorBundle
 from policy.evaluate import evaluation_env, run_trial
 from policy.shipped import resolve_actor
-from sim.geometry import Scene
 
 
 @dataclass(frozen=True)
@@ -54,10 +53,6 @@ def collision_sites(policy: str, mission: str, trials: int, seed: int = 0) -> tu
     bundle = ActorBundle.load(resolve_actor(policy))
     env = evaluation_env(bundle, mission)
     obstacles = env.mission.obstacles
-    # Scene always holds the container's walls: a scene of one obstacle measures min(obstacle, walls), so
-    # the walls alone are measured too and win only where they are nearer than every obstacle.
-    walls = Scene.from_mission(env.mission.model_copy(update={"obstacles": []}))
-    singles = [Scene.from_mission(env.mission.model_copy(update={"obstacles": [o]})) for o in obstacles]
     sites: list[CollisionSite] = []
     outcomes: Counter = Counter()
     for i in range(trials):
@@ -66,14 +61,12 @@ def collision_sites(policy: str, mission: str, trials: int, seed: int = 0) -> tu
         if result.outcome != "collided":
             continue
         point = result.trajectory.position_m[-1]
-        wall_m = float(walls.distances(point[None, :])[0])
-        distances = [float(s.distances(point[None, :])[0]) for s in singles]
-        k = int(np.argmin(distances)) if distances else -1
-        if k < 0 or wall_m < distances[k] - 1e-9:
-            site = CollisionSite(seed + i, _rounded(point), -1, "container wall", round(wall_m, 3), "")
+        distance_m, k = env.scene.distance_and_obstacle(point)
+        if k < 0:
+            site = CollisionSite(seed + i, _rounded(point), -1, "container wall", round(distance_m, 3), "")
         else:
             side = "+y" if point[1] >= float(obstacles[k].center[1]) else "-y"
-            site = CollisionSite(seed + i, _rounded(point), k, obstacles[k].shape, round(distances[k], 3), side)
+            site = CollisionSite(seed + i, _rounded(point), k, obstacles[k].shape, round(distance_m, 3), side)
         sites.append(site)
     return sites, outcomes
 
