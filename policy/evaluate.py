@@ -50,7 +50,8 @@ class TrialResult:
     mission: str
     seed: int
     outcome: str
-    """Why the env ended the episode: arrived, collided, time_limit, left_container or geofence_hold."""
+    """Why the episode ended: the env's arrived, collided, time_limit, left_container or geofence_hold, or
+    "stalled" (ended by run_trial's stall window)."""
     episode_return: float
     steps: int
     metrics: FlightMetrics
@@ -98,13 +99,27 @@ def _outcome(info: Mapping[str, Any], terminated: bool) -> str:
     return "truncated"
 
 
-def run_trial(policy: Policy, env: NavEnv, seed: int, mission_label: str) -> TrialResult:
-    """Fly one seeded episode without noise and measure its true trajectory."""
+STALL_DISTANCE_M = 0.5
+"""A trial with a stall window stalls when the vehicle moved less than this over the whole window."""
+
+
+def run_trial(policy: Policy, env: NavEnv, seed: int, mission_label: str,
+              stall_window_s: float | None = None) -> TrialResult:
+    """Fly one seeded episode without noise and measure its true trajectory.
+
+    stall_window_s: end the trial early, as outcome "stalled", once the vehicle has moved less than
+    STALL_DISTANCE_M in this many seconds (None: fly to the env's own end). Training's periodic
+    evaluations use it: an actor hovering in front of a wall would otherwise fly to the mission's 90-150 s
+    time limit, a failure either way. Stalled and timed-out trials score the same (no success; the CAC of a
+    trial without collision is 100 %), unless an actor would have moved on after the window.
+    """
     obs, info = env.reset(seed=seed)
     times = [info["time_s"]]
     positions = [np.array(info["true_position_m"], dtype=np.float64)]
     episode_return = 0.0
     steps = 0
+    window_start = 0  # index of the oldest sample inside the stall window
+    stalled = False
     while True:
         action = np.asarray(policy.act(obs), dtype=np.float32)
         obs, reward, terminated, truncated, info = env.step(np.clip(action, -1.0, 1.0))
@@ -114,20 +129,26 @@ def run_trial(policy: Policy, env: NavEnv, seed: int, mission_label: str) -> Tri
         positions.append(np.array(info["true_position_m"], dtype=np.float64))
         if terminated or truncated:
             break
+        if stall_window_s is not None and times[-1] - times[0] >= stall_window_s:
+            while times[-1] - times[window_start + 1] >= stall_window_s:
+                window_start += 1
+            if max(float(np.linalg.norm(p - positions[-1])) for p in positions[window_start:]) < STALL_DISTANCE_M:
+                stalled = True
+                break
     collision_time_s = times[-1] if info["collided"] else None
     trajectory = Trajectory(np.asarray(times), np.asarray(positions), collision_time_s)
     metrics = compute_metrics(trajectory, env.mission, distance_fn=env.scene.distance)
-    return TrialResult(mission=mission_label, seed=seed, outcome=_outcome(info, terminated),
+    return TrialResult(mission=mission_label, seed=seed, outcome="stalled" if stalled else _outcome(info, terminated),
                        episode_return=float(episode_return), steps=steps, metrics=metrics, trajectory=trajectory)
 
 
 def evaluate(policy: Policy, mission: str | Mission, trials: int, seed: int = 0, env: NavEnv | None = None,
-             env_config: EnvConfig | None = None) -> list[TrialResult]:
+             env_config: EnvConfig | None = None, stall_window_s: float | None = None) -> list[TrialResult]:
     """`trials` seeded episodes (seeds seed, seed + 1, ...) of `policy` on `mission`, one result per trial.
 
     The env is, in this order: `env` as given (reused, e.g. across periodic evaluations; its mission is
     flown), one built from `env_config` with this mission, or, for an `ActorBundle`, the one its manifest
-    describes (`evaluation_env`). A `DDPGAgent` needs `env` or `env_config`.
+    describes (`evaluation_env`). A `DDPGAgent` needs `env` or `env_config`. stall_window_s: see `run_trial`.
     """
     if isinstance(trials, bool) or not isinstance(trials, int) or trials < 1:
         raise ValueError(f"evaluate: trials = {trials!r} must be a whole number >= 1")
@@ -139,7 +160,7 @@ def evaluate(policy: Policy, mission: str | Mission, trials: int, seed: int = 0,
         else:
             raise ValueError("evaluate: give env or env_config for a policy that is not an ActorBundle")
     label = mission if isinstance(mission, str) else mission.name
-    return [run_trial(policy, env, seed + i, label) for i in range(trials)]
+    return [run_trial(policy, env, seed + i, label, stall_window_s) for i in range(trials)]
 
 
 def _clean(value: float) -> float | None:

@@ -19,8 +19,9 @@ The run directory:
     actor.snakefly         the best (else latest) actor exported as a bundle at the end
     curve.png              episode return and evaluation success against env steps
 
-Best = the highest mean evaluation success over the evaluated missions (training mission plus
-`eval_missions`: generalisation is the goal), ties broken by mean CAC.
+Best = the highest mean evaluation success over `select_missions` (if empty, every evaluated mission:
+the training mission plus `eval_missions`), ties broken by mean CAC. Evaluation episodes that stall
+(`eval_stall_s`) end early as failures.
 
 Resume: networks, optimizers, counters, noise state, episode statistics and logs continue from
 checkpoints/latest.*; rows and TensorBoard events after that step are dropped. The replay buffer is
@@ -88,6 +89,9 @@ class TrainConfig:
     """Env steps between evaluations (a multiple of log_every_steps)."""
     eval_episodes: int = 10
     """Seeded episodes without noise per mission at each evaluation."""
+    eval_stall_s: float = 20.0
+    """An evaluation episode ends as "stalled" (a failure) once the vehicle moved under 0.5 m in this many
+    seconds, instead of hovering to the mission's time limit; 0: off (fly every episode to its end)."""
     eval_missions: tuple[str, ...] = ()
     """Missions evaluated besides the training mission (comma-separated on the command line, e.g. ts1,ts2,ts3;
     "generated": held-out generated scenes, episode i's scene drawn from seed eval_seed + i)."""
@@ -139,6 +143,10 @@ class TrainConfig:
             if isinstance(value, bool) or not isinstance(value, int | float) or not (math.isfinite(value)
                                                                                     and value > 0):
                 raise ValueError(f"TrainConfig.{name} = {value!r}: must be a finite number > 0")
+        if isinstance(self.eval_stall_s, bool) or not isinstance(self.eval_stall_s, int | float) \
+                or not (math.isfinite(self.eval_stall_s) and self.eval_stall_s >= 0):
+            raise ValueError(f"TrainConfig.eval_stall_s = {self.eval_stall_s!r}: must be a number of seconds >= 0 "
+                             f"(0: off)")
         if self.variant not in PAPER_VARIANTS:
             raise ValueError(f"TrainConfig.variant = {self.variant!r}: use one of {', '.join(PAPER_VARIANTS)}")
         for name in ("eval_every_steps", "checkpoint_every_steps"):
@@ -523,7 +531,9 @@ def _mean(values: Sequence[float]) -> float:
 
 def run_evaluation(agent: DDPGAgent, envs: Mapping[str, NavEnv], cfg: TrainConfig) -> dict[str, dict[str, Any]]:
     """Seeded noise-free episodes of the agent's actor on every evaluation mission, summarised per mission."""
-    return {label: summarize_trials(evaluate(agent, env.mission, cfg.eval_episodes, cfg.eval_seed, env=env))
+    stall_window_s = cfg.eval_stall_s if cfg.eval_stall_s > 0 else None
+    return {label: summarize_trials(evaluate(agent, env.mission, cfg.eval_episodes, cfg.eval_seed, env=env,
+                                             stall_window_s=stall_window_s))
             for label, env in envs.items()}
 
 
@@ -542,16 +552,7 @@ def train(run_dir: Path, run: RunConfig, resume: bool = False, command: Sequence
     cfg, ddpg = run.train, run.ddpg
 
     # -- the run directory and its config ---------------------------------------------------------
-    if cfg.mission == GENERATED_MISSION:
-        # A new procedurally generated scene every episode (sim/scenegen.py): nothing fixed to evaluate on
-        # but the named evaluation missions.
-        eval_missions: dict[str, str] = {}
-    else:
-        training_mission = load_mission(cfg.mission)  # before anything is written: a bad name leaves no directory
-        eval_missions = {training_mission.name: cfg.mission}
-    for name in cfg.eval_missions:
-        # keyed by the mission's own name; held-out generated scenes by that word
-        eval_missions.setdefault(name if name == GENERATED_MISSION else load_mission(name).name, name)
+    eval_missions = _eval_missions(cfg)  # before anything is written: a bad name leaves no directory
     select_labels = [label for label, name in eval_missions.items() if name in cfg.select_missions]
     fine_tuned: DDPGAgent | None = None
     if cfg.init_from and not resume:  # before anything is written: a checkpoint that does not fit leaves no directory
@@ -691,7 +692,10 @@ def train(run_dir: Path, run: RunConfig, resume: bool = False, command: Sequence
                     if improved:
                         state.best_score, state.best_step = score, step
                         agent.save(paths.checkpoint("best"))
-                        _write_json(paths.state("best"), {"step": step, "score": score, "reports": reports})
+                        # The checkpoint's own episode count and wall clock, for its bundle's manifest.
+                        at_s = wall_at_start + (time.perf_counter() - session_start_wall)
+                        _write_json(paths.state("best"), {"step": step, "score": score, "reports": reports,
+                                                          "episodes": state.episodes, "wall_time_s": round(at_s, 1)})
                     summary = ", ".join(f"{m} {100 * r['success_rate']:.0f} % (CAC {r['cac_percent']:.0f})"
                                         for m, r in reports.items())
                     progress.console.print(f"eval @ {step}: {summary}" + ("  [green]best[/green]" if improved else ""))
@@ -771,6 +775,20 @@ def resume_config(run_dir: Path, overrides: Mapping[str, Any]) -> RunConfig:
     return run
 
 
+def _eval_missions(cfg: TrainConfig) -> dict[str, str]:
+    """The missions a run evaluates, {report label: mission as given}: the training mission, then eval_missions.
+
+    Labels are the missions' own names; held-out generated scenes are labelled by that word. A run on
+    generated scenes has nothing fixed to evaluate on but its named evaluation missions.
+    """
+    missions: dict[str, str] = {}
+    if cfg.mission != GENERATED_MISSION:
+        missions[load_mission(cfg.mission).name] = cfg.mission
+    for name in cfg.eval_missions:
+        missions.setdefault(name if name == GENERATED_MISSION else load_mission(name).name, name)
+    return missions
+
+
 def export_run(run_dir: Path, out: Path, which: str = "auto", run: RunConfig | None = None,
                command: Sequence[str] = (), state: RunState | None = None) -> Path:
     """Export a run's best (or latest) checkpoint to a bundle at `out`; which: best, latest or auto (best if any)."""
@@ -792,8 +810,17 @@ def export_run(run_dir: Path, out: Path, which: str = "auto", run: RunConfig | N
         info = json.loads(paths.state(which).read_text(encoding="utf-8"))
         training["evaluation" if which == "best" else "run_state"] = {
             k: v for k, v in info.items() if k in ("step", "score", "reports", "episodes", "wall_time_s")}
-    if state is not None:
-        training["wall_time_s"] = round(state.wall_time_s, 1)
-        training["episodes"] = state.episodes
+        if which == "best":
+            # What picked this checkpoint: the select missions, or every evaluated one when none are set.
+            reports = info.get("reports") or {}
+            chosen = [label for label, name in _eval_missions(t).items() if name in t.select_missions]
+            training["selected_on"] = chosen or sorted(reports)
+        # The checkpoint's own figures (best.json has them since session 5; latest.json always had them).
+        for key in ("episodes", "wall_time_s"):
+            if key in info:
+                training[key] = info[key]
+    if state is not None:  # the whole run's, which can be longer than the best checkpoint's
+        training["run_wall_time_s"] = round(state.wall_time_s, 1)
+        training["run_episodes"] = state.episodes
     out.parent.mkdir(parents=True, exist_ok=True)
     return export_actor(checkpoint, out, spec, training=json.loads(json.dumps(training, default=_json_default)))

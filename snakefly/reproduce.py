@@ -346,7 +346,9 @@ def bundle_facts(path: Path, name: str) -> dict[str, Any]:
     return {"bundle": str(path), "sha256": _sha256(path), "untrained": bool(training.get("untrained", False)),
             "variant": variant, "mission": training.get("mission"), "checkpoint": training.get("checkpoint"),
             "env_steps": training.get("env_steps"), "seed": training.get("seed"),
-            "selected_on": sorted(reports) if training.get("checkpoint") == "best" else [],
+            # Bundles before session 5 lack selected_on: they were chosen on every mission they evaluated.
+            "selected_on": (list(training.get("selected_on") or sorted(reports))
+                            if training.get("checkpoint") == "best" else []),
             "command": training.get("command")}
 
 
@@ -445,7 +447,8 @@ def train_model(entry: ModelEntry, run: Any, overrides: Mapping[str, Any], out_d
     t = record["sections"]["train"]
     entry.facts = {"source": "trained", "run_dir": str(run_dir), **bundle_facts(paths.bundle, entry.name),
                    "train_mission": t["mission"], "train_steps": t["steps"], "train_seed": t["seed"],
-                   "eval_missions": list(t.get("eval_missions", []))}
+                   "eval_missions": list(t.get("eval_missions", [])),
+                   "select_missions": list(t.get("select_missions", []))}
     return True
 
 
@@ -889,7 +892,7 @@ def results_markdown(results: Mapping[str, Any]) -> str:
                      "both tables.")
     leaky = [n for n, m in results["models"].items()
              if set(m["facts"].get("selected_on") or []) & set(SCENES)
-             or set(m["facts"].get("eval_missions") or []) & set(SCENES)]
+             or set(m["facts"].get("select_missions") or m["facts"].get("eval_missions") or []) & set(SCENES)]
     if leaky:
         lines.append("")
         lines.append(f"The checkpoint of {', '.join(leaky)} was chosen by evaluations that included test scenes, so "

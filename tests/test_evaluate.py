@@ -72,6 +72,28 @@ def test_straight_flight_on_the_training_scene_collides_and_cac_counts_the_progr
     assert report["avg_acceleration_mps2"] is None and report["avg_curvature_per_m"] is None  # NA: no success
 
 
+class Hover:
+    """Zero velocity setpoint: the actor that stalls in front of nothing."""
+
+    def act(self, observation: dict[str, np.ndarray]) -> np.ndarray:
+        return np.zeros(2, dtype=np.float32)
+
+
+def test_a_stall_window_ends_a_hovering_trial_early_and_never_a_moving_one() -> None:
+    mission = parse_mission(EMPTY_MISSION, "empty.yaml")
+    (hover,) = evaluate(Hover(), mission, trials=1, seed=0, env_config=EnvConfig(), stall_window_s=3.0)
+    assert hover.outcome == "stalled" and not hover.metrics.success and not hover.metrics.collided
+    assert hover.metrics.cac_percent == 100.0  # no collision: scored as a time-out would be
+    # Ended once the window (3 s, 30 steps at 10 Hz) held under 0.5 m of motion: after the take-off transient.
+    assert 30 <= hover.steps < 100, hover.steps
+    # Without a window the same trial flies to the mission's 30 s time limit.
+    (full,) = evaluate(Hover(), mission, trials=1, seed=0, env_config=EnvConfig())
+    assert full.outcome == "time_limit" and full.steps == 300
+    # A vehicle that keeps moving is never ended by the window.
+    (straight,) = evaluate(Straight(), mission, trials=1, seed=0, env_config=EnvConfig(), stall_window_s=3.0)
+    assert straight.outcome == "arrived"
+
+
 @pytest.fixture(scope="module")
 def bundle(tmp_path_factory: pytest.TempPathFactory) -> ActorBundle:
     path = make_untrained_bundle(tmp_path_factory.mktemp("bundle") / "untrained.snakefly", seed=4)

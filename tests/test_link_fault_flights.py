@@ -128,8 +128,11 @@ def _fly_ts1_through_loss_and_delay(tmp_path: Path, seed: int) -> bool:
         assert reached_goal(truth, "ts1")
     if not result.collided:  # a crash ends on the ground by itself; every other ending must have landed
         assert result.landed and result.disarmed, result.as_dict()
-    print(f"seed {seed}: ts1 through {LOSS_PCT:g} % loss + {DELAY_MS:g} ms: {result.outcome} after {result.steps} "
-          f"steps, {result.route_end_vehicle_s - result.route_start_vehicle_s:.1f} s; proxy {counters}")
+    # A flight can end before the actor's first step (then the route has no start time): say how it ended.
+    route_s = ("no route flown" if result.route_start_vehicle_s is None or result.route_end_vehicle_s is None
+               else f"{result.route_end_vehicle_s - result.route_start_vehicle_s:.1f} s")
+    print(f"seed {seed}: ts1 through {LOSS_PCT:g} % loss + {DELAY_MS:g} ms: {result.outcome} ({result.reason}) "
+          f"after {result.steps} steps, {route_s}; proxy {counters}")
     # The faults were really there: 10 % of each direction dropped (inside the binomial 5-sigma band),
     # everything else delayed.
     for direction, c in counters.items():

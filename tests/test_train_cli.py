@@ -162,6 +162,12 @@ def test_fine_tune_from_a_checkpoint_selecting_on_held_out_generated_scenes(smok
     # The best checkpoint is chosen on the generated scenes alone: its score is theirs, not the mean with ts1.
     assert best["score"] == [best["reports"]["generated"]["success_rate"], best["reports"]["generated"]["cac_percent"]]
     assert DDPGAgent.load(run_dir / "checkpoints" / "latest.pt").warm_started
+    # The bundle says what chose it and carries the checkpoint's own figures, besides the whole run's.
+    training = ActorBundle.load(run_dir / "actor.snakefly").manifest["training"]
+    assert training["checkpoint"] == "best" and training["selected_on"] == ["generated"]
+    assert training["episodes"] == best["episodes"] and training["wall_time_s"] == best["wall_time_s"]
+    assert training["episodes"] <= training["run_episodes"]
+    assert 0.0 < training["wall_time_s"] <= training["run_wall_time_s"]
 
 
 def _error(capsys: pytest.CaptureFixture[str], *argv: str) -> str:
@@ -198,6 +204,8 @@ def test_bad_inputs_exit_2_with_a_clear_message(tmp_path: Path, smoke_run: Path,
     assert "none.yaml" in err and "cannot read" in err
     err = _error(capsys, "train", "--out", out, "--eval-missions", "ts1", "--select-missions", "ts2")
     assert "select_missions" in err and "ts2" in err
+    err = _error(capsys, "train", "--out", out, "--eval-stall-s", "-5")
+    assert "eval_stall_s" in err and "-5" in err
     err = _error(capsys, "train", "--out", out, "--init-from", tmp_path / "nothing.pt")
     assert "init_from" in err and "nothing.pt" in err
     err = _error(capsys, "train", "--out", out, "--init-from", smoke_run / "checkpoints" / "latest.pt",
