@@ -263,6 +263,8 @@ class TimeSync:
 
     def __init__(self, config: LinkConfig = DEFAULT_LINK_CONFIG) -> None:
         self.config = config
+        self.resets = 0
+        """Times a run of far-off samples reset the estimate (kept across `reset()`)."""
         self.reset()
 
     def reset(self) -> None:
@@ -294,8 +296,14 @@ class TimeSync:
         if abs(sample - self.offset_s) > cfg.timesync_max_deviation_s:
             self._high_deviation_count += 1
             if self._high_deviation_count > cfg.timesync_max_consecutive_deviations:
-                log.warning("TIMESYNC: %d samples in a row off by more than %.3f s: resetting the estimate",
-                            self._high_deviation_count, cfg.timesync_max_deviation_s)
+                # Once is news (the vehicle's clock jumped); a SITL faster than real time drifts by design
+                # and would repeat it every few seconds, so later resets are only counted and logged at debug.
+                self.resets += 1
+                log.log(logging.WARNING if self.resets == 1 else logging.DEBUG,
+                        "TIMESYNC: %d samples in a row off by more than %.3f s: resetting the estimate (reset %d; "
+                        "repeated resets are expected when the vehicle's clock runs faster than real time, as "
+                        "a SITL at --speed above 1 does, and then the message stamps are the clock)",
+                        self._high_deviation_count, cfg.timesync_max_deviation_s, self.resets)
                 self.reset()
                 self.offset_s = sample
                 self.samples = 1

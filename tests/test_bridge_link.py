@@ -8,6 +8,7 @@ of a command, which the SITL (a loss-free local vehicle) never does, to show the
 
 from __future__ import annotations
 
+import logging
 import math
 import socket
 import struct
@@ -141,6 +142,21 @@ def test_timesync_resets_after_a_run_of_deviating_samples() -> None:
     assert sync.offset_s == pytest.approx(-5.0, abs=1e-3)
     assert sync.add_round_trip(20.0, 109.001, 20.002)  # one more: the filter restarts on the new clock
     assert sync.offset_s == pytest.approx(89.0, abs=1e-6)
+    assert sync.resets == 1
+
+
+def test_timesync_warns_once_on_a_drifting_clock(caplog: pytest.LogCaptureFixture) -> None:
+    """A vehicle clock at 5x real time (SITL --speed 5) resets the estimate again and again: one warning."""
+    cfg = LinkConfig()
+    sync = TimeSync(cfg)
+    with caplog.at_level(logging.DEBUG, logger="bridge.link"):
+        for k in range(200):
+            t0 = 10.0 + 0.1 * k
+            sync.add_round_trip(t0, 5.0 * (t0 + 0.001), t0 + 0.002)
+    assert sync.resets >= 3
+    records = [r for r in caplog.records if "resetting the estimate" in r.getMessage()]
+    assert [r.levelno for r in records] == [logging.WARNING] + [logging.DEBUG] * (sync.resets - 1)
+    assert "faster than real time" in records[0].getMessage()
 
 
 def test_restart_detector_compares_each_message_type_with_itself() -> None:
