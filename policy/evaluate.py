@@ -132,7 +132,8 @@ def run_trial(policy: Policy, env: NavEnv, seed: int, mission_label: str,
         if stall_window_s is not None and times[-1] - times[0] >= stall_window_s:
             while times[-1] - times[window_start + 1] >= stall_window_s:
                 window_start += 1
-            if max(float(np.linalg.norm(p - positions[-1])) for p in positions[window_start:]) < STALL_DISTANCE_M:
+            recent = np.asarray(positions[window_start:])
+            if float(np.max(np.linalg.norm(recent - recent[-1], axis=1))) < STALL_DISTANCE_M:
                 stalled = True
                 break
     collision_time_s = times[-1] if info["collided"] else None
