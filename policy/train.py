@@ -63,6 +63,7 @@ from sim.errors import UserInputError
 from sim.machine import describe_machine
 from sim.mission import load_mission
 from sim.render import CameraConfig
+from sim.scenegen import SceneGenConfig
 
 GENERATED_MISSION = "generated"
 
@@ -121,6 +122,9 @@ class TrainConfig:
     """Env: policy steps between the k stacked depth frames (3: the stack reaches 0.9 s back at 10 Hz)."""
     camera_hfov_deg: float = 120.0
     """Env: depth camera horizontal field of view, degrees (wide, so an obstacle stays in view while passed)."""
+    scene_door_probability: float = SceneGenConfig().shape_probabilities[-1]
+    """Generated training scenes: chance that an obstacle drawn is a door (the other shapes share the rest in
+    their default proportions; one door per scene at most); held-out generated evaluation scenes keep 0.10."""
     sensor_noise: bool = True
     """Env: sensor noise (and so estimation error) on, as the SITL flies."""
 
@@ -147,6 +151,9 @@ class TrainConfig:
                 or not (math.isfinite(self.eval_stall_s) and self.eval_stall_s >= 0):
             raise ValueError(f"TrainConfig.eval_stall_s = {self.eval_stall_s!r}: must be a number of seconds >= 0 "
                              f"(0: off)")
+        p = self.scene_door_probability
+        if isinstance(p, bool) or not isinstance(p, int | float) or not (0.0 <= p < 1.0):
+            raise ValueError(f"TrainConfig.scene_door_probability = {p!r}: must be a probability in [0, 1)")
         if self.variant not in PAPER_VARIANTS:
             raise ValueError(f"TrainConfig.variant = {self.variant!r}: use one of {', '.join(PAPER_VARIANTS)}")
         for name in ("eval_every_steps", "checkpoint_every_steps"):
@@ -285,12 +292,23 @@ class RunConfig:
     def env_config(self, mission: str | None = None) -> EnvConfig:
         """The env of this run (on its training mission, or on another for evaluation)."""
         t = self.train
+        generator = None
+        if mission is None and t.mission == GENERATED_MISSION:  # the training scenes; evaluation's keep the defaults
+            generator = scene_generator_with_doors(t.scene_door_probability)
         return EnvConfig(mission=mission if mission is not None else t.mission, policy_rate_hz=t.policy_rate_hz,
                          action=ActionConfig(speed_limit_mps=t.speed_limit_mps), stack_size=self.ddpg.stack_k,
                          stack_stride=t.stack_stride,
                          camera=CameraConfig(width_px=t.camera_width_px, height_px=t.camera_height_px,
                                              hfov_deg=t.camera_hfov_deg),
-                         rewards=self.rewards, sensor_noise=t.sensor_noise)
+                         rewards=self.rewards, sensor_noise=t.sensor_noise, scene_generator=generator)
+
+
+def scene_generator_with_doors(door_probability: float) -> SceneGenConfig:
+    """The default scene generator with another door probability; the other shapes keep their proportions."""
+    base = SceneGenConfig()
+    others = base.shape_probabilities[:-1]
+    scale = (1.0 - door_probability) / sum(others)
+    return replace(base, shape_probabilities=(*(p * scale for p in others), door_probability))
 
 
 # ---- the run directory ------------------------------------------------------------------------------

@@ -204,6 +204,8 @@ def test_bad_inputs_exit_2_with_a_clear_message(tmp_path: Path, smoke_run: Path,
     assert "none.yaml" in err and "cannot read" in err
     err = _error(capsys, "train", "--out", out, "--eval-missions", "ts1", "--select-missions", "ts2")
     assert "select_missions" in err and "ts2" in err
+    err = _error(capsys, "train", "--out", out, "--scene-door-probability", "1.5")
+    assert "scene_door_probability" in err and "1.5" in err
     err = _error(capsys, "train", "--out", out, "--eval-stall-s", "-5")
     assert "eval_stall_s" in err and "-5" in err
     err = _error(capsys, "train", "--out", out, "--init-from", tmp_path / "nothing.pt")
@@ -235,6 +237,23 @@ def test_config_file_sets_fields_and_options_win(tmp_path: Path) -> None:
     assert run.rewards.use_smoothness is False and run.rewards.r_goal == 80.0
     assert run.ddpg.actor_lr == 1e-4 and run.ddpg.lstm_hidden == 32
     assert run.ddpg.target_dim == 1  # derived from the distance variant
+
+
+def test_scene_door_probability_reaches_the_training_scenes_only() -> None:
+    from policy.train import RunConfig
+    from sim.scenegen import SceneGenConfig
+
+    run = RunConfig.build({"train.mission": "generated", "train.eval_missions": ("generated", "ts3"),
+                           "train.scene_door_probability": 0.3})
+    training = run.env_config().generator
+    assert training is not None and training.shape_probabilities[-1] == 0.3
+    default = SceneGenConfig().shape_probabilities
+    # The other shapes keep their proportions (prisms stay the commonest) and everything sums to 1.
+    assert training.shape_probabilities[0] / training.shape_probabilities[1] == pytest.approx(default[0] / default[1])
+    assert sum(training.shape_probabilities) == pytest.approx(1.0)
+    # Held-out evaluation scenes are the standard distribution, so runs stay comparable.
+    assert run.env_config("generated").generator == SceneGenConfig()
+    assert RunConfig.build({"train.mission": "train"}).env_config().generator is None
 
 
 def test_train_help_lists_the_dataclass_fields_with_their_docs(capsys: pytest.CaptureFixture[str]) -> None:
