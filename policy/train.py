@@ -571,7 +571,7 @@ def train(run_dir: Path, run: RunConfig, resume: bool = False, command: Sequence
 
     # -- the run directory and its config ---------------------------------------------------------
     eval_missions = _eval_missions(cfg)  # before anything is written: a bad name leaves no directory
-    select_labels = [label for label, name in eval_missions.items() if name in cfg.select_missions]
+    select_labels = _select_labels(cfg, eval_missions)
     fine_tuned: DDPGAgent | None = None
     if cfg.init_from and not resume:  # before anything is written: a checkpoint that does not fit leaves no directory
         if not Path(cfg.init_from).is_file():
@@ -639,6 +639,10 @@ def train(run_dir: Path, run: RunConfig, resume: bool = False, command: Sequence
     interval_start_step = start_step
     session_start_wall = time.perf_counter()
     wall_at_start = state.wall_time_s
+
+    def run_wall_time_s() -> float:
+        """The run's wall clock so far, across resumes."""
+        return wall_at_start + (time.perf_counter() - session_start_wall)
     stopped_early = False
     budget_spent = False
 
@@ -653,7 +657,7 @@ def train(run_dir: Path, run: RunConfig, resume: bool = False, command: Sequence
                 stopped_early = True
                 break
             if (cfg.wall_time_budget_s and agent.env_steps % 20 == 0
-                    and wall_at_start + (time.perf_counter() - session_start_wall) >= cfg.wall_time_budget_s):
+                    and run_wall_time_s() >= cfg.wall_time_budget_s):
                 budget_spent = True
                 break
             t0 = time.perf_counter()
@@ -711,9 +715,9 @@ def train(run_dir: Path, run: RunConfig, resume: bool = False, command: Sequence
                         state.best_score, state.best_step = score, step
                         agent.save(paths.checkpoint("best"))
                         # The checkpoint's own episode count and wall clock, for its bundle's manifest.
-                        at_s = wall_at_start + (time.perf_counter() - session_start_wall)
                         _write_json(paths.state("best"), {"step": step, "score": score, "reports": reports,
-                                                          "episodes": state.episodes, "wall_time_s": round(at_s, 1)})
+                                                          "episodes": state.episodes,
+                                                          "wall_time_s": round(run_wall_time_s(), 1)})
                     summary = ", ".join(f"{m} {100 * r['success_rate']:.0f} % (CAC {r['cac_percent']:.0f})"
                                         for m, r in reports.items())
                     progress.console.print(f"eval @ {step}: {summary}" + ("  [green]best[/green]" if improved else ""))
@@ -751,7 +755,7 @@ def train(run_dir: Path, run: RunConfig, resume: bool = False, command: Sequence
                     plot_curve(log.rows, list(eval_envs), paths.curve, f"{cfg.variant} on {cfg.mission}")
 
     # -- the end: checkpoint, export, curve ----------------------------------------------------------
-    state.wall_time_s = wall_at_start + (time.perf_counter() - session_start_wall)
+    state.wall_time_s = run_wall_time_s()
     save_latest()
     log.close()
     plot_curve(log.rows, list(eval_envs), paths.curve, f"{cfg.variant} on {cfg.mission}")
@@ -807,6 +811,11 @@ def _eval_missions(cfg: TrainConfig) -> dict[str, str]:
     return missions
 
 
+def _select_labels(cfg: TrainConfig, eval_missions: Mapping[str, str]) -> list[str]:
+    """The report labels of `select_missions` among the evaluated missions (empty: none are set)."""
+    return [label for label, name in eval_missions.items() if name in cfg.select_missions]
+
+
 def export_run(run_dir: Path, out: Path, which: str = "auto", run: RunConfig | None = None,
                command: Sequence[str] = (), state: RunState | None = None) -> Path:
     """Export a run's best (or latest) checkpoint to a bundle at `out`; which: best, latest or auto (best if any)."""
@@ -831,8 +840,7 @@ def export_run(run_dir: Path, out: Path, which: str = "auto", run: RunConfig | N
         if which == "best":
             # What picked this checkpoint: the select missions, or every evaluated one when none are set.
             reports = info.get("reports") or {}
-            chosen = [label for label, name in _eval_missions(t).items() if name in t.select_missions]
-            training["selected_on"] = chosen or sorted(reports)
+            training["selected_on"] = _select_labels(t, _eval_missions(t)) or sorted(reports)
         # The checkpoint's own figures (best.json has them since session 5; latest.json always had them).
         for key in ("episodes", "wall_time_s"):
             if key in info:
