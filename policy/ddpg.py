@@ -6,8 +6,9 @@ With TD3's three fixes (Fujimoto et al., 2018) as switches, on by default: clipp
 policy_frequency 1) trained here with evaluation success swinging by 50 points between checkpoints
 (docs/training.md); the fixes target exactly the critic's overestimation behind such swings.
 
-One `DDPGAgent` holds the online and target networks, the two Adam optimizers, the exploration noise
-and the step counters; the training loop (the CLI) owns the env and the `ReplayBuffer` and calls:
+One `DDPGAgent` holds the online and target networks, the two Adam optimizers, the exploration noise,
+the step counters and, when cfg.actor_average_tau > 0, a slow Polyak average of the actor's weights that
+`act` (evaluation) and export use while exploration keeps the online actor; the training loop (the CLI) owns the env and the `ReplayBuffer` and calls:
 
     action = agent.explore(obs)                  # uniform random until learning_starts, then actor + noise
     buffer.add(obs, action, reward, next_obs, terminated, truncated)
@@ -105,6 +106,8 @@ class DDPGConfig:
     """Discount factor per env step (a 10 s horizon at 10 Hz)."""
     tau: float = 0.005
     """Polyak rate of the target networks: target <- tau * online + (1 - tau) * target."""
+    actor_average_tau: float = 0.0
+    """Polyak rate per actor update of a slow average of the actor's weights, used to evaluate and export; 0: off."""
     actor_lr: float = 3e-4
     """Adam learning rate of the actor."""
     critic_lr: float = 3e-4
@@ -159,7 +162,7 @@ class DDPGConfig:
             if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
                 raise ValueError(f"DDPGConfig.{name} = {value!r}: must be a finite number > 0")
         for name in ("update_to_data", "noise_sigma_start", "noise_sigma_end", "ou_theta", "max_grad_norm",
-                     "target_noise_sigma", "target_noise_clip"):
+                     "target_noise_sigma", "target_noise_clip", "actor_average_tau"):
             value = getattr(self, name)
             if not (isinstance(value, int | float) and math.isfinite(value) and value >= 0):
                 raise ValueError(f"DDPGConfig.{name} = {value!r}: must be a finite number >= 0")
@@ -167,6 +170,9 @@ class DDPGConfig:
             raise ValueError(f"DDPGConfig.gamma = {self.gamma!r}: must be in [0, 1)")
         if self.tau > 1.0:
             raise ValueError(f"DDPGConfig.tau = {self.tau!r}: must be in (0, 1]")
+        if self.actor_average_tau > 1.0:
+            raise ValueError(f"DDPGConfig.actor_average_tau = {self.actor_average_tau!r}: must be in [0, 1] "
+                             f"(0 turns the averaged actor off)")
         if self.encoder not in ENCODER_KINDS:
             raise ValueError(f"DDPGConfig.encoder = {self.encoder!r}: use one of {', '.join(ENCODER_KINDS)}")
         if self.noise_kind not in NOISE_KINDS:
@@ -259,6 +265,12 @@ class DDPGAgent:
         self.target = copy.deepcopy(self.online).requires_grad_(False)
         self.target_actor: Actor = self.target["actor"]
         self.target_critic: Critic = self.target["critic"]
+        # The averaged actor is the policy this agent deploys when cfg.actor_average_tau > 0: DDPG's online
+        # actor swings between neighbouring checkpoints (ts3 17-97 % 10 000 steps apart, docs/training.md),
+        # and a slow average of its weights (Polyak averaging, as in Nikishin et al. 2018's SWA for RL) is
+        # steadier. Its own copy of the encoder, averaged too, so the average is one consistent network.
+        self.averaged_actor: Actor | None = (copy.deepcopy(self.actor).requires_grad_(False)
+                                             if cfg.actor_average_tau > 0 else None)
 
         actor_params = self.actor.head.parameters() if cfg.shared_encoder else self.actor.parameters()
         self.actor_optimizer = torch.optim.Adam(actor_params, lr=cfg.actor_lr)
@@ -275,17 +287,25 @@ class DDPGAgent:
 
     # ---- acting -------------------------------------------------------------------------------------
 
+    @property
+    def deployed_actor(self) -> Actor:
+        """The actor that evaluation and export use: the averaged one when it is on, else the online one."""
+        return self.averaged_actor if self.averaged_actor is not None else self.actor
+
     def act(self, obs: Observation) -> np.ndarray:
-        """The deterministic action (ACTION_DIM,) in [-1, 1] for one observation (evaluation)."""
+        """The deterministic action (ACTION_DIM,) in [-1, 1] of the deployed actor for one observation."""
+        return self._act_with(self.deployed_actor, obs)
+
+    def _act_with(self, actor: Actor, obs: Observation) -> np.ndarray:
         with torch_threads(self.cfg.inference_threads), torch.no_grad():
-            return self.actor(*_obs_tensors(obs))[0].numpy().astype(np.float32)
+            return actor(*_obs_tensors(obs))[0].numpy().astype(np.float32)
 
     def explore(self, obs: Observation) -> np.ndarray:
-        """A training action: uniform random before learning_starts, then actor + decaying noise, clipped."""
+        """A training action: uniform random before learning_starts, then online actor + decaying noise, clipped."""
         if self.env_steps < self.cfg.learning_starts and not self.warm_started:
             action = self.rng.uniform(-1.0, 1.0, ACTION_DIM)
         else:
-            action = np.clip(self.act(obs) + self.noise.sample(self.env_steps), -1.0, 1.0)
+            action = np.clip(self._act_with(self.actor, obs) + self.noise.sample(self.env_steps), -1.0, 1.0)
         self.env_steps += 1
         return action.astype(np.float32)
 
@@ -374,6 +394,9 @@ class DDPGAgent:
         with torch.no_grad():
             for online, target in zip(self.online.parameters(), self.target.parameters(), strict=True):
                 target.lerp_(online, self.cfg.tau)
+            if self.averaged_actor is not None:
+                for online, averaged in zip(self.actor.parameters(), self.averaged_actor.parameters(), strict=True):
+                    averaged.lerp_(online, self.cfg.actor_average_tau)
 
     # ---- checkpoints --------------------------------------------------------------------------------
 
@@ -385,6 +408,7 @@ class DDPGAgent:
             "config": asdict(self.cfg),
             "online": self.online.state_dict(),
             "target": self.target.state_dict(),
+            "averaged_actor": self.averaged_actor.state_dict() if self.averaged_actor is not None else None,
             "actor_optimizer": self.actor_optimizer.state_dict(),
             "critic_optimizer": self.critic_optimizer.state_dict(),
             "env_steps": self.env_steps,
@@ -413,6 +437,8 @@ class DDPGAgent:
                                  f"settings")
         self.online.load_state_dict(source.online.state_dict())
         self.target.load_state_dict(source.target.state_dict())
+        if self.averaged_actor is not None:
+            self.averaged_actor.load_state_dict(source.deployed_actor.state_dict())
         self.warm_started = True
 
     @classmethod
@@ -434,6 +460,10 @@ class DDPGAgent:
         agent = cls(DDPGConfig(**state["config"]))
         agent.online.load_state_dict(state["online"])
         agent.target.load_state_dict(state["target"])
+        if agent.averaged_actor is not None:
+            # Checkpoints written before the averaged actor existed carry none: it starts at the online actor.
+            averaged = state.get("averaged_actor")
+            agent.averaged_actor.load_state_dict(averaged if averaged is not None else agent.actor.state_dict())
         agent.actor_optimizer.load_state_dict(state["actor_optimizer"])
         agent.critic_optimizer.load_state_dict(state["critic_optimizer"])
         agent.env_steps = int(state["env_steps"])

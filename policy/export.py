@@ -94,7 +94,7 @@ def export_actor(source: DDPGAgent | str | Path, out_path: str | Path, manifest_
     if expected_dim != cfg.target_dim:
         raise ValueError(f"export_actor: target_encoding {manifest_fields.target_encoding!r} does not fit the "
                          f"network's target input of length {cfg.target_dim}")
-    onnx_bytes = actor_to_onnx(agent.actor, cfg)
+    onnx_bytes = actor_to_onnx(agent.deployed_actor, cfg)
     from snakefly import __version__ as snakefly_version
 
     versions = {"snakefly": snakefly_version, "torch": torch.__version__, "onnx_opset": str(ONNX_OPSET),

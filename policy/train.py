@@ -125,6 +125,9 @@ class TrainConfig:
     scene_door_probability: float = SceneGenConfig().shape_probabilities[-1]
     """Generated training scenes: chance that an obstacle drawn is a door (the other shapes share the rest in
     their default proportions; one door per scene at most); held-out generated evaluation scenes keep 0.10."""
+    scene_screened_door_probability: float = 0.0
+    """Generated training scenes: chance that a scene starts with a door screened by a blocking solid just
+    before it (the vehicle may have to cross behind the screen to the opening); evaluation scenes: never."""
     sensor_noise: bool = True
     """Env: sensor noise (and so estimation error) on, as the SITL flies."""
 
@@ -154,6 +157,9 @@ class TrainConfig:
         p = self.scene_door_probability
         if isinstance(p, bool) or not isinstance(p, int | float) or not (0.0 <= p < 1.0):
             raise ValueError(f"TrainConfig.scene_door_probability = {p!r}: must be a probability in [0, 1)")
+        p = self.scene_screened_door_probability
+        if isinstance(p, bool) or not isinstance(p, int | float) or not (0.0 <= p <= 1.0):
+            raise ValueError(f"TrainConfig.scene_screened_door_probability = {p!r}: must be a probability in [0, 1]")
         if self.variant not in PAPER_VARIANTS:
             raise ValueError(f"TrainConfig.variant = {self.variant!r}: use one of {', '.join(PAPER_VARIANTS)}")
         for name in ("eval_every_steps", "checkpoint_every_steps"):
@@ -294,7 +300,8 @@ class RunConfig:
         t = self.train
         generator = None
         if mission is None and t.mission == GENERATED_MISSION:  # the training scenes; evaluation's keep the defaults
-            generator = scene_generator_with_doors(t.scene_door_probability)
+            generator = replace(scene_generator_with_doors(t.scene_door_probability),
+                                screened_door_probability=t.scene_screened_door_probability)
         return EnvConfig(mission=mission if mission is not None else t.mission, policy_rate_hz=t.policy_rate_hz,
                          action=ActionConfig(speed_limit_mps=t.speed_limit_mps), stack_size=self.ddpg.stack_k,
                          stack_stride=t.stack_stride,

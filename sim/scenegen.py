@@ -91,6 +91,12 @@ class SceneGenConfig:
     """Door opening width and height, drawn separately (ts3: 3 m); larger than twice `clearance_m`."""
     door_opening_offset_range_m: tuple[float, float] = (0.3, 4.5)
     """|y| of the opening's edge nearest the route: it is always off the route (ts3: 0.5 m), either side."""
+    screened_door_probability: float = 0.0
+    """Chance that a scene starts with a screened door: a door with a blocking prism, cylinder or pillar
+    standing just before it, so that half the time the detour leaves the vehicle on the far side of the
+    opening and it must cross behind the screen to reach it (ts3's cylinder before its door); 0: never."""
+    screen_extra_gap_range_m: tuple[float, float] = (0.0, 1.5)
+    """A screen's bounding circle stands door_gap_m plus this (drawn uniformly) before the door panel."""
     vertical_jitter_m: float = 0.5
     """Cubes, spheres and door openings are centred this much (+-) around the route altitude."""
     clearance_m: float = VehicleConfig().collision_radius_m + DEFAULT_MARGINS.d_hard_m
@@ -115,12 +121,16 @@ class SceneGenConfig:
             raise ValueError(f"SceneGenConfig.shape_probabilities = {probs!r}: give {len(_SHAPE_NAMES)} numbers "
                              f">= 0 ({', '.join(_SHAPE_NAMES)}) that sum to 1")
         for name in ("obstacles_per_route_m_range", "obstacle_count_range", "size_range_m",
-                     "flank_offset_range_m", "door_opening_size_range_m", "door_opening_offset_range_m"):
+                     "flank_offset_range_m", "door_opening_size_range_m", "door_opening_offset_range_m",
+                     "screen_extra_gap_range_m"):
             a, b = getattr(self, name)
             if not 0 <= a <= b:
                 raise ValueError(f"SceneGenConfig.{name} = {(a, b)!r}: give (min, max) with 0 <= min <= max")
         if self.size_range_m[0] <= 0 or self.grid_m <= 0 or self.max_attempts < 1:
             raise ValueError("SceneGenConfig: size_range_m, grid_m and max_attempts must be positive")
+        if not 0.0 <= self.screened_door_probability <= 1.0:
+            raise ValueError(f"SceneGenConfig.screened_door_probability = {self.screened_door_probability!r}: "
+                             f"must be a probability in [0, 1]")
         if self.door_opening_size_range_m[0] <= 2 * self.clearance_m:
             raise ValueError(f"SceneGenConfig.door_opening_size_range_m = {self.door_opening_size_range_m!r}: "
                              f"the smallest opening must exceed twice clearance_m = {2 * self.clearance_m} m")
@@ -214,8 +224,11 @@ def _draw_mission_data(rng: np.random.Generator, cfg: SceneGenConfig) -> dict[st
     placed: list[tuple[float, float, float, bool]] = []  # x, y, bounding radius, is_door
     obstacles: list[dict[str, Any]] = []
     doors = 0
+    # Drawn only when on, so that scenes of the default config keep their seeds' layouts.
+    if cfg.screened_door_probability > 0 and rng.random() < cfg.screened_door_probability:
+        doors = _place_screened_door(rng, cfg, start, goal, placed, obstacles)
     # Placement by rejection: a few tries per obstacle; a crowded draw simply ends with fewer obstacles.
-    for n in range(count):
+    for n in range(len(obstacles), count):
         for _ in range(20):
             shape = _SHAPE_NAMES[int(rng.choice(len(_SHAPE_NAMES), p=cfg.shape_probabilities))]
             if shape == "door" and doors >= cfg.max_doors:
@@ -293,6 +306,29 @@ def _door(rng: np.random.Generator, cfg: SceneGenConfig, x: float) -> dict[str, 
     return {"shape": "door", "center": (x, 0.0), "yaw_deg": 0.0, "width_m": cfg.width_m,
             "height_m": cfg.height_m, "thickness_m": cfg.door_thickness_m,
             "opening": {"width_m": width, "height_m": height, "bottom_m": bottom, "offset_m": offset}}
+
+
+def _place_screened_door(rng: np.random.Generator, cfg: SceneGenConfig, start: tuple[float, ...],
+                         goal: tuple[float, ...], placed: list[tuple[float, float, float, bool]],
+                         obstacles: list[dict[str, Any]]) -> int:
+    """Place a door and a blocking solid just before it (appended to placed and obstacles); the doors placed."""
+    half_t = cfg.door_thickness_m / 2
+    for _ in range(20):
+        door_x = float(rng.uniform(start[0], goal[0]))
+        if not _door_fits(cfg, door_x, placed, start[0], goal[0]):
+            continue
+        shape = ("hex_prism", "cylinder", "box")[int(rng.integers(3))]
+        screen, y, radius = _solid(rng, cfg, shape, 0.0, blocking=True)
+        if shape == "box" and len(screen["center"]) == 3 and screen["size_m"][2] < cfg.height_m:
+            continue  # a floating cube can be flown under or over; a screen stands floor to ceiling
+        x = door_x - half_t - cfg.door_gap_m - radius - float(rng.uniform(*cfg.screen_extra_gap_range_m))
+        if not _solid_fits(cfg, x, y, radius, placed, start, goal):
+            continue
+        screen["center"] = (x, *screen["center"][1:])
+        obstacles += [screen, _door(rng, cfg, door_x)]
+        placed += [(x, y, radius, False), (door_x, 0.0, 0.0, True)]
+        return 1
+    return 0
 
 
 def _solid_fits(cfg: SceneGenConfig, x: float, y: float, radius: float,

@@ -175,6 +175,42 @@ def test_updates_due_keeps_the_update_to_data_ratio() -> None:
     assert agent.updates_due() == 0
 
 
+def test_averaged_actor_trails_the_online_actor_and_is_what_acts(tmp_path: Path) -> None:
+    cfg = replace(TINY, actor_average_tau=0.25, learning_starts=0)
+    agent = DDPGAgent(cfg)
+    rng = np.random.default_rng(3)
+    batch, _ = toy_batch(cfg, cfg.batch_size, rng)
+    agent.update(batch)  # online moves away from the average first, so the check below is not trivial
+    averaged_before = [p.detach().clone() for p in agent.averaged_actor.parameters()]
+    agent.update(batch)
+    moved = 0
+    for before, online, averaged in zip(averaged_before, agent.actor.parameters(),
+                                        agent.averaged_actor.parameters(), strict=True):
+        torch.testing.assert_close(averaged, before + 0.25 * (online.detach() - before), rtol=0, atol=1e-6)
+        moved += int(not torch.equal(before, averaged))
+    assert moved == len(averaged_before)  # encoder and head both averaged
+    assert agent.averaged_actor.encoder is not agent.critic.encoder  # its own averaged copy of the LSTM
+    obs = random_observation(cfg, rng)
+    with torch.no_grad():
+        online_action = agent.actor(*(torch.from_numpy(obs[k])[None] for k in ("depth", "velocity", "target")))
+        averaged_action = agent.averaged_actor(*(torch.from_numpy(obs[k])[None] for k in ("depth", "velocity",
+                                                                                          "target")))
+    assert not torch.allclose(online_action, averaged_action)
+    np.testing.assert_allclose(agent.act(obs), averaged_action[0].numpy(), atol=1e-7)
+    # Exploration follows the online actor (plus noise): sigma 0 leaves it bare.
+    quiet = DDPGAgent(replace(cfg, noise_sigma_start=0.0, noise_sigma_end=0.0))
+    quiet.online.load_state_dict(agent.online.state_dict())
+    np.testing.assert_allclose(quiet.explore(obs), np.clip(online_action[0].numpy(), -1, 1), atol=1e-7)
+    # The average survives a checkpoint; off (tau 0), act() is the online actor's.
+    agent.save(tmp_path / "agent.pt")
+    restored = DDPGAgent.load(tmp_path / "agent.pt")
+    for a, b in zip(agent.averaged_actor.state_dict().values(), restored.averaged_actor.state_dict().values(),
+                    strict=True):
+        assert torch.equal(a, b)
+    plain = DDPGAgent(replace(cfg, actor_average_tau=0.0))
+    assert plain.averaged_actor is None and plain.deployed_actor is plain.actor
+
+
 def test_checkpoint_round_trip_resumes_exactly(tmp_path: Path) -> None:
     cfg = replace(TINY, noise_kind="ou", learning_starts=3)
     agent = DDPGAgent(cfg)

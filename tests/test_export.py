@@ -51,6 +51,21 @@ def assert_parity(agent: DDPGAgent, bundle: ActorBundle, n: int, seed: int) -> N
     assert np.abs(bundle_actions - torch_actions).max() <= 1e-5
 
 
+def test_bundle_carries_the_averaged_actor_when_it_is_on(tmp_path: Path) -> None:
+    agent = DDPGAgent(replace(SMALL, actor_average_tau=0.01))
+    spread_actor(agent, 1)  # the online actor now differs from its average, which kept the small init
+    path = export_actor(agent, tmp_path / "actor.snakefly", deployment_spec(RewardConfig(), CAMERA, 2.0, 10.0))
+    bundle = ActorBundle.load(path)
+    rng = np.random.default_rng(2)
+    observations = [random_observation(agent.cfg, rng) for _ in range(20)]
+    with torch.no_grad():
+        online = np.array([agent.actor(*(torch.from_numpy(o[k])[None] for k in ("depth", "velocity", "target")))[0]
+                           .numpy() for o in observations])
+    bundle_actions = np.array([bundle.act(o) for o in observations])
+    np.testing.assert_allclose(bundle_actions, np.array([agent.act(o) for o in observations]), atol=1e-5)
+    assert np.abs(bundle_actions - online).max() > 0.1  # the bundle is the average, not the online actor
+
+
 def test_bundle_matches_the_torch_actor(exported: tuple[DDPGAgent, Path]) -> None:
     agent, path = exported
     bundle = ActorBundle.load(path)

@@ -221,3 +221,28 @@ def test_obstacles_stand_as_close_to_a_door_as_in_ts3(scenes: list[Mission]) -> 
     assert len(gaps) >= 10
     assert min(gaps) >= CONFIG.door_gap_m - 1e-6  # bounding circles keep at least the configured gap
     assert sum(g < 2.05 for g in gaps) >= 3
+
+
+def test_screened_doors_stand_behind_a_blocking_solid_and_stay_flyable() -> None:
+    cfg = SceneGenConfig(screened_door_probability=1.0)
+    rng = np.random.default_rng(77)
+    screened = 0
+    for _ in range(15):
+        mission = generate_mission(rng, cfg)
+        assert is_flyable(mission, cfg) and _bfs_connected(mission, cfg.clearance_m), mission.description
+        door = next(o for o in mission.obstacles if o.shape == "door")
+        panel_x = door.center[0] - door.thickness_m / 2
+        route_z = mission.route.start[2]
+        # The screen: a solid that the straight route hits, within door_gap_m + the extra gap of the panel.
+        near = Scene.from_mission(mission.model_copy(update={"obstacles": [
+            o for o in mission.obstacles if o.shape != "door" and 0 < panel_x - o.center[0] < 5.0]}))
+        ys = np.zeros(50)
+        xs = np.linspace(panel_x - cfg.door_gap_m - cfg.screen_extra_gap_range_m[1] - 3.5, panel_x, 50)
+        screened += bool((near.distances(np.column_stack([xs, ys, np.full(50, route_z)])) <= 0.0).any())
+    assert screened >= 12  # a draw that cannot fit a screen (20 tries) goes on without one
+    # Off by default, and the default scenes keep their seeds' layouts.
+    assert SceneGenConfig().screened_door_probability == 0.0
+    assert generate_mission(np.random.default_rng(5)) == generate_mission(
+        np.random.default_rng(5), SceneGenConfig(screened_door_probability=0.0))
+    with pytest.raises(ValueError, match="screened_door_probability"):
+        SceneGenConfig(screened_door_probability=1.5)
