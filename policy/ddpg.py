@@ -8,7 +8,8 @@ policy_frequency 1) trained here with evaluation success swinging by 50 points b
 
 One `DDPGAgent` holds the online and target networks, the two Adam optimizers, the exploration noise,
 the step counters and, when cfg.actor_average_tau > 0, a slow Polyak average of the actor's weights that
-`act` (evaluation) and export use while exploration keeps the online actor; the training loop (the CLI) owns the env and the `ReplayBuffer` and calls:
+`act` (evaluation) and export use while exploration keeps the online actor. The training loop (the CLI)
+owns the env and the `ReplayBuffer` and calls:
 
     action = agent.explore(obs)                  # uniform random until learning_starts, then actor + noise
     buffer.add(obs, action, reward, next_obs, terminated, truncated)
