@@ -29,17 +29,9 @@ def free_spans(scene: Scene, xs: np.ndarray, y_m: float, z_m: float, clearance_m
     """The [x_start, x_end] runs of xs (metres, mission frame) at (y_m, z_m) farther than clearance_m from
     every surface."""
     free = scene.distances(np.column_stack([xs, np.full_like(xs, y_m), np.full_like(xs, z_m)])) > clearance_m
-    spans: list[tuple[float, float]] = []
-    start = None
-    for i, ok in enumerate(free):
-        if ok and start is None:
-            start = i
-        if start is not None and (not ok or i == len(free) - 1):
-            end = i if ok else i - 1
-            spans.append((float(xs[start]), float(xs[end])))
-            start = None
-    return spans
-
+    # Rising and falling edges of the free mask, padded so that runs touching either end are closed.
+    edges = np.flatnonzero(np.diff(np.concatenate(([0], free.astype(np.int8), [0]))))
+    return [(float(xs[a]), float(xs[b - 1])) for a, b in zip(edges[::2], edges[1::2], strict=True)]
 
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])

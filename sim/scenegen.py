@@ -319,7 +319,7 @@ def _place_screened_door(rng: np.random.Generator, cfg: SceneGenConfig, start: t
             continue
         shape = ("hex_prism", "cylinder", "box")[int(rng.integers(3))]
         screen, y, radius = _solid(rng, cfg, shape, 0.0, blocking=True)
-        if shape == "box" and len(screen["center"]) == 3 and screen["size_m"][2] < cfg.height_m:
+        if shape == "box" and screen["size_m"][2] < cfg.height_m:
             continue  # a floating cube can be flown under or over; a screen stands floor to ceiling
         x = door_x - half_t - cfg.door_gap_m - radius - float(rng.uniform(*cfg.screen_extra_gap_range_m))
         if not _solid_fits(cfg, x, y, radius, placed, start, goal):
