@@ -41,6 +41,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from policy.augment import mirror_rows
 from policy.config import RewardConfig
 from policy.networks import ENCODER_KINDS, Actor, ActorHead, Critic, CriticHead, DepthLSTMEncoder, EncoderKind
 from policy.replay import Batch, Observation
@@ -109,6 +110,8 @@ class DDPGConfig:
     """Polyak rate of the target networks: target <- tau * online + (1 - tau) * target."""
     actor_average_tau: float = 0.0
     """Polyak rate per actor update of a slow average of the actor's weights, used to evaluate and export; 0: off."""
+    mirror_probability: float = 0.0
+    """Chance that each sampled transition is reflected across the route's axis (policy/augment.py); 0: off."""
     actor_lr: float = 3e-4
     """Adam learning rate of the actor."""
     critic_lr: float = 3e-4
@@ -171,6 +174,9 @@ class DDPGConfig:
             raise ValueError(f"DDPGConfig.gamma = {self.gamma!r}: must be in [0, 1)")
         if self.tau > 1.0:
             raise ValueError(f"DDPGConfig.tau = {self.tau!r}: must be in (0, 1]")
+        if not 0.0 <= self.mirror_probability <= 1.0:
+            raise ValueError(f"DDPGConfig.mirror_probability = {self.mirror_probability!r}: must be in [0, 1] "
+                             f"(0 turns mirror augmentation off)")
         if self.actor_average_tau > 1.0:
             raise ValueError(f"DDPGConfig.actor_average_tau = {self.actor_average_tau!r}: must be in [0, 1] "
                              f"(0 turns the averaged actor off)")
@@ -324,6 +330,8 @@ class DDPGAgent:
     def update(self, batch: Batch) -> dict[str, float]:
         """One DDPG update: the critic's TD step, then (every policy_frequency) the actor and the targets."""
         cfg = self.cfg
+        if cfg.mirror_probability > 0:  # no draw when off, so runs without it keep their noise sequence
+            batch = mirror_rows(batch, self.rng.random(batch.reward.shape[0]) < cfg.mirror_probability)
         with torch_threads(cfg.update_threads):
             depth = torch.from_numpy(batch.depth)
             velocity = torch.from_numpy(batch.velocity)

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 import torch
 
+from policy.augment import mirror_rows
 from policy.ddpg import DDPGAgent, DDPGConfig
 from policy.export import random_observation
 from policy.replay import Batch, ReplayBuffer
@@ -209,6 +210,29 @@ def test_averaged_actor_trails_the_online_actor_and_is_what_acts(tmp_path: Path)
         assert torch.equal(a, b)
     plain = DDPGAgent(replace(cfg, actor_average_tau=0.0))
     assert plain.averaged_actor is None and plain.deployed_actor is plain.actor
+
+
+def test_mirror_probability_trains_on_the_reflected_batch() -> None:
+    # Target smoothing off, so the only draw from the agent's generator is the mirror mask.
+    cfg = replace(TINY, target_noise_sigma=0.0)
+    batch, _ = toy_batch(cfg, cfg.batch_size, np.random.default_rng(5))
+    always = DDPGAgent(replace(cfg, mirror_probability=1.0))
+    by_hand = DDPGAgent(cfg)
+    by_hand.online.load_state_dict(always.online.state_dict())
+    by_hand.target.load_state_dict(always.target.state_dict())
+    assert always.update(batch) == by_hand.update(mirror_rows(batch, np.ones(cfg.batch_size, dtype=bool)))
+    for a, b in zip(always.online.state_dict().values(), by_hand.online.state_dict().values(), strict=True):
+        assert torch.equal(a, b)
+    # At 0.5 the rows come from the agent's seeded generator: a fresh agent draws them first.
+    half = DDPGAgent(replace(cfg, mirror_probability=0.5))
+    by_hand = DDPGAgent(cfg)
+    by_hand.online.load_state_dict(half.online.state_dict())
+    by_hand.target.load_state_dict(half.target.state_dict())
+    rows = np.random.default_rng(cfg.seed).random(cfg.batch_size) < 0.5
+    assert 0 < rows.sum() < cfg.batch_size
+    assert half.update(batch) == by_hand.update(mirror_rows(batch, rows))
+    with pytest.raises(ValueError, match="mirror_probability"):
+        DDPGConfig(mirror_probability=1.5)
 
 
 def test_checkpoint_round_trip_resumes_exactly(tmp_path: Path) -> None:
