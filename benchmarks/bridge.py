@@ -126,7 +126,6 @@ def main() -> int:
     mission = load_mission(args.mission)
     runtime = PolicyRuntime(bundle, mission, bundle_camera(bundle))
     depth = RenderedDepthSource(mission, runtime.camera)
-    cli._warm_up(runtime, depth)
     port = cli._free_udp_port()
     log = MissionLog(work)
     flight = MissionFlight(f"udpin:127.0.0.1:{port}", mission, runtime, depth, log,

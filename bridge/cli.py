@@ -43,7 +43,6 @@ from bridge.sequence import (
 )
 from policy.bundle import ActorBundle
 from sim.errors import UserInputError
-from sim.frames import mission_to_ned
 from sim.mission import Mission, load_mission, resolve_mission_path
 from sim.render import CameraConfig
 from sim.signing import SigningSetup
@@ -289,6 +288,7 @@ def _print_summary(summary: dict[str, Any], reporter: Reporter, as_json: bool) -
     b = summary["bridge"]
     table.add_row("bridge outcome", f"{b['outcome']}: {b['reason']}" if b["reason"] else b["outcome"])
     table.add_row("actor steps", str(b["steps"]))
+    table.add_row("vehicle left", b["final_state"])
     lat = summary["latency_ms"]
     if lat["p50"] is not None:
         table.add_row("telemetry -> setpoint p50 / p99", f"{lat['p50']:.2f} / {lat['p99']:.2f} ms")
@@ -391,17 +391,7 @@ def _build_flight(connection: str, mission: Mission, runtime: PolicyRuntime, log
         mission_log.close()
         raise UserInputError(str(exc)) from None
     mission_log.start_policy_log(_flight_meta(mission, runtime, flight, policy_note), runtime.spec.depth_shape)
-    _warm_up(runtime, depth)
     return flight, mission_log
-
-
-def _warm_up(runtime: PolicyRuntime, depth: RenderedDepthSource) -> None:
-    """Compile the renderer and load the ONNX kernels before the vehicle flies (not in the first step)."""
-    start_ned = mission_to_ned(runtime.route.start_m)
-    frame = depth.frame(0.0, start_ned, (1.0, 0.0, 0.0, 0.0))
-    obs = runtime.observe(frame.depth_m, start_ned, np.zeros(3))
-    runtime.act(obs)
-    runtime.reset()
 
 
 def run_fly(args: argparse.Namespace) -> int:

@@ -27,6 +27,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from sim.errors import UserInputError
+from sim.frames import mission_to_ned
 from sim.geometry import Scene
 from sim.mission import Mission
 from sim.render import CameraConfig, DepthRenderer
@@ -95,9 +96,10 @@ class RenderedDepthSource:
     def __init__(self, mission: Mission, camera: CameraConfig | None = None) -> None:
         self._renderer = DepthRenderer(Scene.from_mission(mission), camera)
         self.mission = mission
-        # Render once now, before anything is armed: the first render of a fresh installation compiles the
-        # numba kernels (seconds), which must never happen mid-flight where the watchdog would see a stall.
-        self._renderer.render_mission(mission.route.start, 0.0)
+        # Render once now, as flight renders, before anything is armed: the first render of a fresh installation
+        # compiles the numba kernels (seconds), which must never happen mid-flight where the watchdog would see a
+        # stall.
+        self.frame(0.0, mission_to_ned(mission.route.start), (1.0, 0.0, 0.0, 0.0))
 
     @property
     def camera(self) -> CameraConfig:

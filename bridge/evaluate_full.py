@@ -281,7 +281,6 @@ def _fly_trial(spec: TrialSpec, state: _WorkerState, log_dir: Path, t0: float) -
                          "sitl_launch": launch, "sitl_args": list(sitl.args),
                          "fork_server_error": state.fork_server_error}
         mission_log.start_policy_log(meta, runtime.spec.depth_shape)
-        cli._warm_up(runtime, depth)
         flight.open_link()
         sitl.start()
         try:

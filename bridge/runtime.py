@@ -37,7 +37,7 @@ from policy.observation import (
     target_observation,
     velocity_observation,
 )
-from sim.frames import yaw_mission_to_ned
+from sim.frames import mission_to_ned, yaw_mission_to_ned
 from sim.mission import Mission
 from sim.render import CameraConfig
 from sim.route import RouteFrame
@@ -99,6 +99,11 @@ class PolicyRuntime:
         self.action_config = ActionConfig(speed_limit_mps=bundle.speed_limit_mps)
         self._stack = DepthStack(self.spec)
         self._started = False
+        # One inference now, before anything is armed: onnxruntime builds its kernels on the first run, which
+        # must not happen in the first policy step of a flight.
+        start_ned = mission_to_ned(self.route.start_m)
+        self.act(self.observe(np.full((height, width), camera.max_range_m), start_ned, np.zeros(3)))
+        self.reset()
 
     @property
     def policy_rate_hz(self) -> float:

@@ -46,6 +46,7 @@ from sim.mavlink_endpoint import (
 )
 from sim.signing import SigningSetup
 from sim.timebase import parse_speed
+from sim.warmup import warm_up_flight_kernels
 
 log = logging.getLogger(__name__)
 
@@ -209,6 +210,9 @@ class SitlRunner:
         self.truth_log, self.truth_log_path = (None, None) if autopilot is not None else _open_truth_log(config)
         try:
             self.autopilot = autopilot if autopilot is not None else build_autopilot(config, self.truth_log)
+            # Compile (or load from numba's cache) every kernel of the flight code now, before the sockets
+            # open: a kernel first called in flight stalled a cold-cache SITL for seconds after arming.
+            self.warm_up_s = warm_up_flight_kernels()
         except BaseException:
             self._close_truth_log()
             raise
@@ -654,10 +658,32 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run_command)
 
 
+def console_line(time_s: float, severity: int, text: str) -> str:
+    """A status text as one line of the SITL's console: `[  12.340 s] CRITICAL Crash detected: ...`, with the
+    simulated time and the MAV_SEVERITY's name (docs/sitl.md, "Console")."""
+    from sim.autopilot import Severity
+
+    name = Severity(severity).name if 0 <= severity <= 7 else str(severity)
+    return f"[{time_s:8.3f} s] {name:<8} {text}"
+
+
+def _print_console_line(time_s: float, severity: int, text: str) -> None:
+    """The console's status listener: print and flush at once; a closed stdout (its reader gone) never stops
+    the flight."""
+    with contextlib.suppress(OSError, ValueError):
+        print(console_line(time_s, severity, text), flush=True)
+
+
 def run_command(args: argparse.Namespace) -> int:
-    """`snakefly sitl`: build, print where it listens, run until Ctrl-C / SIGTERM, close the truth log."""
+    """`snakefly sitl`: build, print where it listens, run until Ctrl-C / SIGTERM, close the truth log.
+
+    The console: every status text of the autopilot (arming, disarming and why, modes, failsafes, the
+    geofence, crashes and what was hit, take-off, landing) is printed as it is said, one flushed line each
+    (a parent such as `SitlProcess` reads them through a pipe).
+    """
     config = config_from_args(args)
     runner = SitlRunner(config)
+    runner.autopilot.status_listener = _print_console_line
     previous = {}
 
     def _on_signal(signum: int, frame: object) -> None:

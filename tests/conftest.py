@@ -11,11 +11,10 @@ def warm_numba_cache() -> None:
     for tens of seconds on a 2-core machine, while tests that fly in real time count wall-clock seconds.
     Compiled here, the children load them from the cache in `sim/__pycache__`.
     """
-    from sim.autopilot import Autopilot
-    from sim.frames import mission_to_ned
     from sim.geometry import Scene
     from sim.mission import load_mission
     from sim.render import DepthRenderer
+    from sim.warmup import warm_up_flight_kernels
 
     mission = load_mission("train")
     scene = Scene.from_mission(mission)
@@ -25,7 +24,4 @@ def warm_numba_cache() -> None:
     scene.nearest_point(start)
     scene.raycast([start], [(1.0, 0.0, 0.0)], 20.0)
     DepthRenderer(scene).render_mission(start, 0.0)
-    autopilot = Autopilot(mission)
-    autopilot.run_for(0.2)
-    autopilot.reset_airborne(mission_to_ned(start), 0.0, seed=0)
-    autopilot.run_for(0.2)
+    warm_up_flight_kernels()

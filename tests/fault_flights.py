@@ -138,7 +138,6 @@ class InProcessBridge:
         from bridge.mission_log import MissionLog
         from bridge.runtime import PolicyRuntime, bundle_camera, load_policy
         from bridge.sequence import BRIDGE_LINK_CONFIG, MissionFlight
-        from sim.frames import mission_to_ned
 
         m = load_mission(mission)
         bundle = load_policy(str(policy))
@@ -150,10 +149,6 @@ class InProcessBridge:
         mission_log.start_policy_log({"mission": m.model_dump(mode="json"), "bundle": str(policy),
                                       "safety_config": asdict(safety), "policy_rate_hz": flight.policy_rate_hz},
                                      runtime.spec.depth_shape)
-        # As `snakefly bridge` does: compile the renderer and load the ONNX kernels before flying.
-        start = mission_to_ned(runtime.route.start_m)
-        runtime.act(runtime.observe(depth.frame(0.0, start, (1.0, 0.0, 0.0, 0.0)).depth_m, start, np.zeros(3)))
-        runtime.reset()
         return cls(flight, mission_log)
 
     def start(self) -> InProcessBridge:
