@@ -561,6 +561,22 @@ class MavlinkLink:
         except (OSError, ValueError, AttributeError):
             return None
 
+    def input_waiting(self) -> bool:
+        """Whether received data is waiting to be read (a message held back, or bytes on the transport).
+
+        A transport without a file descriptor to ask (some serial ports) answers False.
+        """
+        if self._backlog:
+            return True
+        fd = self._fileno()
+        if fd is None or self._closed:
+            return False
+        try:
+            readable, _, _ = select.select([fd], [], [], 0.0)
+        except (OSError, ValueError):
+            return False
+        return bool(readable)
+
     def close(self) -> None:
         """Close the transport."""
         if not self._closed:

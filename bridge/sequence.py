@@ -91,6 +91,10 @@ BRIDGE_LINK_CONFIG = LinkConfig(max_reads_per_poll=1)
 """The link as the flight loop uses it: one datagram per `poll()`, so that each message is handled (and a
 policy step it triggers runs) the moment it is read, not after a burst of later ones. With a lockstep
 SITL this also keeps the simulation within about one lockstep period of the bridge."""
+_REFUSAL_TEXT_WAIT_S = 0.5
+"""Local seconds to wait for the STATUSTEXT that says why a command was refused."""
+_MAX_CATCH_UP_READS = 1000
+"""Reads at most before a stale state is judged anyway (a vehicle flooding messages the EKF rejects)."""
 PROGRESS_PERIOD_S = 2.0
 """Vehicle seconds between progress lines while the actor flies."""
 
@@ -132,6 +136,14 @@ class QuietReporter:
         """Nothing."""
 
 
+FINAL_DISARMED = "landed and disarmed"
+FINAL_CRASHED = "crashed (the vehicle disarmed itself)"
+FINAL_HOLDING = "holding in the air (land_after_abort is off)"
+FINAL_FAILSAFE_PREFIX = "link lost: in the vehicle's own offboard-loss failsafe"
+FINAL_STILL_ARMED = "STILL ARMED: did not land and disarm in time"
+FINAL_NO_LINK = "never connected"
+
+
 @dataclass
 class FlightResult:
     """How the flight went, in the bridge's view (the truth log has the vehicle's)."""
@@ -150,6 +162,9 @@ class FlightResult:
     hold_commanded_unix_us: int | None = None
     landed: bool = False
     disarmed: bool = False
+    final_state: str = ""
+    """How the bridge left the vehicle: FINAL_DISARMED (on the ground), FINAL_CRASHED, FINAL_HOLDING (told to
+    hold, land_after_abort off), FINAL_FAILSAFE_PREFIX... (link lost for good), FINAL_STILL_ARMED (a failure)."""
     mode_changes: list[tuple[float | None, str]] = field(default_factory=list)
     resumes: int = 0
     """Times the route was resumed after a link loss (SafetyConfig.after_link_loss = "resume")."""
@@ -228,6 +243,7 @@ class MissionFlight:
         self._turn_cpu_ns = 0
         self._last_progress_s = -math.inf
         self._holding = False
+        self._link_lost_since_s: float | None = None
         self.scheduler_slice: str | None = None
         """What `run()` got from its scheduler-slice request (FlightConfig.scheduler_slice_s), None before."""
 
@@ -308,10 +324,15 @@ class MissionFlight:
 
     def arm(self) -> None:
         """Arm; a refusal raises PreflightError with the vehicle's reason."""
+        said = len(self.monitor.status_texts)
         cmd = self._command(self._link.arm(wait_ack=False), "arm", armed=False)
         if not cmd.accepted:
-            texts = "; ".join(self.monitor.status_texts[-3:]) or "no STATUSTEXT"
-            raise PreflightError(f"arming refused ({cmd.result_name}): {texts}")
+            # The reason is the vehicle's STATUSTEXT; PX4 sends it about when it sends the ACK, either side of it.
+            deadline = self._clock() + _REFUSAL_TEXT_WAIT_S
+            while len(self.monitor.status_texts) == said and self._clock() < deadline:
+                self._pump(self.flight.loop_wake_s)
+            texts = "; ".join(self.monitor.status_texts[said:][-3:]) or "the vehicle sent no STATUSTEXT"
+            raise PreflightError(f"arming denied by the vehicle ({cmd.result_name}): {texts}")
         try:
             self._wait(lambda: bool(self.monitor.armed), 5.0, "armed flag", armed=False)
         except _PhaseEnd:
@@ -452,25 +473,35 @@ class MissionFlight:
         return True
 
     def hold_and_land(self) -> None:
-        """Hold (unless the vehicle crashed), then land and wait for the disarm."""
+        """Hold (unless the vehicle crashed), then land and wait for the disarm; say how the vehicle was left.
+
+        A stop ends on the ground: the LAND command is repeated until the vehicle disarms. Only when the
+        link stays lost for `safety.link_return_timeout_s` does the bridge stop waiting: the vehicle is
+        then in its own failsafe (PX4's offboard-loss action, COM_OBL_RC_ACT), which the result states.
+        """
         if self.result.collided or self.link is None:
             self.result.disarmed = not bool(self.monitor.armed)
+            self.result.final_state = FINAL_CRASHED if self.result.collided else FINAL_NO_LINK
             return
         if not self.monitor.armed:
             self.result.disarmed = True
+            self.result.final_state = FINAL_DISARMED
             return
         if not self._holding:
             self._zero_and_hold()
         land = self.result.outcome == "arrived" or self.safety.land_after_abort
         try:
-            self._wait(lambda: self._mode_is_loiter(), self.flight.hold_settle_s + 5.0, "hold", armed=True,
-                       watch=False)
+            self._wait(lambda: self._mode_is_loiter() or self._link_gone(), self.flight.hold_settle_s + 5.0,
+                       "hold", armed=True, watch=False)
         except _PhaseEnd:
             self.report.warn("the vehicle did not confirm HOLD; landing anyway" if land else
                              "the vehicle did not confirm HOLD")
+        if self._left_to_failsafe():
+            return
         self._wait_vehicle_time(self.flight.hold_settle_s)
         self.report.step(f"holding ({self.monitor.mode_name})")
         if not land:
+            self.result.final_state = FINAL_HOLDING
             return
         self.monitor.expect_disarm()
         self._event("land")
@@ -479,16 +510,42 @@ class MissionFlight:
         start = self._vehicle_time()
         while self.monitor.armed:
             self._pump(self.flight.loop_wake_s)
+            if self._left_to_failsafe():
+                return
             if cmd.done and not cmd.accepted and self.monitor.armed:
                 cmd = self._link.land(wait_ack=False)  # the link was down or the vehicle busy: ask again
             t = self._vehicle_time()
             if (t is not None and start is not None and t - start > self.flight.land_timeout_s) \
                     or self._clock() > deadline_local:
-                self.report.warn("the vehicle did not land and disarm in time; it is still armed")
+                self.result.final_state = FINAL_STILL_ARMED
+                self.report.warn(f"the vehicle did not land and disarm within {self.flight.land_timeout_s:g} s; it "
+                                 f"is still armed ({self.monitor.mode_name}): take over with the ground station")
                 return
         self.result.landed = self.result.disarmed = True
+        self.result.final_state = FINAL_DISARMED
         self._event("disarmed")
         self.report.step("landed and disarmed")
+
+    def _link_gone(self) -> bool:
+        """Whether the vehicle's HEARTBEAT has been missing for `safety.link_return_timeout_s` of local time."""
+        if not self._link.link_lost:
+            self._link_lost_since_s = None
+            return False
+        now = self._clock()
+        if self._link_lost_since_s is None:
+            self._link_lost_since_s = now
+        return now - self._link_lost_since_s >= self.safety.link_return_timeout_s
+
+    def _left_to_failsafe(self) -> bool:
+        """When the link is gone for good: record and say that the vehicle is in its own failsafe; True then."""
+        if not self._link_gone():
+            return False
+        self.result.final_state = f"{FINAL_FAILSAFE_PREFIX} (last mode seen: {self.monitor.mode_name})"
+        self._event("left_to_failsafe", mode=self.monitor.mode_name)
+        self.report.warn(f"the link is lost ({self.safety.link_return_timeout_s:g} s without the vehicle's "
+                         f"HEARTBEAT): the vehicle is in its own failsafe, PX4's offboard-loss action "
+                         f"(COM_OBL_RC_ACT; last mode seen {self.monitor.mode_name}); the bridge can do no more")
+        return True
 
     # ---- the actor step -----------------------------------------------------------------------------
 
@@ -553,8 +610,19 @@ class MissionFlight:
             raise _PhaseEnd("failsafe", self.monitor.failsafe_reason)
 
     def _check_state(self) -> None:
-        """Zero velocity and HOLD when the state is stale or the EKF unhealthy (also between actor steps)."""
+        """Zero velocity and HOLD when the state is stale or the EKF unhealthy (also between actor steps).
+
+        Stale means stale after reading what has arrived: when this loop itself fell behind (the machine
+        was busy), the newest measurements are still waiting on the link, so they are read and handled
+        first, in order, before the age is judged.
+        """
         reason = self.watchdog.check_state(self._clock(), self.ekf.health())
+        reads = 0
+        while self.watchdog.last_state_trip is StateTrip.STALE and reads < _MAX_CATCH_UP_READS \
+                and self._link.input_waiting():
+            self._pump(0.0)
+            reads += 1
+            reason = self.watchdog.check_state(self._clock(), self.ekf.health())
         if reason is not None:
             self._route_active = False
             self._zero_and_hold()
