@@ -15,7 +15,8 @@ PX4 behaviour reproduced (commander + navigator + flight tasks, simplified):
 * offboard accepts SET_POSITION_TARGET_LOCAL_NED and SET_ATTITUDE_TARGET as PX4 interprets them;
   entry needs a setpoint younger than COM_OF_LOSS_T; a stream gap of COM_OF_LOSS_T triggers
   COM_OBL_RC_ACT; bad setpoints (NaN, out of range, unsupported mask/frame) are refused and counted;
-* leaving the geofence (the mission container shrunk by `geofence_margin_m`) triggers GF_ACTION;
+* leaving the geofence (the mission container shrunk by `geofence_margin_m`) triggers GF_ACTION, and
+  arming outside it is denied (PX4's pre-arm geofence check);
 * a failsafe action taken (offboard loss, geofence) sets `failsafe` until the user commands a mode or
   the vehicle disarms (PX4's vehicle_status.failsafe; HEARTBEAT then reports MAV_STATE_CRITICAL);
 * DO_REPOSITION (`reposition`) in Hold glides the hold point to a new position, as PX4's navigator does;
@@ -27,6 +28,7 @@ from __future__ import annotations
 
 import math
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass
 from enum import IntEnum
 
@@ -45,6 +47,7 @@ from sim.controller import (
 )
 from sim.estimator import EstimatorConfig, StateEstimator, VehicleEstimate
 from sim.frames import GeodeticPoint, mission_to_ned, ned_to_mission
+from sim.geofence import GEOFENCE_MARGIN_M, Geofence
 from sim.mission import Mission
 from sim.params import ParameterStore
 from sim.sensors import BatteryState, GpsSample, ImuSample, SensorConfig, SensorNoise, SensorSuite
@@ -155,9 +158,9 @@ class AutopilotConfig:
     """Position control and commander logic run every this many physics steps (50 Hz at 250 Hz)."""
     idle_thrust: float = 0.05
     """Rotor thrust fraction while armed on the ground (PX4 spins armed motors at idle)."""
-    geofence_margin_m: float = 1.0
-    """The fence is the container shrunk by this much on its walls and ceiling (the floor is for landing);
-    more than the collision radius, so that a vehicle held at the fence does not touch the wall."""
+    geofence_margin_m: float = GEOFENCE_MARGIN_M
+    """The fence is the container shrunk by this much on its walls and ceiling (sim.geofence, where the
+    mission checker takes the room a route needs inside it from)."""
     max_setpoint_position_m: float = 10_000.0
     max_setpoint_velocity_mps: float = 50.0
     max_setpoint_acceleration_mps2: float = 50.0
@@ -238,9 +241,7 @@ class Autopilot:
         self.dt_s = self.vehicle.dt_s
         self._log_period = max(1, round(1.0 / (self.config.truth_log_rate_hz * self.dt_s)))
         self._reset_commander()
-        c = mission.container
-        m = self.config.geofence_margin_m
-        self._fence = (m, c.length_m - m, -c.width_m / 2 + m, c.width_m / 2 - m, c.height_m - m)
+        self.geofence = Geofence.of_container(mission.container, self.config.geofence_margin_m)
 
     def _reset_commander(self) -> None:
         """Commander, mode and offboard state of a vehicle just booted: disarmed on the ground, in Hold."""
@@ -293,11 +294,10 @@ class Autopilot:
         if not math.isfinite(yaw_rad):
             raise ValueError(f"reset_airborne: yaw_rad = {yaw_rad!r} must be finite")
         x, y, z = (float(c) for c in ned_to_mission(start))
-        x0, x1, y0, y1, z1 = self._fence
         z0 = self.vehicle.config.rest_height_m + self.vehicle.config.collision_radius_m
-        if not (x0 <= x <= x1 and y0 <= y <= y1 and z0 <= z <= z1):
+        if not (self.geofence.contains((x, y, z)) and z0 <= z):
             raise ValueError(f"reset_airborne: mission-frame start ({x:.3f}, {y:.3f}, {z:.3f}) m is outside the "
-                             f"geofence x in [{x0}, {x1}], y in [{y0}, {y1}], z in [{z0:.3f}, {z1}]; start inside it")
+                             f"geofence ({self.geofence.describe()}, z >= {z0:.3f} m); start inside it")
         radius = self.vehicle.config.collision_radius_m
         if self._scene is not None and self._scene.distance((x, y, z)) <= radius:
             raise ValueError(f"reset_airborne: mission-frame start ({x:.3f}, {y:.3f}, {z:.3f}) m is within the "
@@ -367,16 +367,24 @@ class Autopilot:
         """Where Hold / position mode keeps the vehicle (NaN on free axes), None before any hold."""
         return self._hold_target
 
+    status_listener: Callable[[float, int, str], None] | None = None
+    """Told every status text as it is said: (simulated time s, MAV_SEVERITY, text with its detail, e.g.
+    "Crash detected: collision with obstacles[1] (cylinder)"). None (the default, as in the policy env): the
+    texts are only queued for `pop_status_texts`. `snakefly sitl` sets its console here (sim/sitl.py)."""
+
     def pop_status_texts(self) -> list[tuple[int, str]]:
-        """(MAV_SEVERITY, text) queued since the last call."""
+        """(MAV_SEVERITY, text) queued since the last call (the STATUSTEXTs, PX4's wording, no detail)."""
         if not self._status:
             return []
         out = list(self._status)
         self._status.clear()
         return out
 
-    def _say(self, severity: Severity, text: str) -> None:
+    def _say(self, severity: Severity, text: str, detail: str = "") -> None:
+        """Queue a status text; the listener also gets `detail` after it (what the short STATUSTEXT leaves out)."""
         self._status.append((int(severity), text))
+        if self.status_listener is not None:
+            self.status_listener(self.time_s, int(severity), f"{text}: {detail}" if detail else text)
 
     # ---------------------------------------------------------------------------------------------
     # Stepping
@@ -425,6 +433,10 @@ class Autopilot:
                 return CommandResult.DENIED
             if self.landed_state != LandedState.ON_GROUND:
                 self._say(Severity.CRITICAL, "Arming denied: vehicle not landed")
+                return CommandResult.DENIED
+            if not self.geofence.contains(ned_to_mission(self.estimator.pos)):
+                # PX4's pre-arm geofence check (GF_ACTION enabled): no arming where the fence would act at once.
+                self._say(Severity.CRITICAL, "Arming denied: vehicle outside geofence")
                 return CommandResult.DENIED
             if self.nav_state == NavState.OFFBOARD and not self._offboard_fresh():
                 self._say(Severity.CRITICAL, "Arming denied: no offboard setpoint")
@@ -577,9 +589,8 @@ class Autopilot:
 
     def _reposition_target_ok(self, target_ned_m: tuple[float, ...]) -> bool:
         x, y, z = ned_to_mission(target_ned_m)
-        x0, x1, y0, y1, z1 = self._fence
         z0 = self.vehicle.config.rest_height_m + self.vehicle.config.collision_radius_m
-        if not (x0 <= x <= x1 and y0 <= y <= y1 and z <= z1):
+        if not self.geofence.contains((x, y, z)):
             self._say(Severity.CRITICAL, "Reposition is outside geofence")
             return False
         if z < z0:
@@ -783,7 +794,10 @@ class Autopilot:
         e = self.estimator
         cfg = self.config
         hover = p.get("MPC_THR_HOVER")
-        if self.landed_state in (LandedState.IN_AIR, LandedState.LANDING):
+        # Landing while still on the floor (a take-off stopped before lift-off) is a landing too: PX4's land
+        # detector never left "landed", so the vehicle disarms COM_DISARM_LAND after it, as after any landing.
+        spooling_down = self.landed_state == LandedState.TAKEOFF and self.nav_state == NavState.AUTO_LAND
+        if self.landed_state in (LandedState.IN_AIR, LandedState.LANDING) or spooling_down:
             vel = e.vel
             slow = abs(vel[2]) < cfg.landed_speed_mps and math.hypot(vel[0], vel[1]) < 2 * cfg.landed_speed_mps
             low_thrust = self._att_sp.collective_thrust < cfg.landed_thrust_ratio * hover
@@ -831,15 +845,10 @@ class Autopilot:
         t_stop = math.hypot(vel[0], vel[1]) / (2.0 * acc)
         vz_up = min(0.0, vel[2])
         p = (pos[0] + vel[0] * t_stop, pos[1] + vel[1] * t_stop, pos[2] + vz_up * abs(vz_up) / (2.0 * acc))
-        x, y, z = ned_to_mission(p)
-        x0, x1, y0, y1, z1 = self._fence
-        return bool(x0 <= x <= x1 and y0 <= y <= y1 and z <= z1)
+        return self.geofence.contains(ned_to_mission(p))
 
     def _clamp_to_fence(self, p_ned: tuple[float, float, float]) -> tuple[float, float, float]:
-        x, y, z = ned_to_mission(p_ned)
-        x0, x1, y0, y1, z1 = self._fence
-        clamped = (min(max(x, x0), x1), min(max(y, y0), y1), min(z, z1))
-        n, e, d = mission_to_ned(clamped)
+        n, e, d = mission_to_ned(self.geofence.clamp(ned_to_mission(p_ned)))
         return (float(n), float(e), float(d))
 
     # ---------------------------------------------------------------------------------------------
@@ -950,12 +959,13 @@ class Autopilot:
         # Floor: touching down is normal; hard or sideways contact is a crash.
         on_ground = v.on_ground()
         if on_ground and not self._was_on_ground and self._last_descent_mps > self.config.floor_crash_speed_mps:
-            self._crash(f"crash_floor impact {self._last_descent_mps:.1f} m/s")
+            self._crash(f"crash_floor impact {self._last_descent_mps:.1f} m/s",
+                        f"floor impact at {self._last_descent_mps:.1f} m/s")
             return
         if on_ground:
             tilt = math.acos(max(-1.0, min(1.0, math.cos(v.roll_rad) * math.cos(v.pitch_rad))))
             if tilt > self.config.floor_crash_tilt_rad:
-                self._crash("crash_floor tipped over")
+                self._crash("crash_floor tipped over", "tipped over on the floor")
                 return
         self._was_on_ground = on_ground
         self._last_descent_mps = v.vz_mps
@@ -974,14 +984,27 @@ class Autopilot:
         self._collision_ref = (x, y, z)
         self._collision_clear_m = d - radius
         if d <= radius:
-            self._crash("collision")
+            self._crash("collision", f"collision with {self._what_was_hit((x, y, zq))}")
 
-    def _crash(self, event: str) -> None:
+    def _what_was_hit(self, point: tuple[float, float, float]) -> str:
+        """What a collision at `point` (mission frame) touched: the mission's obstacle, as its file names it
+        (`obstacles[1] (cylinder)`), or the container's "wall" or "ceiling" (the floor is checked apart)."""
+        assert self._scene is not None
+        _, index = self._scene.distance_and_obstacle(point)
+        if index >= 0:
+            return f"obstacles[{index}] ({self._scene.mission.obstacles[index].shape})"
+        c = self._scene.mission.container
+        x, y, z = point
+        wall_gap = min(x, c.length_m - x, c.width_m / 2 - y, c.width_m / 2 + y)
+        return "ceiling" if c.height_m - z < wall_gap else "wall"
+
+    def _crash(self, event: str, detail: str) -> None:
+        """Crashed: "Crash detected" (the STATUSTEXT, as PX4 says it; `detail`, what was hit, only to the
+        status listener), then disarmed if armed; the truth log gets the event's first word."""
         self.crashed = True
+        self._say(Severity.CRITICAL, "Crash detected", detail)
         if self.armed:
-            self._do_disarm("Crash detected", Severity.CRITICAL)
-        else:
-            self._say(Severity.CRITICAL, "Crash detected")
+            self._do_disarm("Disarmed by crash", Severity.CRITICAL)
         if self.truth_log is not None:
             self._log_row(event.split(" ")[0])
 

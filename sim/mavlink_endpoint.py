@@ -1126,6 +1126,9 @@ class MavlinkEndpoint:
             outcome = handler(args, link)
         if outcome.result != M.MAV_RESULT_ACCEPTED:
             link.counters.rx_rejected_commands += 1
+        # What the command made the vehicle say goes out before its COMMAND_ACK, as PX4's commander reports a
+        # failed pre-arm check before it answers: a client reading the ACK already has the reason.
+        self.publish_status_texts()
         link.send(link.encoder.command_ack_encode(args.command, int(outcome.result), 0, 0,
                                                   msg.get_srcSystem(), msg.get_srcComponent()))
         for followup in outcome.followups:

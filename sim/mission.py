@@ -373,7 +373,7 @@ def _yaml_lines(text: str) -> dict[tuple, int]:
 
 
 def _placement_problems(mission: Mission) -> list[tuple[tuple, str, str]]:
-    """Start and goal must lie inside the container and outside every obstacle.
+    """Start and goal must lie inside the container, outside every obstacle and well inside the geofence.
 
     Returns (field location, field path, message) for each problem.
     """
@@ -395,4 +395,25 @@ def _placement_problems(mission: Mission) -> list[tuple[tuple, str, str]]:
         if d <= 0.0 and index >= 0:
             problems.append((field, f"route.{key}", f"{shown} is inside obstacles[{index}] "
                              f"({mission.obstacles[index].shape}); move it out of the obstacle"))
+            continue
+        problems.extend(_fence_problems(mission, key, point))
     return problems
+
+
+def _fence_problems(mission: Mission, key: str, point: tuple[float, float, float]) -> list[tuple[tuple, str, str]]:
+    """The route's `key` point (the start: every start its trials may draw) must keep ROUTE_FENCE_CLEARANCE_M
+    inside the vehicle's geofence, or the vehicle cannot arm, take off or hover there (sim.geofence)."""
+    from sim.geofence import GEOFENCE_MARGIN_M, ROUTE_FENCE_CLEARANCE_M, Geofence, start_box_corners
+
+    fence = Geofence.of_container(mission.container)
+    jitter = mission.trials.start_jitter_m if key == "start" else (0.0, 0.0, 0.0)
+    room_m = min(fence.inside_distance_m(p) for p in start_box_corners(point, jitter))
+    if room_m >= ROUTE_FENCE_CLEARANCE_M:
+        return []
+    need_m = GEOFENCE_MARGIN_M + ROUTE_FENCE_CLEARANCE_M
+    with_jitter = " (counting trials.start_jitter_m)" if any(jitter) else ""
+    return [(("route", key), f"route.{key}",
+             f"= {list(point)} leaves {max(room_m, 0.0):.2f} m to the vehicle's geofence{with_jitter}, which is "
+             f"the container less {GEOFENCE_MARGIN_M:g} m on the walls and ceiling ({fence.describe()}); "
+             f"{ROUTE_FENCE_CLEARANCE_M:g} m are needed to arm, take off and hover there: keep it at least "
+             f"{need_m:g} m from every wall and the ceiling{' with the jitter added' if any(jitter) else ''}")]

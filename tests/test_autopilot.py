@@ -173,6 +173,32 @@ def test_land_detects_touchdown_and_disarms():
     assert "Disarmed by landing" in [t for _, t in ap.pop_status_texts()]
 
 
+def test_land_before_lift_off_disarms_as_after_a_landing():
+    """A take-off stopped on the floor (hold, then land, before the vehicle left it) still ends disarmed."""
+    ap = Autopilot(OPEN, seed=3)
+    ap.run_for(1.2)
+    assert ap.arm() == CommandResult.ACCEPTED and ap.takeoff() == CommandResult.ACCEPTED
+    ap.run_for(0.05)
+    assert ap.landed_state == LandedState.TAKEOFF
+    assert ap.hold() == CommandResult.ACCEPTED
+    ap.run_for(1.0)
+    assert ap.land() == CommandResult.ACCEPTED
+    for _ in range(round(10.0 / ap.dt_s)):
+        ap.step()
+        if not ap.armed:
+            break
+    assert not ap.armed and not ap.crashed and ap.landed_state == LandedState.ON_GROUND
+    assert "Disarmed by landing" in [t for _, t in ap.pop_status_texts()]
+
+
+def test_arming_outside_the_geofence_is_denied_with_the_reason():
+    """PX4's pre-arm geofence check: a vehicle placed outside the fence may not arm, and says why."""
+    ap = Autopilot(OPEN, seed=4, start_ned_m=(0.5, 0.0, -0.055))  # 0.5 m from the start wall: fence at 1 m
+    ap.run_for(1.2)
+    assert ap.arm() == CommandResult.DENIED and not ap.armed
+    assert "Arming denied: vehicle outside geofence" in [t for _, t in ap.pop_status_texts()]
+
+
 def test_geofence_exit_triggers_hold():
     ap = _airborne(SHORT, seed=8)
     _start_offboard(ap)

@@ -16,6 +16,17 @@ EXPECTED_ERRORS = {
         "{path}: 1 problem(s) in the mission:\n{path}:5: obstacles[0]: opening top (bottom_m + "
         "height_m = 16.0 m) is above the panel height 15.0 m; lower the opening or raise the panel"
     ),
+    "start_on_geofence.yaml": (
+        "{path}:3: route.start = [1.0, 0.0, 5.0] leaves 0.00 m to the vehicle's geofence, which is the container "
+        "less 1 m on the walls and ceiling (x in [1, 19], y in [-6.5, 6.5], z <= 14 m); 0.5 m are needed to arm, "
+        "take off and hover there: keep it at least 1.5 m from every wall and the ceiling"
+    ),
+    "start_jitter_beyond_geofence.yaml": (
+        "{path}:3: route.start = [2.0, 1.8, 5.0] leaves 0.20 m to the vehicle's geofence (counting "
+        "trials.start_jitter_m), which is the container less 1 m on the walls and ceiling (x in [1, 19], y in "
+        "[-3, 3], z <= 14 m); 0.5 m are needed to arm, take off and hover there: keep it at least 1.5 m from every "
+        "wall and the ceiling with the jitter added"
+    ),
     "goal_outside_container.yaml": (
         "{path}:3: route.goal = [25.0, 0.0, 5.0] is outside the container (x in 0..20.0, y in "
         "-7.5..7.5, z in 0..15.0); move it inside"
@@ -78,7 +89,7 @@ EXPECTED_ERRORS = {
 ISSUE_EXAMPLE = """
 name: train
 container: {length_m: 20.0, width_m: 15.0, height_m: 15.0}
-route: {start: [1.0, 0.0, 5.0], goal: [19.0, 0.0, 5.0], goal_radius_m: 1.0}
+route: {start: [2.0, 0.0, 5.0], goal: [18.0, 0.0, 5.0], goal_radius_m: 1.0}
 obstacles:
   - {shape: hex_prism, center: [6.0, 0.5], diameter_m: 2.55, height_m: 15.0, yaw_deg: 0.0}
   - {shape: box, center: [10.0, -2.0, 5.0], size_m: [2.0, 2.0, 2.0], yaw_deg: 30.0}
@@ -106,7 +117,7 @@ def test_bad_file_gives_its_exact_error(name: str) -> None:
 def test_issue_example_is_accepted() -> None:
     mission = parse_mission(ISSUE_EXAMPLE, source="example.yaml")
     assert [o.shape for o in mission.obstacles] == ["hex_prism", "box", "cylinder", "sphere", "door"]
-    assert mission.route.length_m == pytest.approx(18.0)
+    assert mission.route.length_m == pytest.approx(16.0)
     assert mission.trials.start_jitter_m == (0.0, 1.0, 0.3)
     door = mission.obstacles[4]
     assert door.opening.offset_m == 2.0 and door.thickness_m == 0.3
