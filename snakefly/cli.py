@@ -2,16 +2,28 @@
 
 Each layer registers its own sub-commands (`sim.cli`, later `policy.cli` and `bridge.cli`), so the
 companion-computer path never imports the training stack. A user's mistake (`UserInputError`) is
-printed without a traceback and exits with code 2.
+printed without a traceback and exits with code 2, and so is a command run without the optional extra it
+needs (`pip install .` leaves out `[sim]` and `[train]`): one line names the command, the missing package,
+the extra and the install command. Any other missing module is a bug and keeps its traceback.
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib
+import importlib.util
 import sys
 from collections.abc import Sequence
 
 from sim.errors import UserInputError
+
+# The optional extras of pyproject.toml, by the top-level packages they bring (mavsdk, pytest and the rest of
+# `[test]` are needed by the tests only).
+EXTRA_OF_PACKAGE = {"jsbsim": "sim", "gymnasium": "sim", "torch": "train", "onnx": "train", "tensorboard": "train"}
+_EXTRA_TITLES = {"sim": "the simulator extra", "train": "the training extra"}
+# Commands whose parser imports the extra's code while it parses: `train` takes its options from config
+# classes that live beside torch. They are imported before parsing, where `main` sees what is missing.
+_IMPORTED_BEFORE_PARSING = {"train": "policy.train"}
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -52,16 +64,54 @@ def _version() -> str:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the command line; returns the process exit code."""
-    parser = build_parser()
-    args = parser.parse_args(argv)
+    argv = sys.argv[1:] if argv is None else list(argv)
+    command = next((a for a in argv if not a.startswith("-")), None)  # the top level's options take no value
     try:
+        if command in _IMPORTED_BEFORE_PARSING:
+            importlib.import_module(_IMPORTED_BEFORE_PARSING[command])
+        parser = build_parser()
+        args = parser.parse_args(argv)
+        for package in _needed_by_child_processes(args):
+            if not _installed(package):
+                raise ModuleNotFoundError(f"No module named {package!r}", name=package)
         return int(args.func(args) or 0)
     except UserInputError as exc:
         print(f"snakefly: error: {exc}", file=sys.stderr)
         return 2
+    except ModuleNotFoundError as exc:
+        package = (exc.name or "").partition(".")[0]
+        extra = EXTRA_OF_PACKAGE.get(package)
+        if extra is None or _installed(package):  # not an extra, or an extra that is there but broken: a bug
+            raise
+        print(missing_extra_message(command or "", package, extra), file=sys.stderr, flush=True)
+        return 2
     except KeyboardInterrupt:
         print("snakefly: interrupted", file=sys.stderr)
         return 130
+
+
+def missing_extra_message(command: str, package: str, extra: str) -> str:
+    """The one line for a command run without the extra that brings `package`."""
+    return (f"snakefly: error: `snakefly {command}` needs {_EXTRA_TITLES[extra]} ({package} is not installed): "
+            f"pip install 'snakefly[{extra}]' (from a clone: pip install '.[{extra}]')")
+
+
+def _needed_by_child_processes(args: argparse.Namespace) -> tuple[str, ...]:
+    """Packages of an extra that a command needs only in the processes it starts, where `main` cannot see them
+    missing: every SITL (`python -m sim.sitl`) imports JSBSim, and `fly` and the full pipeline of `evaluate` and
+    `reproduce` start SITLs (without JSBSim each would fail, and the trials with it)."""
+    command = getattr(args, "command", None)
+    full_pipeline = command in ("evaluate", "reproduce") and getattr(args, "pipeline", None) == "full"
+    starts_sitl = command == "fly" or full_pipeline
+    return ("jsbsim",) if starts_sitl else ()
+
+
+def _installed(package: str) -> bool:
+    """Whether a top-level package can be imported here (found on the path, not imported)."""
+    try:
+        return importlib.util.find_spec(package) is not None
+    except ImportError:  # an import hook that refuses it
+        return False
 
 
 if __name__ == "__main__":
