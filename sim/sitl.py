@@ -704,6 +704,7 @@ def run_command(args: argparse.Namespace) -> int:
             print(line)
         if runner.truth_log_path is not None:
             print(f"  truth log: {runner.truth_log_path}")
+        print(f"  flight code ready in {runner.warm_up_s:.2f} s (numba kernels compiled, or loaded from their cache)")
         print(READY_LINE, flush=True)
         stats = runner.run()
     finally:
