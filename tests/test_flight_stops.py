@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from bundles import write_constant_bundle
+from bundles import write_constant_bundle, write_open_mission
 from fault_flights import (
     NAV_AUTO_LOITER,
     NAV_OFFBOARD,
@@ -38,23 +38,13 @@ from bridge.sequence import FINAL_DISARMED, FINAL_FAILSAFE_PREFIX
 from sim.faultproxy import FaultProxy, FaultProxyConfig
 from sim.truth_log import TruthLog
 
-OPEN_MISSION_YAML = """\
-name: stops_open
-description: Obstacle-free container for the stop tests.
-container: {length_m: 30.0, width_m: 12.0, height_m: 10.0}
-route: {start: [2.0, 0.0, 3.0], goal: [14.0, 0.0, 3.0], goal_radius_m: 1.0}
-obstacles: []
-trials: {count: 1, time_limit_s: 30.0}
-"""
 SITL_FREEZE_S = 0.8
 """How long the SITL process stands still after arming: above the bridge's 0.35 s stale-state limit."""
 
 
 @pytest.fixture(scope="module")
 def open_mission(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    path = tmp_path_factory.mktemp("missions") / "stops_open.yaml"
-    path.write_text(OPEN_MISSION_YAML, encoding="utf-8")
-    return path
+    return write_open_mission(tmp_path_factory.mktemp("missions"))
 
 
 @pytest.fixture(scope="module")

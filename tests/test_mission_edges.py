@@ -108,8 +108,8 @@ def test_arming_outside_the_fence_is_reported_with_px4s_reason(tmp_path: Path, f
     flight.open_link()
     server.start()
     try:
-        with pytest.raises(PreflightError, match="arming denied by the vehicle .*Arming denied: vehicle outside "
-                                                 "geofence"):
+        with pytest.raises(PreflightError, match=r"arming denied by the vehicle .*Arming denied: vehicle outside "
+                                                 r"geofence"):
             flight.run()
     finally:
         server.stop()
