@@ -344,19 +344,27 @@ class MissionFlight:
     def take_off(self) -> None:
         """Take off to the route start's altitude and wait until the vehicle holds there."""
         altitude_m = float(self.runtime.route.start_m[2])
+        modes_before = len(self.monitor.mode_changes)
         cmd = self._command(self._link.takeoff(altitude_m, wait_ack=False), "take-off")
         if not cmd.accepted:
             raise _PhaseEnd("stopped", f"take-off refused ({cmd.result_name})")
 
         def at_altitude() -> bool:
             main, sub = px4_mode_parts(self.monitor.custom_mode or 0)
-            altitude = -float(self.ekf.state.position_ned_m[2])
-            return (main, sub) == (PX4_MAIN_AUTO, PX4_SUB_AUTO_LOITER) \
-                and abs(altitude - altitude_m) <= self.flight.altitude_tolerance_m
+            if (main, sub) != (PX4_MAIN_AUTO, PX4_SUB_AUTO_LOITER):
+                return False
+            state = self.ekf.state
+            if abs(-float(state.position_ned_m[2]) - altitude_m) <= self.flight.altitude_tolerance_m:
+                return True
+            # PX4 raises a take-off below MIS_TAKEOFF_ALT to it ("Using minimum takeoff altitude"): then the
+            # take-off is done where the vehicle holds after it, and the way to the start fixes the altitude.
+            took_off = any(name == "AUTO.TAKEOFF" for _, name in self.monitor.mode_changes[modes_before:])
+            return took_off and abs(float(state.velocity_ned_mps[2])) <= self.flight.start_max_speed_mps
 
         self._wait(at_altitude, self.flight.takeoff_timeout_s, "take-off")
-        self._event("took_off", altitude_m=altitude_m)
-        self.report.step(f"took off to {altitude_m:.1f} m")
+        reached_m = -float(self.ekf.state.position_ned_m[2])
+        self._event("took_off", altitude_m=altitude_m, reached_m=reached_m)
+        self.report.step(f"took off to {reached_m:.1f} m")
 
     def go_to_start(self) -> None:
         """Stream position setpoints at the route start, enter OFFBOARD, wait until there and slow."""

@@ -468,12 +468,18 @@ class Autopilot:
         self._say(severity, text)
 
     def takeoff(self, altitude_m: float | None = None) -> CommandResult:
-        """AUTO_TAKEOFF to `altitude_m` above home (None or NaN: MIS_TAKEOFF_ALT)."""
-        if altitude_m is None or altitude_m != altitude_m:
-            altitude_m = self.params.get("MIS_TAKEOFF_ALT")
-        if not math.isfinite(altitude_m) or altitude_m <= 0.0:
-            self._say(Severity.CRITICAL, f"Takeoff denied: altitude {altitude_m} m is not positive")
-            return CommandResult.DENIED
+        """AUTO_TAKEOFF to `altitude_m` above home (None, NaN or infinite: MIS_TAKEOFF_ALT).
+
+        As PX4's navigator (takeoff.cpp): an altitude below MIS_TAKEOFF_ALT is raised to it, with the
+        STATUSTEXT "Using minimum takeoff altitude" (MAVProxy's `takeoff 3` sends 3 m AMSL, far below home).
+        """
+        minimum_m = self.params.get("MIS_TAKEOFF_ALT")
+        if altitude_m is None or not math.isfinite(altitude_m):
+            altitude_m = minimum_m
+        elif altitude_m < minimum_m:
+            if altitude_m < minimum_m - 0.1:  # PX4 says nothing about a difference under 10 cm
+                self._say(Severity.CRITICAL, f"Using minimum takeoff altitude: {minimum_m:.2f} m")
+            altitude_m = minimum_m
         if self.crashed or not self.estimator.position_valid:
             self._say(Severity.CRITICAL, "Takeoff denied: no valid position estimate")
             return CommandResult.DENIED

@@ -173,6 +173,21 @@ def test_land_detects_touchdown_and_disarms():
     assert "Disarmed by landing" in [t for _, t in ap.pop_status_texts()]
 
 
+def test_takeoff_below_the_minimum_altitude_climbs_to_it_as_px4_does():
+    """PX4's navigator raises a take-off altitude below MIS_TAKEOFF_ALT to it and says so (MAVProxy's `takeoff 3`
+    asks for 3 m AMSL, hundreds of metres below home); an infinite one takes MIS_TAKEOFF_ALT too."""
+    for asked_m in (-485.0, math.inf):
+        ap = Autopilot(OPEN, seed=2)
+        ap.run_for(1.2)
+        assert ap.arm() == CommandResult.ACCEPTED
+        assert ap.takeoff(asked_m) == CommandResult.ACCEPTED
+        ap.run_for(6.0)
+        assert ap.nav_state == NavState.AUTO_LOITER
+        assert -ap.estimator.pos[2] == pytest.approx(ap.params.get("MIS_TAKEOFF_ALT"), abs=0.3)
+        texts = [t for _, t in ap.pop_status_texts()]
+        assert ("Using minimum takeoff altitude: 2.50 m" in texts) == math.isfinite(asked_m), texts
+
+
 def test_land_before_lift_off_disarms_as_after_a_landing():
     """A take-off stopped on the floor (hold, then land, before the vehicle left it) still ends disarmed."""
     ap = Autopilot(OPEN, seed=3)

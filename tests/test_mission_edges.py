@@ -1,10 +1,11 @@
 """The mission check and the vehicle's geofence agree: what `snakefly scene check` accepts, `snakefly fly` flies.
 
 Routes whose start and goal sit right at the allowed room by each wall and the ceiling (1.5 m: the fence's
-1 m margin plus the 0.5 m the route needs inside it, sim.geofence) are accepted and flown end to end by the
-real `snakefly fly` (SITL process, MAVLink on 127.0.0.1, the bridge, a constant forward ONNX actor); 5 cm
-closer, the check refuses them, naming the field. A vehicle placed outside the fence anyway is denied
-arming by the SITL's pre-arm check, and the bridge reports PX4's reason rather than a time-out.
+1 m margin plus the 0.5 m the route needs inside it, sim.geofence), and a route 1 m over the floor, are
+accepted and flown end to end by the real `snakefly fly` (SITL process, MAVLink on 127.0.0.1, the bridge,
+a constant forward ONNX actor); 5 cm closer, the check refuses them, naming the field. A vehicle placed
+outside the fence anyway is denied arming by the SITL's pre-arm check, and the bridge reports PX4's reason
+rather than a time-out.
 """
 
 from __future__ import annotations
@@ -55,9 +56,14 @@ def forward_bundle(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return write_constant_bundle(tmp_path_factory.mktemp("bundles") / "forward.snakefly", (0.75, 0.0))
 
 
-@pytest.mark.parametrize("name", sorted(EDGE_ROUTES))
+LOW_ROUTE = ((2.0, 0.0, 1.0), (16.0, 0.0, 1.0))
+"""A route 1 m over the floor: below PX4's MIS_TAKEOFF_ALT (2.5 m), to which the take-off is raised; the bridge
+then descends to the start in OFFBOARD."""
+
+
+@pytest.mark.parametrize("name", [*sorted(EDGE_ROUTES), "low_over_the_floor"])
 def test_a_route_at_the_edge_is_accepted_and_flies(name: str, tmp_path: Path, forward_bundle: Path) -> None:
-    start, goal = EDGE_ROUTES[name]
+    start, goal = EDGE_ROUTES.get(name, LOW_ROUTE)
     path = tmp_path / f"{name}.yaml"
     path.write_text(_mission_yaml(name, start, goal), encoding="utf-8")
     check = subprocess.run([sys.executable, "-m", "snakefly", "scene", "check", str(path)], capture_output=True,

@@ -149,7 +149,6 @@ def _hostile_commands(c: WireClient) -> None:
         ((31337, 1, 2, 3), M.MAV_RESULT_UNSUPPORTED),
         ((M.MAV_CMD_SET_MESSAGE_INTERVAL, nan, 1000), M.MAV_RESULT_DENIED),
         ((M.MAV_CMD_REQUEST_MESSAGE, 99999), M.MAV_RESULT_DENIED),
-        ((M.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, -1e9), M.MAV_RESULT_DENIED),
         # DO_REPOSITION with the switch-to-Hold flag: a DENIED one must not switch either.
         ((M.MAV_CMD_DO_REPOSITION, -1, 1, 0, nan, 123.0, 8.0, 500.0), M.MAV_RESULT_DENIED),  # latitude
         ((M.MAV_CMD_DO_REPOSITION, -1, 1, 0, math.inf, nan, nan, nan), M.MAV_RESULT_DENIED),  # yaw

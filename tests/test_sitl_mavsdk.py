@@ -1,10 +1,11 @@
-"""Stock MAVSDK-Python flies `python -m sim.sitl` (the `snakefly sitl` command line) over UDP.
+"""Stock MAVSDK-Python's gRPC wrapper (`mavsdk_grpc`) flies `python -m sim.sitl` (the `snakefly sitl` command line).
 
-The MAVSDK generation is the gRPC one (PyPI `mavsdk` 3.17.x, pinned `mavsdk>=3.17,<4`): it ships
-`mavsdk_server`, the C++ MAVSDK core, and talks to it over gRPC, so this test runs the real MAVSDK
-C++ implementation that ground tools and companion computers use. (`mavsdk` 4.x binds the C++ library
-directly with another API and no `mavsdk_server`.) The SITL runs in real time: MAVSDK's timeouts are
-wall-clock timeouts.
+The client is PyPI `mavsdk-grpc` 4.x, imported as `mavsdk_grpc`: the gRPC generation of MAVSDK-Python
+(called `mavsdk` up to 3.x), which ships `mavsdk_server`, the C++ MAVSDK core, and talks to it over gRPC,
+so this test runs the real MAVSDK C++ implementation that ground tools and companion computers use, as
+a separate process with its own UDP socket. The native binding (PyPI `mavsdk` 4.x, no `mavsdk_server`)
+flies the same SITL in tests/test_sitl_mavsdk_native.py. The SITL runs in real time: MAVSDK's timeouts
+are wall-clock timeouts.
 
 The flight: connect, wait for health (global position, home position, armable), check the parameter
 protocol (MIS_TAKEOFF_ALT, the INT32 COM_OBL_RC_ACT) and the mission-protocol minimum (an empty plan
@@ -17,27 +18,26 @@ from __future__ import annotations
 
 import asyncio
 import math
-import warnings
 from pathlib import Path
 from typing import Any
 
 import pytest
+
+# A test requirement (pip install 'mavsdk-grpc>=4'): missing, this test fails instead of skipping.
+from mavsdk_grpc import System
+from mavsdk_grpc.mission_raw import MissionItem, MissionRawError, MissionRawResult
+from mavsdk_grpc.offboard import VelocityNedYaw
+from mavsdk_grpc.telemetry import FlightMode
 from sitl_fixtures import free_tcp_port, free_udp_port, write_empty_mission
 
 from sim.frames import GeodeticPoint, ned_to_geodetic
 from sim.sitl import SitlProcess
 from sim.truth_log import read_truth_log
 
-with warnings.catch_warnings():
-    # mavsdk 3.17.4 warns at import that the name now belongs to the 4.x binding; the pin is deliberate.
-    warnings.simplefilter("ignore", FutureWarning)
-    # A test requirement (pip install 'mavsdk>=3.17,<4'): missing, this test fails instead of skipping.
-    from mavsdk import System
-    from mavsdk.mission_raw import MissionItem, MissionRawError, MissionRawResult
-    from mavsdk.offboard import VelocityNedYaw
-    from mavsdk.telemetry import FlightMode
+# mavsdk_grpc 4.0.5 finds mavsdk_server with importlib.resources.path(), deprecated in Python 3.11: not ours.
+pytestmark = pytest.mark.filterwarnings("ignore:path is deprecated:DeprecationWarning")
 
-FLIGHT_TIMEOUT_S = 90.0
+FLIGHT_TIMEOUT_S = 60.0
 CRUISE_NORTH_MPS = 1.0
 CRUISE_S = 4.0
 GOTO_EAST_M = 3.0
@@ -58,18 +58,21 @@ async def _first(stream: Any, predicate: Any, timeout_s: float, what: str) -> An
 
 
 async def _fly(drone: System, sitl_remote_port: int) -> dict[str, float]:
+    print("-- Waiting for the drone to connect")
     await drone.connect(system_address=f"udpin://127.0.0.1:{sitl_remote_port}")
     await _first(drone.core.connection_state(), lambda s: s.is_connected, 20, "connection")
+
+    print("-- Waiting for global position, home position and armable")
     await _first(drone.telemetry.health(),
                  lambda h: h.is_global_position_ok and h.is_home_position_ok and h.is_armable, 30, "health")
 
-    # Parameter protocol: a float read, write, read back; an INT32 read (bytewise encoding).
+    print("-- Parameters: a float read, write, read back; an INT32 read (bytewise encoding)")
     assert await drone.param.get_param_float("MIS_TAKEOFF_ALT") == pytest.approx(2.5)
     await drone.param.set_param_float("MIS_TAKEOFF_ALT", 3.0)
     assert await drone.param.get_param_float("MIS_TAKEOFF_ALT") == pytest.approx(3.0)
     assert await drone.param.get_param_int("COM_OBL_RC_ACT") == 5
 
-    # Mission protocol minimum: the (empty) plan downloads; an upload is refused at once, not timed out.
+    print("-- Mission protocol: the (empty) plan downloads; an upload is refused at once, not timed out")
     home = await _first(drone.telemetry.home(), lambda _: True, 5, "home")
     assert await drone.mission_raw.download_mission() == []
     waypoint = MissionItem(0, MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, MAV_CMD_NAV_WAYPOINT, 1, 1, 0.0, 0.0, 0.0,
@@ -78,24 +81,36 @@ async def _fly(drone: System, sitl_remote_port: int) -> dict[str, float]:
         await drone.mission_raw.upload_mission([waypoint])
     upload_result = refused.value._result.result
 
+    print("-- Arming")
     await drone.action.arm()
+
+    print("-- Taking off")
     await drone.action.takeoff()
     await _first(drone.telemetry.position(), lambda p: p.relative_altitude_m > 2.7, 20, "take-off altitude")
     await _first(drone.telemetry.flight_mode(), lambda m: m == FlightMode.HOLD, 15, "HOLD after take-off")
 
+    print("-- Setting the initial setpoint")
     await drone.offboard.set_velocity_ned(VelocityNedYaw(0.0, 0.0, 0.0, 0.0))
+
+    print("-- Starting offboard")
     await drone.offboard.start()
     await _first(drone.telemetry.flight_mode(), lambda m: m == FlightMode.OFFBOARD, 5, "OFFBOARD")
     start = await _first(drone.telemetry.position_velocity_ned(), lambda _: True, 5, "position")
+
+    print(f"-- Flying {CRUISE_NORTH_MPS} m/s north for {CRUISE_S} s")
     await drone.offboard.set_velocity_ned(VelocityNedYaw(CRUISE_NORTH_MPS, 0.0, 0.0, 0.0))
     await asyncio.sleep(CRUISE_S)
     cruise = await _first(drone.telemetry.position_velocity_ned(), lambda _: True, 5, "position")
+
+    print("-- Braking")
     await drone.offboard.set_velocity_ned(VelocityNedYaw(0.0, 0.0, 0.0, 0.0))
     await asyncio.sleep(1.0)
+
+    print("-- Stopping offboard")
     await drone.offboard.stop()
     await _first(drone.telemetry.flight_mode(), lambda m: m == FlightMode.HOLD, 5, "HOLD after offboard")
 
-    # action.goto_location sends MAV_CMD_DO_REPOSITION: 3 m east at the same altitude, then hold there.
+    print(f"-- Going to {GOTO_EAST_M} m east (action.goto_location: MAV_CMD_DO_REPOSITION), same altitude")
     here = await _first(drone.telemetry.position_velocity_ned(), lambda _: True, 5, "position")
     target_ned = (here.position.north_m, here.position.east_m + GOTO_EAST_M, here.position.down_m)
     target = ned_to_geodetic(target_ned, GeodeticPoint(home.latitude_deg, home.longitude_deg, home.absolute_altitude_m))
@@ -108,9 +123,11 @@ async def _fly(drone: System, sitl_remote_port: int) -> dict[str, float]:
     await _first(drone.telemetry.position_velocity_ned(), arrived, 15, "goto_location target")
     goto_mode = await _first(drone.telemetry.flight_mode(), lambda _: True, 5, "flight mode")
 
+    print("-- Landing")
     await drone.action.land()
     await _first(drone.telemetry.in_air(), lambda in_air: not in_air, 30, "touchdown")
     await _first(drone.telemetry.armed(), lambda armed: not armed, 15, "auto-disarm")
+    print("-- Landed and disarmed")
     return {
         "moved_north_m": cruise.position.north_m - start.position.north_m,
         "moved_east_m": cruise.position.east_m - start.position.east_m,
@@ -121,7 +138,7 @@ async def _fly(drone: System, sitl_remote_port: int) -> dict[str, float]:
     }
 
 
-def test_stock_mavsdk_flies_the_sitl_command_line(tmp_path: Path) -> None:
+def test_mavsdk_grpc_flies_the_sitl_command_line(tmp_path: Path) -> None:
     mission = write_empty_mission(tmp_path)
     remote = free_udp_port()
     log_dir = tmp_path / "truth"
@@ -133,7 +150,7 @@ def test_stock_mavsdk_flies_the_sitl_command_line(tmp_path: Path) -> None:
         try:
             result = asyncio.run(asyncio.wait_for(_fly(drone, remote), FLIGHT_TIMEOUT_S))
         finally:
-            drone._stop_mavsdk_server()  # MAVSDK 3.x has no public close; this is what its __del__ calls
+            drone._stop_mavsdk_server()  # mavsdk_grpc has no public close; this is what its __del__ calls
         code = sitl.stop()
     out = "".join(sitl.output)
     assert code == 0, out

@@ -107,9 +107,10 @@ def test_reposition_flies_to_the_target_and_holds(tmp_path: Path) -> None:
         assert math.dist(after[:2], before[:2]) < 0.3 and after[2] == pytest.approx(-2.0, abs=0.2), after
 
         # A target outside the geofence is refused with PX4's text; nothing moves.
+        said = len(c.status_texts)
         assert _reposition_int(c, home, (after[0] + 100.0, after[1], after[2]), CHANGE_MODE) == M.MAV_RESULT_DENIED
-        # The text goes out with the ACK, while the lockstep SITL still holds.
-        c.wait_for(lambda m: m.get_type() == "STATUSTEXT" and "outside geofence" in m.text, 2, "geofence text")
+        # The text went out before the ACK (as PX4 reports a refusal), while the lockstep SITL still holds.
+        assert any("outside geofence" in text for text in c.status_texts[said:]), c.status_texts[said:]
         _fly(c, 2.0)
         assert math.dist(c.position_ned(), after) < 0.3 and c.px4_mode() == PX4_HOLD
         # Bad arguments are answered, never silence: latitude out of range, a float NaN sent as int32.
