@@ -9,7 +9,7 @@ first contact); the obstacle touched is the one nearest that point (`Scene.dista
 with the side it was passed on (y of the point against y of the obstacle's centre, mission frame). Seeds
 are the `snakefly evaluate` seeds (trial i: seed S + i), so a site found here is the one behind that
 command's `collided` count. The way around is the side of each obstacle's centre (y, mission frame)
-at the moment the vehicle reached the centre's x: on ts3, session 4's w_smooth (now w_smooth_s4) arrived
+at the moment the vehicle reached the centre's x: on ts3, w_smooth_s4 arrived
 in every trial that passed the cylinder on +y and in none that passed it on -y. A diagnostic, not a
 benchmark: it prints no timing.
 """

@@ -4,7 +4,7 @@ Run: `python benchmarks/env.py` (about 20 s on a 2-core machine). Prints the mac
 camera (32x24) and 64x48: reset ms (median and max), env step ms and steps/s with rendering (random actions
 in [-1, 1]^2 on `train`, episodes reset as they end), and the step's split between the autopilot (25
 physics + controller steps at 10 Hz), the depth renderer and the rest (setpoint, observation, rewards,
-info). Targets (issue 4): reset well under 10 ms; an env step at the 10 Hz policy rate in about 1-2 ms.
+info). Targets: reset well under 10 ms; an env step at the 10 Hz policy rate in about 1-2 ms.
 
 `env_step_ms()` is importable (benchmarks/train.py reports it beside the update figures).
 """

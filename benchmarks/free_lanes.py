@@ -7,7 +7,7 @@ Clearances worth asking for: the vehicle's collision radius plus the hard margin
 0.942 m, what the scene generator's flyability check demands) and the collision radius alone (0.342 m: any
 less is a collision). On ts3 it shows why a trial that passed the cube and the cylinder on -y rarely
 arrives: between the cylinder and the door the lane that keeps the hard margin is about 0.2 m wide in x
-for y in [-1, 0] (docs/training.md, session 6). A diagnostic, not a benchmark: it prints no timing.
+for y in [-1, 0] (docs/training.md, "Why ts3 is the hard scene"). A diagnostic, not a benchmark: it prints no timing.
 """
 
 from __future__ import annotations

@@ -6,7 +6,7 @@ For each scene it renders from poses spread along the route (start to goal, with
 position, the heading and the attitude, skipping poses within 0.3 m of an obstacle) through the public
 `DepthRenderer.render` call (NED position and quaternion, so the Python overhead is included), and
 reports the best of several sweeps. For comparison it also times the scalar per-ray kernel behind
-`Scene.raycast` (no culling, the "naive numba loop") on the same rays. Target (issue 2): at least
+`Scene.raycast` (no culling, the "naive numba loop") on the same rays. Target: at least
 30 Mrays/s in ts1, i.e. one frame in about 0.1 ms.
 """
 

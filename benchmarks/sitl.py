@@ -5,7 +5,7 @@ Run: `python benchmarks/sitl.py` (about a minute on a 2-core machine). Prints th
 * hover hold (Hold mode) under default sensor noise: RMS of true position minus hold point over 30 s;
 * in-process steps/s and real-time factor of the whole Autopilot (physics, sensors, estimator,
   controller, commander, collision check) on one core.
-Targets (issue 3): overshoot <= 10 %, hold error <= 0.2 m RMS, real-time factor >= 50.
+Targets: overshoot <= 10 %, hold error <= 0.2 m RMS, real-time factor >= 50.
 
 Structured as functions so that other figures (e.g. the MAVLink-streaming real-time factor) can be
 added by importing this module; `main()` prints everything.
@@ -124,7 +124,7 @@ def main() -> None:
     steps_per_s, rtf = autopilot_speed()
     print(f"Autopilot in process (train mission, hover, dt 1/250 s): {steps_per_s:,.0f} steps/s, "
           f"real-time factor {rtf:.0f}x on one core")
-    # The issue's real-time-factor target is for the SITL as clients see it: streaming over MAVLink.
+    # The real-time-factor target is for the SITL as clients see it: streaming over MAVLink.
     from benchmarks.sitl_link import realtime_factor
 
     link = realtime_factor(seconds=30.0, repeats=3)

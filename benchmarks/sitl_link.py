@@ -5,7 +5,7 @@ bundled `train` mission while both links stream their default rates (offboard li
 profile, ATTITUDE 100 Hz, HIGHRES_IMU 50, GLOBAL_POSITION_INT 50, ...; ground-station link: PX4's
 normal profile). A separate process receives and counts the offboard link's datagrams, so the figure
 includes real sends to a real socket. The same flight without the endpoint is timed for comparison.
-Target (issue 3): real-time factor >= 50 on the project's 2-core machine.
+Target: real-time factor >= 50 on the project's 2-core machine.
 
 The machine is shared (training runs, other jobs), so the wall-clock real-time factor depends on its
 load. The load-independent figure is the CPU time the SITL loop's thread spends per simulated second

@@ -1,4 +1,4 @@
-"""Training-speed figures (issue 4): DDPG update cost per network candidate, acting cost, peak memory.
+"""Training-speed figures: DDPG update cost per network candidate, acting cost, peak memory.
 
     python benchmarks/train.py                 # every candidate, each in a fresh process
     python benchmarks/train.py --candidates base_32x24,flat_64x48 --updates 20

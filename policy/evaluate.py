@@ -1,4 +1,4 @@
-"""Seeded evaluation trials of a policy in the env, measured with the world issue's metrics.
+"""Seeded evaluation trials of a policy in the env, measured with the world layer's metrics (sim.metrics).
 
     env = evaluation_env(bundle, "ts1")                  # the env a bundle was trained for
     results = evaluate(bundle, "ts1", trials=100, seed=0, env=env)

@@ -27,6 +27,7 @@ from policy.bundle import ActorBundle, CameraSpec, DeploymentSpec, build_manifes
 from policy.config import RewardConfig
 from policy.ddpg import DDPGAgent, DDPGConfig
 from policy.networks import Actor
+from sim.version import snakefly_version
 
 ONNX_OPSET = 17
 PARITY_TOLERANCE = 1e-5
@@ -95,9 +96,7 @@ def export_actor(source: DDPGAgent | str | Path, out_path: str | Path, manifest_
         raise ValueError(f"export_actor: target_encoding {manifest_fields.target_encoding!r} does not fit the "
                          f"network's target input of length {cfg.target_dim}")
     onnx_bytes = actor_to_onnx(agent.deployed_actor, cfg)
-    from snakefly import __version__ as snakefly_version
-
-    versions = {"snakefly": snakefly_version, "torch": torch.__version__, "onnx_opset": str(ONNX_OPSET),
+    versions = {"snakefly": snakefly_version(), "torch": torch.__version__, "onnx_opset": str(ONNX_OPSET),
                 "onnxruntime_at_export": onnxruntime.__version__, "exporter": "torch.onnx.export(dynamo=False)"}
     info = {"env_steps": agent.env_steps, "update_steps": agent.update_steps, "seed": cfg.seed,
             "ddpg_config": asdict(cfg), **(dict(training) if training else {})}

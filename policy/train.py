@@ -64,6 +64,7 @@ from sim.machine import describe_machine
 from sim.mission import load_mission
 from sim.render import CameraConfig
 from sim.scenegen import SceneGenConfig
+from sim.version import snakefly_version
 
 GENERATED_MISSION = "generated"
 
@@ -398,9 +399,7 @@ def load_run_config(run_dir: Path) -> RunConfig:
 def _versions() -> dict[str, str]:
     import torch
 
-    from snakefly import __version__
-
-    return {"snakefly": __version__, "python": platform.python_version(), "torch": torch.__version__,
+    return {"snakefly": snakefly_version(), "python": platform.python_version(), "torch": torch.__version__,
             "numpy": np.__version__}
 
 
@@ -848,7 +847,7 @@ def export_run(run_dir: Path, out: Path, which: str = "auto", run: RunConfig | N
             # What picked this checkpoint: the select missions, or every evaluated one when none are set.
             reports = info.get("reports") or {}
             training["selected_on"] = _select_labels(t, _eval_missions(t)) or sorted(reports)
-        # The checkpoint's own figures (best.json has them since session 5; latest.json always had them).
+        # The checkpoint's own figures (best.json of older runs lacks them; latest.json always had them).
         for key in ("episodes", "wall_time_s"):
             if key in info:
                 training[key] = info[key]

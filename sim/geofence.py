@@ -18,7 +18,7 @@ from typing import TYPE_CHECKING
 from numpy.typing import ArrayLike
 
 if TYPE_CHECKING:
-    from sim.mission import Container
+    from sim.mission_model import Container
 
 GEOFENCE_MARGIN_M = 1.0
 """The fence is the container less this on its walls and ceiling: more than the vehicle's collision radius

@@ -27,7 +27,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from sim import _raycast as rk
-from sim.mission import Box, Cylinder, Door, HexPrism, Mission, Sphere
+from sim.mission_model import Box, Cylinder, Door, HexPrism, Mission, Sphere
 
 CONTAINER_INDEX = rk.CONTAINER_INDEX
 MAX_POLYGON_SIDES = rk.MAX_POLYGON_SIDES

@@ -84,7 +84,7 @@ class SceneGenConfig:
     """Least gap between an obstacle's bounding circle and the route start or goal (room to react)."""
     door_gap_m: float = 1.5
     """Least x gap between a door panel and another obstacle's bounding circle (ts3: 2.05 m before its door, so
-    2.5 m, the value until session 4, never drew a layout that tight); the flyability check keeps it passable."""
+    the earlier 2.5 m never drew a layout that tight); the flyability check keeps it passable."""
     door_thickness_m: float = 0.3
     """Door panel thickness (ts3: 0.3 m)."""
     door_opening_size_range_m: tuple[float, float] = (2.8, 4.0)

@@ -1,3 +1,5 @@
 """The `snakefly` command line; each layer (sim, policy, bridge) adds its own sub-commands."""
 
-__version__ = "0.1.0"
+from sim.version import snakefly_version
+
+__version__ = snakefly_version()

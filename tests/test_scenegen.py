@@ -204,7 +204,7 @@ def test_generator_with_an_explicit_mission_is_refused() -> None:
 
 def test_obstacles_stand_as_close_to_a_door_as_in_ts3(scenes: list[Mission]) -> None:
     # ts3's cylinder stands 2.05 m before its door panel; a generator that never draws a layout that tight
-    # never trains the turn towards an off-route opening right after a detour (the door_gap_m of session 3).
+    # never trains the turn towards an off-route opening right after a detour (its earlier door_gap_m, 2.5 m).
     gaps = []
     for mission in scenes:
         doors = [o for o in mission.obstacles if o.shape == "door"]
