@@ -2,9 +2,10 @@
 
 Run: `python benchmarks/bridge.py [--speed 1|max] [--rate-hz 20] [--route-s 30] [--realtime 10] [--slice-ms 2]
 [--sitl-cpu 1]` (about a minute at real time). The SITL runs as its own process (`python -m sim.sitl`,
-lockstep), the bridge in this one, exactly as `snakefly fly` runs them; the actor is the untrained LSTM
-actor of `policy.export` (made in a child process, so this process never imports torch), flown at
-`--rate-hz` on ts1 until the route time runs out (an untrained actor hovers, so the flight is long and safe).
+lockstep), the bridge in this one, exactly as `snakefly fly` runs them (`lab.local_flight.LocalSitlFlight`);
+the actor is the untrained LSTM actor of `policy.export` (made in a child process, so this process never
+imports torch), flown at `--rate-hz` on ts1 until the route time runs out (an untrained actor hovers, so the
+flight is long and safe).
 
 Prints the machine, then over the route-following phase:
 * latency from reading the telemetry message that triggers a policy step to sending its setpoint
@@ -19,7 +20,7 @@ Prints the machine, then over the route-following phase:
 The policy log and tlog are written as `snakefly fly` writes them. The machine is shared: the load
 average is printed before and after. `--realtime PRIORITY` runs the bridge under SCHED_FIFO
 (bridge/realtime.py), as a companion computer runs its flight program; the SITL stays a normal process.
-Target (issue 5): latency p99 <= 5 ms at a 20 Hz policy rate.
+Target: latency p99 <= 5 ms at a 20 Hz policy rate.
 """
 
 from __future__ import annotations
@@ -48,8 +49,10 @@ from bridge.mission_log import MissionLog, read_tlog
 from bridge.realtime import DEFAULT_LATENCY_SLICE_S, request_realtime, scheduler_name
 from bridge.runtime import PolicyRuntime, bundle_camera
 from bridge.sequence import MissionFlight
+from lab.local_flight import LocalSitlConfig, LocalSitlFlight
 from policy.bundle import ActorBundle
 from sim.mission import load_mission
+from sim.timebase import parse_speed
 
 LATENCY_TARGET_P99_MS = 5.0
 
@@ -90,7 +93,7 @@ class _GcWatch:
     def _callback(self, phase: str, info: dict[str, int]) -> None:
         if phase == "start":
             self._t0 = time.perf_counter()
-        elif self.flight._route_active:
+        elif self.flight.route_active:
             self.route_durations_s[int(info["generation"])].append(time.perf_counter() - self._t0)
 
     def close(self) -> None:
@@ -126,32 +129,33 @@ def main() -> int:
     mission = load_mission(args.mission)
     runtime = PolicyRuntime(bundle, mission, bundle_camera(bundle))
     depth = RenderedDepthSource(mission, runtime.camera)
-    port = cli._free_udp_port()
+    local = LocalSitlFlight(LocalSitlConfig(mission=args.mission, log_dir=work, speed=parse_speed(args.speed)))
     log = MissionLog(work)
-    flight = MissionFlight(f"udpin:127.0.0.1:{port}", mission, runtime, depth, log,
+    flight = MissionFlight(local.connection, mission, runtime, depth, log,
                            flight=FlightConfig(policy_rate_hz=args.rate_hz, route_timeout_s=args.route_s,
                                                scheduler_slice_s=args.slice_ms * 1e-3 if args.slice_ms > 0 else None))
-    log.start_policy_log(cli._flight_meta(mission, runtime, flight, "untrained (benchmark)"), runtime.spec.depth_shape)
-    flight.open_link()
+    log.start_policy_log(cli.flight_meta(mission, runtime, flight, "untrained (benchmark)"), runtime.spec.depth_shape)
     gc_events = _GcWatch(flight)
-    sitl_args = ["--mission", args.mission, "--speed", args.speed, "--lockstep", "--offboard-port", "0",
-                 "--offboard-remote-port", str(port), "--no-gcs", "--log", str(work)]
-    sitl = cli.start_sitl_process(sitl_args)
-    if args.sitl_cpu is not None:
-        others = os.sched_getaffinity(0) - {args.sitl_cpu}
-        os.sched_setaffinity(sitl.proc.pid, {args.sitl_cpu})
-        os.sched_setaffinity(0, others)
-        print(f"pinned: SITL to CPU {args.sitl_cpu}, bridge to CPU {', '.join(map(str, sorted(others)))}")
-    print(f"load average before: {', '.join(f'{v:.2f}' for v in os.getloadavg())}")
-    cpu0, wall0 = _cpu_s(), time.monotonic()
-    try:
-        result = flight.run()
-    finally:
+    start: dict[str, float] = {}
+
+    def started(_sitl: object) -> None:
+        if args.sitl_cpu is not None:
+            others = os.sched_getaffinity(0) - {args.sitl_cpu}
+            os.sched_setaffinity(local.sitl.proc.pid, {args.sitl_cpu})
+            os.sched_setaffinity(0, others)
+            print(f"pinned: SITL to CPU {args.sitl_cpu}, bridge to CPU {', '.join(map(str, sorted(others)))}")
+        print(f"load average before: {', '.join(f'{v:.2f}' for v in os.getloadavg())}")
+        start["cpu_s"], start["wall_s"] = _cpu_s(), time.monotonic()
+
+    def stopping() -> None:
         print(f"bridge slice: {flight.scheduler_slice or 'kernel default'}")
         gc_events.close()
-        log.close()
-        sitl.stop()
-    cpu_s, wall_s = _cpu_s() - cpu0, time.monotonic() - wall0
+
+    flown = local.fly(flight, started=started, stopping=stopping)
+    if flown.not_ready is not None:
+        raise flown.not_ready  # the vehicle never became ready: nothing was flown
+    result = flown.result
+    cpu_s, wall_s = _cpu_s() - start["cpu_s"], time.monotonic() - start["wall_s"]
     lat_ms = np.asarray(result.latencies_us, dtype=np.float64) * 1e-3
     inf_ms = np.asarray(result.inference_s, dtype=np.float64) * 1e3
     print(f"flight: {args.mission}, SITL speed {args.speed} (lockstep), actor {bundle.depth_shape} untrained LSTM "

@@ -1,23 +1,21 @@
-"""`snakefly fly` (start the SITL and fly a mission with the actor) and `snakefly bridge` (fly a vehicle
-that is already running: the SITL, PX4 SITL or a real drone).
+"""`snakefly bridge`: fly a vehicle that is already running (the SITL, PX4 SITL or a real drone), and what
+`snakefly fly` (lab/cli.py, which starts a local SITL first) shares with it: the input checks, the
+flight's build, its summary and the common options.
 
-Both check every input before anything is armed (mission, bundle, camera against the manifest,
+Both commands check every input before anything is armed (mission, bundle, camera against the manifest,
 connection string) and exit with code 2 and a clear message when one is wrong. Exit code 0: the
 mission succeeded; 1: the flight ran but did not succeed (collision, stop, time-out). With `--json`
 the terminal stays quiet and one JSON object is printed at the end.
 
-`fly` imports the SITL (it runs it in a thread of this process, so that Ctrl-C reaches only the
-bridge, which then holds and lands); `bridge` never does. Neither imports torch: the untrained actor
-`fly` uses when no `--policy` is given is made by `policy.export` in a child process.
+This is the companion computer's command: it imports neither the SITL nor torch (nor the lab). The
+untrained actor (`--policy untrained`) is made by `policy.export` in a child process.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import math
 import os
-import socket
 import subprocess
 import sys
 import time
@@ -43,16 +41,13 @@ from bridge.sequence import (
 )
 from policy.bundle import ActorBundle
 from sim.errors import UserInputError
-from sim.mission import Mission, load_mission, resolve_mission_path
+from sim.mission import Mission, load_mission
 from sim.render import CameraConfig
 from sim.signing import SigningSetup
-from sim.timebase import parse_speed
 
 DEFAULT_RUNS_DIR = Path("runs")
 UNTRAINED_BUNDLE_NAME = "untrained_actor.snakefly"
-TRAJECTORY_PLOT_NAME = "trajectory.png"
 SUMMARY_NAME = "summary.json"
-SITL_OUTPUT_NAME = "sitl_output.txt"
 REQUIRED_JSON_KEYS = ("success", "collided", "avg_acceleration_mps2", "avg_curvature_per_m", "cac_percent", "log_dir")
 
 
@@ -112,10 +107,6 @@ def parse_camera_overrides(text: str, base: CameraConfig) -> CameraConfig:
         raise UserInputError(f"--camera {text!r}: {exc}") from None
 
 
-def _load_mission(name_or_path: str) -> Mission:
-    return load_mission(name_or_path)  # MissionError is a UserInputError naming the file and the field
-
-
 def default_log_dir(mission: Mission, command: str) -> Path:
     """runs/<command>/<mission>_<local time>: flights never overwrite each other."""
     stamp = time.strftime("%Y%m%d-%H%M%S")
@@ -153,37 +144,6 @@ def make_untrained_bundle_file(path: Path, seed: int) -> Path:
     return path
 
 
-def start_sitl_process(sitl_args: list[str]) -> Any:
-    """`python -m sim.sitl ARGS` in a child process of its own session, started and ready.
-
-    A process of its own: the SITL and the bridge each get a core and no GIL is shared, as with a
-    real vehicle. Its own session: the terminal's Ctrl-C reaches only the bridge, which then holds
-    and lands the vehicle while the SITL keeps flying it.
-    """
-    from sim.sitl import SitlProcess  # the SITL only here, never on the bridge path
-
-    sitl = SitlProcess(sitl_args, new_session=True)
-    try:
-        return sitl.start()
-    except RuntimeError as exc:
-        raise UserInputError(f"the SITL did not start: {exc}") from None
-
-
-def _truth_log_path(sitl_output: list[str], log_dir: Path) -> Path | None:
-    """The truth log the SITL announced ("  truth log: PATH"), else the newest CSV in the log dir."""
-    for line in sitl_output:
-        if line.strip().startswith("truth log:"):
-            return Path(line.split("truth log:", 1)[1].strip())
-    found = sorted(log_dir.glob("*.csv"), key=lambda p: p.stat().st_mtime)
-    return found[-1] if found else None
-
-
-def _free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 # ---------------------------------------------------------------------------------------------------
 # Results
 # ---------------------------------------------------------------------------------------------------
@@ -194,46 +154,6 @@ def _percentiles(values: list[float], scale: float) -> dict[str, float | None]:
         return {"p50": None, "p99": None}
     a = np.asarray(values, dtype=np.float64) * scale
     return {"p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99))}
-
-
-def truth_segment(truth_path: Path, result: FlightResult, route: Any = None) -> tuple[Any, Any] | tuple[None, None]:
-    """(route-following Trajectory, whole-flight mission-frame positions) from the SITL's truth log.
-
-    The segment runs from the actor's first step to the end of the route phase, extended to a
-    collision recorded in the truth log. With the mission's `route`, it ends where the truth first
-    enters the goal ball (before any collision), as an env episode does: what the vehicle does after
-    arriving (braking, holding) is not route following.
-    """
-    from sim.frames import ned_to_mission
-    from sim.metrics import Trajectory, arrival_time_s
-    from sim.truth_log import read_truth_log
-
-    truth = read_truth_log(truth_path)
-    whole = ned_to_mission(truth.position_ned_m)
-    t0, t1 = result.route_start_vehicle_s, result.route_end_vehicle_s
-    if t0 is None or len(truth.t_s) < 2:
-        return None, whole
-    collision = truth.collision_time_s
-    collision = collision if collision is not None and collision >= t0 else None
-    end = t1 if t1 is not None else float(truth.t_s[-1])
-    if collision is not None:
-        end = max(end, collision)
-    keep = (truth.t_s >= t0) & (truth.t_s <= end + 1e-9)
-    t, p = truth.t_s[keep], truth.position_ned_m[keep]
-    t, unique = np.unique(t, return_index=True)  # an event row repeats its time
-    p = p[unique]
-    if len(t) < 2:
-        return None, whole
-    if collision is not None:
-        collision = min(max(collision, float(t[0])), float(t[-1]))
-    trajectory = Trajectory.from_ned(t, p, collision)
-    arrived_s = arrival_time_s(trajectory, route) if route is not None else None
-    if arrived_s is not None and (collision is None or arrived_s < collision):
-        last = min(int(np.searchsorted(t, arrived_s, side="left")), len(t) - 1)  # the first sample inside
-        until = np.arange(len(t)) <= last
-        if np.count_nonzero(until) >= 2:
-            trajectory = Trajectory.from_ned(t[until], p[until], None)
-    return trajectory, whole
 
 
 def estimate_segment(log_dir: Path, result: FlightResult) -> Any:
@@ -270,7 +190,8 @@ def summarize_flight(mission: Mission, result: FlightResult, trajectory: Any, lo
             "inference_ms": _percentiles(result.inference_s, 1e3), **extra}
 
 
-def _print_summary(summary: dict[str, Any], reporter: Reporter, as_json: bool) -> None:
+def print_summary(summary: dict[str, Any], as_json: bool) -> None:
+    """The flight's summary on the terminal: the JSON line with --json, else a table and where the logs are."""
     if as_json:
         print(json.dumps(summary, default=str))
         return
@@ -315,10 +236,10 @@ def signing_setup(args: argparse.Namespace) -> SigningSetup | None:
     return setup
 
 
-def _prepare(args: argparse.Namespace, command: str) -> tuple[Mission, Path, PolicyRuntime, str]:
+def prepare_inputs(args: argparse.Namespace, command: str) -> tuple[Mission, Path, PolicyRuntime, str]:
     """Everything that can be wrong in the user's input, checked before any connection or arming."""
     signing_setup(args)  # the key first: a wrong key file needs no mission or bundle to be reported
-    mission = _load_mission(args.mission)
+    mission = load_mission(args.mission)  # MissionError is a UserInputError naming the file and the field
     log_dir = Path(args.log_dir) if args.log_dir is not None else default_log_dir(mission, command)
     try:
         log_dir.mkdir(parents=True, exist_ok=True)
@@ -345,7 +266,8 @@ def _prepare(args: argparse.Namespace, command: str) -> tuple[Mission, Path, Pol
     return mission, log_dir, runtime, policy_note
 
 
-def _flight_meta(mission: Mission, runtime: PolicyRuntime, flight: MissionFlight, policy_note: str) -> dict[str, Any]:
+def flight_meta(mission: Mission, runtime: PolicyRuntime, flight: MissionFlight, policy_note: str) -> dict[str, Any]:
+    """The policy log's meta record: mission, bundle, camera, observation spec, every config of the flight."""
     from dataclasses import asdict
 
     return {"mission": mission.model_dump(mode="json"), "bundle": runtime.bundle.source,
@@ -378,9 +300,13 @@ def apply_realtime(args: argparse.Namespace, reporter: Reporter) -> str | None:
     return line
 
 
-def _build_flight(connection: str, mission: Mission, runtime: PolicyRuntime, log_dir: Path, reporter: Reporter,
-                  policy_note: str, signing: SigningSetup | None = None,
-                  safety: SafetyConfig = DEFAULT_SAFETY_CONFIG) -> tuple[MissionFlight, MissionLog]:
+def build_flight(connection: str, mission: Mission, runtime: PolicyRuntime, log_dir: Path, reporter: Reporter,
+                 policy_note: str, signing: SigningSetup | None = None,
+                 safety: SafetyConfig = DEFAULT_SAFETY_CONFIG) -> tuple[MissionFlight, MissionLog]:
+    """The flight and its open logs (policy log started with `flight_meta`); its link stays shut until it flies.
+
+    A bad connection string is a UserInputError (the logs are closed first).
+    """
     depth = RenderedDepthSource(mission, runtime.camera)
     mission_log = MissionLog(log_dir)
     link_config = replace(BRIDGE_LINK_CONFIG, signing=signing)
@@ -390,63 +316,8 @@ def _build_flight(connection: str, mission: Mission, runtime: PolicyRuntime, log
     except ConnectionStringError as exc:
         mission_log.close()
         raise UserInputError(str(exc)) from None
-    mission_log.start_policy_log(_flight_meta(mission, runtime, flight, policy_note), runtime.spec.depth_shape)
+    mission_log.start_policy_log(flight_meta(mission, runtime, flight, policy_note), runtime.spec.depth_shape)
     return flight, mission_log
-
-
-def run_fly(args: argparse.Namespace) -> int:
-    """`snakefly fly`: start the SITL, fly the mission with the actor, print the metrics, write logs and plot."""
-    reporter: Reporter = QuietReporter() if args.json else ConsoleReporter()
-    mission, log_dir, runtime, policy_note = _prepare(args, "fly")
-    reporter.step(f"policy: {policy_note}")
-    port = _free_udp_port()
-    speed = args.speed
-    sitl_args = ["--mission", str(resolve_mission_path(args.mission)),
-                 "--speed", "max" if math.isinf(speed) else repr(speed),
-                 "--seed", str(int(args.seed)), "--log", str(log_dir.resolve()), "--offboard-port", "0",
-                 "--offboard-remote-port", str(port), "--no-gcs", *([] if args.no_lockstep else ["--lockstep"])]
-    signing = signing_setup(args)
-    if signing is not None:
-        sitl_args += ["--signing-key", str(signing.key_path.resolve())]
-        if signing.state_dir is not None:
-            sitl_args += ["--signing-state-dir", str(signing.state_dir.resolve())]
-        reporter.step(f"MAVLink signing on both sides with {signing.key_path}")
-    flight, mission_log = _build_flight(f"udpin:127.0.0.1:{port}", mission, runtime, log_dir, reporter, policy_note,
-                                        signing, safety_config(args))
-    _report_link_loss_choice(flight.safety, reporter)
-    # Before the SITL starts: it is a child and keeps the normal scheduler (SCHED_RESET_ON_FORK).
-    scheduler = apply_realtime(args, reporter)
-    wall_start = time.monotonic()
-    sitl = None
-    try:
-        flight.open_link()  # bound before the SITL's first HEARTBEAT goes out
-        sitl = start_sitl_process(sitl_args)
-        reporter.step(f"SITL started: mission {mission.name}, speed {'max' if math.isinf(speed) else f'{speed:g}x'}"
-                      f"{'' if args.no_lockstep else ', lockstep'}, seed {args.seed}")
-        result = _fly(flight)
-    finally:
-        mission_log.close()
-        if sitl is not None:
-            sitl.stop()
-            (log_dir / SITL_OUTPUT_NAME).write_text("".join(sitl.output), encoding="utf-8")
-    if result is None:
-        return 1
-    truth_path = _truth_log_path(sitl.output, log_dir)
-    trajectory, whole = truth_segment(truth_path, result, mission.route) if truth_path is not None else (None, None)
-    plot = None
-    if whole is not None and len(whole) >= 2:
-        from sim.scene_plot import plot_scene
-
-        plot = plot_scene(mission, log_dir / TRAJECTORY_PLOT_NAME, trajectories=[whole],
-                          title=f"{mission.name}: {result.outcome}")
-    summary = summarize_flight(mission, result, trajectory, log_dir, "SITL ground truth", {
-        "policy": policy_note, "untrained_policy": runtime.untrained, "tlog": str(mission_log.tlog_path),
-        "policy_log": str(log_dir / "policy.jsonl"), "truth_log": None if truth_path is None else str(truth_path),
-        "plot": None if plot is None else str(plot), "wall_time_s": time.monotonic() - wall_start,
-        "after_link_loss": flight.safety.after_link_loss, "scheduler": scheduler})
-    (log_dir / SUMMARY_NAME).write_text(json.dumps(summary, indent=2, default=str), encoding="utf-8")
-    _print_summary(summary, reporter, args.json)
-    return 0 if summary["success"] else 1
 
 
 def run_bridge(args: argparse.Namespace) -> int:
@@ -456,17 +327,17 @@ def run_bridge(args: argparse.Namespace) -> int:
         parse_connection_string(args.connect)
     except ConnectionStringError as exc:
         raise UserInputError(f"--connect: {exc}") from None
-    mission, log_dir, runtime, policy_note = _prepare(args, "bridge")
+    mission, log_dir, runtime, policy_note = prepare_inputs(args, "bridge")
     reporter.step(f"policy: {policy_note}")
     signing = signing_setup(args)
     if signing is not None:
         reporter.step(f"MAVLink signing with {signing.key_path}")
-    flight, mission_log = _build_flight(args.connect, mission, runtime, log_dir, reporter, policy_note, signing,
-                                        safety_config(args))
-    _report_link_loss_choice(flight.safety, reporter)
+    flight, mission_log = build_flight(args.connect, mission, runtime, log_dir, reporter, policy_note, signing,
+                                       safety_config(args))
+    report_link_loss_choice(flight.safety, reporter)
     scheduler = apply_realtime(args, reporter)
     try:
-        result = _fly(flight)
+        result = run_checklist(flight)
     finally:
         mission_log.close()
     if result is None:
@@ -477,24 +348,29 @@ def run_bridge(args: argparse.Namespace) -> int:
         "policy_log": str(log_dir / "policy.jsonl"), "after_link_loss": flight.safety.after_link_loss,
         "scheduler": scheduler})
     (log_dir / SUMMARY_NAME).write_text(json.dumps(summary, indent=2, default=str), encoding="utf-8")
-    _print_summary(summary, reporter, args.json)
+    print_summary(summary, args.json)
     return 0 if summary["success"] else 1
 
 
-def _report_link_loss_choice(safety: SafetyConfig, reporter: Reporter) -> None:
+def report_link_loss_choice(safety: SafetyConfig, reporter: Reporter) -> None:
     """A checklist line when the flight will resume after a link loss (landing is the default, not announced)."""
     if safety.after_link_loss == AFTER_LINK_LOSS_RESUME:
         reporter.step(f"after a link loss: hold, resume when the link is back within "
                       f"{safety.link_return_timeout_s:g} s (at most {safety.max_link_loss_resumes} times), else land")
 
 
-def _fly(flight: MissionFlight) -> FlightResult | None:
+def run_checklist(flight: MissionFlight) -> FlightResult | None:
     """Run the checklist; None (after printing why) when the vehicle never got ready: nothing armed."""
     try:
         return flight.run()
     except PreflightError as exc:
-        print(f"snakefly: the vehicle is not ready, nothing was armed: {exc}", file=sys.stderr)
+        print_not_ready(exc)
         return None
+
+
+def print_not_ready(exc: PreflightError) -> None:
+    """Say on stderr that the vehicle never became ready (exit code 1 follows)."""
+    print(f"snakefly: the vehicle is not ready, nothing was armed: {exc}", file=sys.stderr)
 
 
 def realtime_priority(text: str) -> int:
@@ -509,7 +385,8 @@ def realtime_priority(text: str) -> int:
     return value
 
 
-def _add_common(p: argparse.ArgumentParser, *, policy_required: bool) -> None:
+def add_common_arguments(p: argparse.ArgumentParser, *, policy_required: bool) -> None:
+    """The options `fly` and `bridge` share (`policy_required` for `bridge`: it has no default actor)."""
     p.add_argument("--mission", required=True, metavar="NAME_OR_PATH",
                    help="bundled mission (train, ts1, ts2, ts3) or a mission YAML file")
     p.add_argument("--policy", required=policy_required, default=None, metavar="NAME_OR_FILE",
@@ -543,127 +420,19 @@ def _add_common(p: argparse.ArgumentParser, *, policy_required: bool) -> None:
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    """Add `fly`, `bridge` and `replay` to the `snakefly` command line."""
-    fly = subparsers.add_parser("fly", help="start the SITL and fly a mission with the actor (the demo)",
-                                description="Start the SITL (fast, lockstep), fly the mission with the actor over "
-                                            "MAVLink, print the flight's metrics, write the logs and a top-view "
-                                            "plot. See docs/bridge.md.")
-    _add_common(fly, policy_required=False)
-    fly.add_argument("--speed", type=parse_speed, default=math.inf, metavar="max|N",
-                     help="SITL speed: max (default, with lockstep) or N times real time")
-    fly.add_argument("--no-lockstep", action="store_true", help="let the SITL run without waiting for the bridge")
-    fly.set_defaults(func=run_fly)
+    """Add `bridge` to the `snakefly` command line (`fly` and `replay` are the lab's: lab/cli.py)."""
     bridge = subparsers.add_parser("bridge", help="fly a running vehicle (SITL, PX4 SITL, drone) with the actor",
                                    description="Connect to a running PX4 vehicle, fly the mission with the actor "
                                                "and land. See docs/bridge.md.")
     bridge.add_argument("--connect", required=True, metavar="URL",
                         help="MAVLink connection: udpin://0.0.0.0:14540, udpin:0.0.0.0:14540, udpout:HOST:PORT, "
                              "tcp:HOST:PORT, /dev/ttyACM0:57600")
-    _add_common(bridge, policy_required=True)
+    add_common_arguments(bridge, policy_required=True)
     bridge.set_defaults(func=run_bridge)
-    register_replay(subparsers)
 
 
-# ---------------------------------------------------------------------------------------------------
-# replay and the full-pipeline evaluation
-# ---------------------------------------------------------------------------------------------------
-
-REPLAY_DIR_NAME = "replay"
-
-
-def run_replay(args: argparse.Namespace) -> int:
-    """`snakefly replay LOG_DIR | --tlog FILE --mission M`: re-run EKF, renderer and actor; write the report.
-
-    Exit code 0: replayed (a snakefly log: every setpoint reproduced within 1e-6); 1: a snakefly log
-    whose setpoints were not all reproduced (or that ends before its last step), or a tlog without an
-    autopilot's messages; 2: bad input (no such directory, mission, bundle).
-    """
-    from bridge.replay import SETPOINT_TOLERANCE_MPS, replay_log, replay_tlog
-    from bridge.report import write_log_report, write_tlog_report
-
-    if (args.log_dir is None) == (args.tlog is None):
-        raise UserInputError("replay: give either a LOG_DIR of snakefly fly/bridge or --tlog FILE --mission M, "
-                             "not both and not neither")
-    if args.tlog is not None:
-        if args.mission is None:
-            raise UserInputError(f"replay --tlog {args.tlog}: also give --mission NAME_OR_PATH (the scene the flight "
-                                 f"was flown in), e.g. --mission ts1")
-        mission = _load_mission(args.mission)
-        bundle = load_policy(args.policy) if args.policy is not None else None
-        tlog = Path(args.tlog)
-        out = Path(args.out) if args.out is not None else tlog.with_name(f"{tlog.stem}_replay")
-        replay = replay_tlog(tlog, mission, bundle)
-        report = write_tlog_report(replay, out)
-        ok = replay.autopilot is not None  # nothing of a vehicle in the file: say so with exit code 1
-    else:
-        if args.mission is not None:
-            raise UserInputError("replay LOG_DIR: the mission is the one the log recorded; drop --mission (it is "
-                                 "for --tlog)")
-        log_dir = Path(args.log_dir)
-        out = Path(args.out) if args.out is not None else log_dir / REPLAY_DIR_NAME
-        replay = replay_log(log_dir, args.policy)
-        report = write_log_report(replay, out)
-        ok = replay.reproduced
-        print(f"largest setpoint difference: {replay.max_setpoint_diff_mps:.3g} m/s over {len(replay.steps)} of "
-              f"{replay.recorded_steps} steps (tolerance {SETPOINT_TOLERANCE_MPS:g}): "
-              f"{'reproduced' if ok else 'NOT reproduced'}")
-    for line in report.lines:
-        print(line)
-    if report.metrics is not None:
-        m = report.metrics
-        print(f"metrics ({report.metrics_source}): success {m.success}, collided {m.collided}, avg acceleration "
-              f"{m.avg_acceleration_mps2:.4g} m/s^2, avg curvature {m.avg_curvature_per_m:.4g} 1/m, CAC "
-              f"{m.cac_percent:.4g} %")
-    print(f"report: {report.files['report']}")
-    return 0 if ok else 1
-
-
-def register_replay(subparsers: argparse._SubParsersAction) -> None:
-    """Add `replay` to the `snakefly` command line."""
-    p = subparsers.add_parser("replay", help="replay a flight's log: recompute setpoints and metrics, write a report",
-                              description="Re-run the EKF, the depth renderer and the actor on a flight's recorded "
-                                          "messages, compare the setpoints with the ones sent (largest difference), "
-                                          "recompute the metrics and write a report folder with plots. With --tlog, "
-                                          "replay a .tlog of another tool (MAVProxy, QGroundControl, PX4). See "
-                                          "docs/replay.md.")
-    p.add_argument("log_dir", nargs="?", default=None, metavar="LOG_DIR",
-                   help="log directory of snakefly fly / snakefly bridge (its --log-dir)")
-    p.add_argument("-o", "--out", default=None, metavar="REPORT_DIR",
-                   help="report folder (default LOG_DIR/replay, or FILE_replay next to the --tlog)")
-    p.add_argument("--tlog", default=None, metavar="FILE", help="a .tlog recorded by another tool")
-    p.add_argument("--mission", default=None, metavar="NAME_OR_PATH", help="with --tlog: the mission flown")
-    p.add_argument("--policy", default=None, metavar="FILE",
-                   help="with LOG_DIR: the bundle that flew, if it is no longer where the log says; with --tlog: "
-                        "the actor whose would-be commands to show")
-    p.set_defaults(func=run_replay)
-
-
-def evaluate_full_command(args: argparse.Namespace) -> int:
-    """`snakefly evaluate --pipeline full`: seeded trials through SITL + MAVLink + bridge (bridge.evaluate_full).
-
-    Reads the `snakefly evaluate` options policy, mission (list), trials, seed, json, and, when the
-    parser has them, workers, out, trial_timeout_s (see `register_evaluate_full_options`).
-    """
-    from bridge.evaluate_full import run_command
-
-    return run_command(args)
-
-
-def register_evaluate_full_options(parser: argparse.ArgumentParser) -> None:
-    """The options only the full pipeline uses, for `snakefly evaluate` (the lead hooks them in)."""
-    from bridge.evaluate_full import add_full_pipeline_arguments
-
-    add_full_pipeline_arguments(parser)
-
-
-def main(argv: list[str] | None = None) -> int:
-    """`python -m bridge.cli fly|bridge|replay ...`: the same commands without the snakefly entry point."""
-    import logging
-
-    parser = argparse.ArgumentParser(prog="python -m bridge.cli")
-    register(parser.add_subparsers(dest="command", required=True))
-    args = parser.parse_args(argv)
-    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+def run_parsed(args: argparse.Namespace) -> int:
+    """Run a parsed command: a user's mistake prints one line and gives exit code 2, Ctrl-C 130."""
     try:
         return int(args.func(args))
     except UserInputError as exc:
@@ -672,6 +441,17 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("snakefly: interrupted", file=sys.stderr)
         return 130
+
+
+def main(argv: list[str] | None = None) -> int:
+    """`python -m bridge.cli bridge ...`: the command without the snakefly entry point."""
+    import logging
+
+    parser = argparse.ArgumentParser(prog="python -m bridge.cli")
+    register(parser.add_subparsers(dest="command", required=True))
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    return run_parsed(args)
 
 
 if __name__ == "__main__":

@@ -41,7 +41,16 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from bridge.config import DEFAULT_LINK_CONFIG, LinkConfig
 from sim.frames import GeodeticPoint
-from sim.px4_modes import px4_mode_parts
+from sim.px4 import (
+    POSITION_YAW_RATE_TYPE_MASK,
+    POSITION_YAW_TYPE_MASK,
+    PX4_MAIN_AUTO,
+    PX4_MAIN_OFFBOARD,
+    PX4_SUB_AUTO_LOITER,
+    VELOCITY_YAW_RATE_TYPE_MASK,
+    VELOCITY_YAW_TYPE_MASK,
+    px4_mode_name,
+)
 from sim.signing import RejectionLog, SigningPolicy, share_signing, sync_rejection_counters
 
 log = logging.getLogger(__name__)
@@ -185,37 +194,6 @@ def parse_connection_string(text: str) -> ConnectionSpec:
     if scheme == "serial":
         return _serial(text, rest)
     raise _bad(text, f"unknown scheme {scheme!r}")
-
-
-# ---------------------------------------------------------------------------------------------------
-# PX4 modes
-# ---------------------------------------------------------------------------------------------------
-
-# src/modules/commander/px4_custom_mode.h
-PX4_MAIN_MODES: dict[int, str] = {1: "MANUAL", 2: "ALTCTL", 3: "POSCTL", 4: "AUTO", 5: "ACRO", 6: "OFFBOARD",
-                                  7: "STABILIZED", 8: "RATTITUDE", 10: "TERMINATION"}
-PX4_AUTO_SUB_MODES: dict[int, str] = {1: "READY", 2: "TAKEOFF", 3: "LOITER", 4: "MISSION", 5: "RTL", 6: "LAND",
-                                      8: "FOLLOW_TARGET", 9: "PRECLAND", 10: "VTOL_TAKEOFF"}
-PX4_POSCTL_SUB_MODES: dict[int, str] = {0: "POSCTL", 1: "ORBIT", 2: "SLOW"}
-PX4_MAIN_AUTO = 4
-PX4_MAIN_POSCTL = 3
-PX4_MAIN_OFFBOARD = 6
-PX4_SUB_AUTO_TAKEOFF = 2
-PX4_SUB_AUTO_LOITER = 3
-PX4_SUB_AUTO_LAND = 6
-
-
-def px4_mode_name(custom_mode: int) -> str:
-    """Readable PX4 mode: "OFFBOARD", "AUTO.LOITER", "POSCTL", or "UNKNOWN(main=.., sub=..)"."""
-    main, sub = px4_mode_parts(custom_mode)
-    name = PX4_MAIN_MODES.get(main)
-    if name is None:
-        return f"UNKNOWN(main={main}, sub={sub})"
-    if main == PX4_MAIN_AUTO:
-        return f"AUTO.{PX4_AUTO_SUB_MODES.get(sub, f'UNKNOWN({sub})')}"
-    if main == PX4_MAIN_POSCTL and sub != 0:
-        return f"POSCTL.{PX4_POSCTL_SUB_MODES.get(sub, f'UNKNOWN({sub})')}"
-    return name
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -395,17 +373,6 @@ class PendingCommand:
 class CommandError(RuntimeError):
     """A command that cannot be sent (no autopilot yet) or invalid arguments for a setpoint."""
 
-
-# SET_POSITION_TARGET_LOCAL_NED type_mask bits (POSITION_TARGET_TYPEMASK).
-_IGNORE_POSITION = 0b111
-_IGNORE_VELOCITY = 0b111 << 3
-_IGNORE_ACCELERATION = 0b111 << 6
-_IGNORE_YAW = 1 << 10
-_IGNORE_YAW_RATE = 1 << 11
-VELOCITY_YAW_TYPE_MASK = _IGNORE_POSITION | _IGNORE_ACCELERATION | _IGNORE_YAW_RATE  # 2503
-VELOCITY_YAW_RATE_TYPE_MASK = _IGNORE_POSITION | _IGNORE_ACCELERATION | _IGNORE_YAW  # 1479
-POSITION_YAW_TYPE_MASK = _IGNORE_VELOCITY | _IGNORE_ACCELERATION | _IGNORE_YAW_RATE  # 2552
-POSITION_YAW_RATE_TYPE_MASK = _IGNORE_VELOCITY | _IGNORE_ACCELERATION | _IGNORE_YAW  # 1528
 
 _NAN7 = (math.nan,) * 7
 

@@ -57,14 +57,11 @@ from bridge.config import (
 from bridge.depth_source import DepthSource
 from bridge.ekf import PositionVelocityEkf, TelemetryFusion
 from bridge.link import (
-    PX4_MAIN_AUTO,
-    PX4_SUB_AUTO_LOITER,
     LinkEventKind,
     MavlinkLink,
     PendingCommand,
     message_vehicle_time_s,
     parse_connection_string,
-    px4_mode_parts,
 )
 from bridge.mission_log import MissionLog, frame_source
 from bridge.realtime import request_scheduler_slice
@@ -74,6 +71,7 @@ from bridge.step import PolicyStep, StepSchedule, step_record
 from sim.errors import UserInputError
 from sim.frames import mission_to_ned, ned_to_mission
 from sim.mission import Mission
+from sim.px4 import PX4_MAIN_AUTO, PX4_SUB_AUTO_LOITER, px4_mode_parts
 
 log = logging.getLogger(__name__)
 M = mavlink2
@@ -246,6 +244,11 @@ class MissionFlight:
         self._link_lost_since_s: float | None = None
         self.scheduler_slice: str | None = None
         """What `run()` got from its scheduler-slice request (FlightConfig.scheduler_slice_s), None before."""
+
+    @property
+    def route_active(self) -> bool:
+        """Whether the actor is flying the route now (between the route start and the route's end)."""
+        return self._route_active
 
     # ---- the checklist ------------------------------------------------------------------------------
 

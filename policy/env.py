@@ -53,28 +53,15 @@ from policy.observation import (
     velocity_observation,
 )
 from policy.rewards import step_reward
-from sim.autopilot import (
-    PT_IGNORE_AX,
-    PT_IGNORE_AY,
-    PT_IGNORE_AZ,
-    PT_IGNORE_X,
-    PT_IGNORE_Y,
-    PT_IGNORE_YAW_RATE,
-    PT_IGNORE_Z,
-    Autopilot,
-    NavState,
-)
+from sim.autopilot import Autopilot, NavState
 from sim.frames import mission_to_ned, yaw_mission_to_ned
 from sim.geometry import Scene
 from sim.mission import Mission, load_mission
+from sim.px4 import VELOCITY_YAW_TYPE_MASK
 from sim.render import CameraConfig, DepthRenderer
 from sim.route import RouteFrame
 from sim.scenegen import GENERATED_MISSION_NAME, SceneGenConfig, generate_mission
 from sim.sensors import SensorNoise
-
-VELOCITY_YAW_MASK = (PT_IGNORE_X | PT_IGNORE_Y | PT_IGNORE_Z | PT_IGNORE_AX | PT_IGNORE_AY | PT_IGNORE_AZ
-                     | PT_IGNORE_YAW_RATE)
-"""SET_POSITION_TARGET_LOCAL_NED type_mask of a velocity + yaw setpoint (2503, as MAVSDK sends it)."""
 
 _ZERO3 = (0.0, 0.0, 0.0)
 
@@ -286,7 +273,7 @@ class NavEnv(gym.Env[dict[str, NDArray[Any]], NDArray[np.float32]]):
         ap = self.autopilot
         est = ap.estimator
         setpoint = action_to_setpoint(action, est.pos, self.route, self.config.action)
-        if not ap.set_position_target_local_ned(VELOCITY_YAW_MASK, _ZERO3, setpoint.velocity_ned_mps, _ZERO3,
+        if not ap.set_position_target_local_ned(VELOCITY_YAW_TYPE_MASK, _ZERO3, setpoint.velocity_ned_mps, _ZERO3,
                                                 setpoint.yaw_ned_rad, 0.0):
             raise RuntimeError(f"NavEnv.step: the autopilot refused the setpoint {setpoint}: "
                                f"{ap.pop_status_texts()}")

@@ -50,6 +50,45 @@ from sim.frames import GeodeticPoint, mission_to_ned, ned_to_mission
 from sim.geofence import GEOFENCE_MARGIN_M, Geofence
 from sim.mission import Mission
 from sim.params import ParameterStore
+from sim.px4 import (
+    AT_IGNORE_ATTITUDE,
+    AT_IGNORE_PITCH_RATE,
+    AT_IGNORE_ROLL_RATE,
+    AT_IGNORE_THROTTLE,
+    AT_IGNORE_YAW_RATE,
+    MAV_FRAME_BODY_NED,
+    MAV_FRAME_BODY_OFFSET_NED,
+    MAV_FRAME_LOCAL_NED,
+    MAV_FRAME_LOCAL_OFFSET_NED,
+    POSITION_TARGET_FRAMES,
+    PT_FORCE_SET,
+    PT_IGNORE_AX,
+    PT_IGNORE_AY,
+    PT_IGNORE_AZ,
+    PT_IGNORE_VX,
+    PT_IGNORE_VY,
+    PT_IGNORE_VZ,
+    PT_IGNORE_X,
+    PT_IGNORE_Y,
+    PT_IGNORE_YAW,
+    PT_IGNORE_YAW_RATE,
+    PT_IGNORE_Z,
+    PX4_MAIN_ACRO,
+    PX4_MAIN_ALTCTL,
+    PX4_MAIN_AUTO,
+    PX4_MAIN_MANUAL,
+    PX4_MAIN_OFFBOARD,
+    PX4_MAIN_POSCTL,
+    PX4_MAIN_RATTITUDE,
+    PX4_MAIN_STABILIZED,
+    PX4_SUB_AUTO_LAND,
+    PX4_SUB_AUTO_LOITER,
+    PX4_SUB_AUTO_MISSION,
+    PX4_SUB_AUTO_READY,
+    PX4_SUB_AUTO_RTL,
+    PX4_SUB_AUTO_TAKEOFF,
+    px4_custom_mode,
+)
 from sim.sensors import BatteryState, GpsSample, ImuSample, SensorConfig, SensorNoise, SensorSuite
 from sim.truth_log import TruthLogWriter
 from sim.vehicle import QuadrotorVehicle, VehicleConfig, VehicleTruth
@@ -74,32 +113,28 @@ class NavState(IntEnum):
 
     @property
     def px4_main_mode(self) -> int:
-        """PX4 custom_mode main mode (MANUAL 1, ALTCTL 2, POSCTL 3, AUTO 4, ACRO 5, OFFBOARD 6, STABILIZED 7)."""
+        """PX4 custom_mode main mode of this nav state (sim.px4.Px4MainMode numbers)."""
         return _PX4_MODES[self][0]
 
     @property
     def px4_sub_mode(self) -> int:
-        """PX4 custom_mode AUTO sub mode (TAKEOFF 2, LOITER 3, MISSION 4, RTL 5, LAND 6), else 0."""
+        """PX4 custom_mode sub mode of this nav state (sim.px4.Px4AutoSubMode numbers for AUTO), else 0."""
         return _PX4_MODES[self][1]
 
     @property
     def px4_custom_mode(self) -> int:
         """HEARTBEAT custom_mode as PX4 packs it: main << 16 | sub << 24."""
-        main, sub = _PX4_MODES[self]
-        return (main << 16) | (sub << 24)
+        return px4_custom_mode(*_PX4_MODES[self])
 
 
-PX4_MAIN_MANUAL, PX4_MAIN_ALTCTL, PX4_MAIN_POSCTL, PX4_MAIN_AUTO = 1, 2, 3, 4
-PX4_MAIN_ACRO, PX4_MAIN_OFFBOARD, PX4_MAIN_STABILIZED = 5, 6, 7
-PX4_SUB_READY, PX4_SUB_TAKEOFF, PX4_SUB_LOITER, PX4_SUB_MISSION, PX4_SUB_RTL, PX4_SUB_LAND = 1, 2, 3, 4, 5, 6
-
+# nav_state -> (main, sub), as PX4's get_px4_custom_mode (px4_custom_mode.h) maps them.
 _PX4_MODES = {
     NavState.MANUAL: (PX4_MAIN_MANUAL, 0), NavState.ALTCTL: (PX4_MAIN_ALTCTL, 0),
-    NavState.POSCTL: (PX4_MAIN_POSCTL, 0), NavState.AUTO_MISSION: (PX4_MAIN_AUTO, PX4_SUB_MISSION),
-    NavState.AUTO_LOITER: (PX4_MAIN_AUTO, PX4_SUB_LOITER), NavState.AUTO_RTL: (PX4_MAIN_AUTO, PX4_SUB_RTL),
+    NavState.POSCTL: (PX4_MAIN_POSCTL, 0), NavState.AUTO_MISSION: (PX4_MAIN_AUTO, PX4_SUB_AUTO_MISSION),
+    NavState.AUTO_LOITER: (PX4_MAIN_AUTO, PX4_SUB_AUTO_LOITER), NavState.AUTO_RTL: (PX4_MAIN_AUTO, PX4_SUB_AUTO_RTL),
     NavState.ACRO: (PX4_MAIN_ACRO, 0), NavState.OFFBOARD: (PX4_MAIN_OFFBOARD, 0),
-    NavState.STAB: (PX4_MAIN_STABILIZED, 0), NavState.AUTO_TAKEOFF: (PX4_MAIN_AUTO, PX4_SUB_TAKEOFF),
-    NavState.AUTO_LAND: (PX4_MAIN_AUTO, PX4_SUB_LAND),
+    NavState.STAB: (PX4_MAIN_STABILIZED, 0), NavState.AUTO_TAKEOFF: (PX4_MAIN_AUTO, PX4_SUB_AUTO_TAKEOFF),
+    NavState.AUTO_LAND: (PX4_MAIN_AUTO, PX4_SUB_AUTO_LAND),
 }
 _IMPLEMENTED = (NavState.ALTCTL, NavState.POSCTL, NavState.AUTO_LOITER, NavState.AUTO_TAKEOFF,
                 NavState.AUTO_LAND, NavState.OFFBOARD)
@@ -136,18 +171,6 @@ class Severity(IntEnum):
     NOTICE = 5
     INFO = 6
     DEBUG = 7
-
-
-# POSITION_TARGET_TYPEMASK bits (MAVLink common).
-PT_IGNORE_X, PT_IGNORE_Y, PT_IGNORE_Z = 1, 2, 4
-PT_IGNORE_VX, PT_IGNORE_VY, PT_IGNORE_VZ = 8, 16, 32
-PT_IGNORE_AX, PT_IGNORE_AY, PT_IGNORE_AZ = 64, 128, 256
-PT_FORCE_SET, PT_IGNORE_YAW, PT_IGNORE_YAW_RATE = 512, 1024, 2048
-# ATTITUDE_TARGET_TYPEMASK bits.
-AT_IGNORE_ROLL_RATE, AT_IGNORE_PITCH_RATE, AT_IGNORE_YAW_RATE = 1, 2, 4
-AT_THRUST_BODY_SET, AT_IGNORE_THROTTLE, AT_IGNORE_ATTITUDE = 32, 64, 128
-# MAV_FRAME values accepted for SET_POSITION_TARGET_LOCAL_NED (as PX4's mavlink_receiver).
-MAV_FRAME_LOCAL_NED, MAV_FRAME_LOCAL_OFFSET_NED, MAV_FRAME_BODY_NED, MAV_FRAME_BODY_OFFSET_NED = 1, 7, 8, 9
 
 
 @dataclass(frozen=True)
@@ -514,9 +537,10 @@ class Autopilot:
                 target = state
                 break
         if target is None:
-            if main_mode == PX4_MAIN_AUTO and sub_mode == PX4_SUB_READY:
+            if main_mode == PX4_MAIN_AUTO and sub_mode == PX4_SUB_AUTO_READY:
                 return CommandResult.UNSUPPORTED
-            return CommandResult.DENIED if main_mode in range(1, 9) else CommandResult.UNSUPPORTED
+            known = main_mode in range(PX4_MAIN_MANUAL, PX4_MAIN_RATTITUDE + 1)
+            return CommandResult.DENIED if known else CommandResult.UNSUPPORTED
         if target not in _IMPLEMENTED:
             return CommandResult.UNSUPPORTED
         if target == self.nav_state:
@@ -685,8 +709,7 @@ class Autopilot:
             return self._reject("position, velocity and acceleration need three components")
         if not 0 <= mask <= 0xFFFF:
             return self._reject(f"type_mask {type_mask} out of range")
-        if frame not in (MAV_FRAME_LOCAL_NED, MAV_FRAME_LOCAL_OFFSET_NED, MAV_FRAME_BODY_NED,
-                         MAV_FRAME_BODY_OFFSET_NED):
+        if frame not in POSITION_TARGET_FRAMES:
             return self._reject(f"frame {frame} not supported (use 1 LOCAL_NED, 7, 8 or 9)")
         if mask & PT_FORCE_SET:
             return self._reject("force setpoints are not supported")

@@ -8,9 +8,9 @@ common dialect (robust parsing, so hostile bytes never raise); everything the ve
 built from the Autopilot's *estimate* (never the ground truth) and stamped with simulated time.
 
 What PX4 behaviour is copied, and from where, is written in docs/sitl.md; the numbers (stream rates,
-mode numbers, sensor bits, capability bits) are gathered in the frozen tables below. The endpoint does
-no timing of its own: the runner (`sim/sitl.py`) calls `receive()` when a socket is readable and
-`publish()` after every simulation step.
+sensor bits, capability bits) are gathered in the frozen tables below, PX4's mode numbers and their
+encoding in `sim.px4`. The endpoint does no timing of its own: the runner (`sim/sitl.py`) calls
+`receive()` when a socket is readable and `publish()` after every simulation step.
 """
 
 from __future__ import annotations
@@ -22,14 +22,13 @@ import struct
 import time
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field, fields
-from enum import IntEnum
 from typing import TYPE_CHECKING, Any, NamedTuple
 
 from pymavlink.dialects.v20 import common as mavlink2
 
 from sim.errors import UserInputError
 from sim.frames import GeodeticPoint, geodetic_to_ned, ned_to_geodetic
-from sim.px4_modes import px4_custom_mode, px4_mode_parts
+from sim.px4 import px4_base_mode, px4_custom_mode, px4_mode_parts, px4_version_word
 from sim.signing import RejectionLog, SigningPolicy, SigningSetup, share_signing, sync_rejection_counters
 
 if TYPE_CHECKING:  # the endpoint only duck-types the Autopilot; importing it would load JSBSim
@@ -40,55 +39,8 @@ log = logging.getLogger(__name__)
 MAVMessage = mavlink2.MAVLink_message
 
 # ---------------------------------------------------------------------------------------------------
-# Identity and PX4's mode encoding
+# Identity
 # ---------------------------------------------------------------------------------------------------
-
-
-class Px4MainMode(IntEnum):
-    """PX4's custom main modes (src/modules/commander/px4_custom_mode.h)."""
-
-    MANUAL = 1
-    ALTCTL = 2
-    POSCTL = 3
-    AUTO = 4
-    ACRO = 5
-    OFFBOARD = 6
-    STABILIZED = 7
-
-
-class Px4AutoSubMode(IntEnum):
-    """PX4's sub modes of AUTO (px4_custom_mode.h)."""
-
-    READY = 1
-    TAKEOFF = 2
-    LOITER = 3
-    MISSION = 4
-    RTL = 5
-    LAND = 6
-
-
-def px4_base_mode(main_mode: int, armed: bool) -> int:
-    """HEARTBEAT.base_mode as PX4's commander fills it (get_mavlink_mode_state): custom flag, armed flag,
-    and the legacy manual/stabilize/guided/auto flags of the main mode."""
-    flags = mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
-    if armed:
-        flags |= mavlink2.MAV_MODE_FLAG_SAFETY_ARMED
-    if main_mode in (Px4MainMode.MANUAL, Px4MainMode.ACRO):
-        flags |= mavlink2.MAV_MODE_FLAG_MANUAL_INPUT_ENABLED
-    elif main_mode in (Px4MainMode.STABILIZED, Px4MainMode.ALTCTL):
-        flags |= mavlink2.MAV_MODE_FLAG_MANUAL_INPUT_ENABLED | mavlink2.MAV_MODE_FLAG_STABILIZE_ENABLED
-    elif main_mode == Px4MainMode.POSCTL:
-        flags |= (mavlink2.MAV_MODE_FLAG_MANUAL_INPUT_ENABLED | mavlink2.MAV_MODE_FLAG_STABILIZE_ENABLED
-                  | mavlink2.MAV_MODE_FLAG_GUIDED_ENABLED)
-    elif main_mode in (Px4MainMode.AUTO, Px4MainMode.OFFBOARD):
-        flags |= (mavlink2.MAV_MODE_FLAG_AUTO_ENABLED | mavlink2.MAV_MODE_FLAG_STABILIZE_ENABLED
-                  | mavlink2.MAV_MODE_FLAG_GUIDED_ENABLED)
-    return flags
-
-
-def px4_version_word(major: int, minor: int, patch: int) -> int:
-    """AUTOPILOT_VERSION.flight_sw_version as PX4 encodes a release: major, minor, patch, 0xFF (release)."""
-    return (major << 24) | (minor << 16) | (patch << 8) | 0xFF
 
 
 @dataclass(frozen=True)

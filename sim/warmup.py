@@ -24,16 +24,12 @@ from __future__ import annotations
 import math
 import time
 
+from sim.px4 import ATTITUDE_THRUST_TYPE_MASK, POSITION_YAW_TYPE_MASK, VELOCITY_YAW_TYPE_MASK
+
 WARM_UP_MISSION = "train"
 """The bundled mission the throw-away vehicle flies."""
 PHASE_S = 0.05
 """Simulated seconds in each phase: a few position-loop periods, so every branch of a phase runs."""
-
-# SET_POSITION_TARGET_LOCAL_NED type masks (PX4's interpretation, MAVLink's POSITION_TARGET_TYPEMASK).
-_VELOCITY_ONLY = 0b0000_1001_1100_0111
-_POSITION_ONLY = 0b0000_1001_1111_1000
-# SET_ATTITUDE_TARGET: ignore the body rates, use the attitude and the thrust.
-_ATTITUDE_ONLY = 0b0000_0111
 
 
 def warm_up_flight_kernels() -> float:
@@ -52,11 +48,11 @@ def warm_up_flight_kernels() -> float:
     ap.reset_airborne(start_ned, 0.0, seed=0)  # airborne in OFFBOARD, estimate converged (the env's reset)
     ap.run_for(PHASE_S)
     nan3 = (math.nan, math.nan, math.nan)
-    ap.set_position_target_local_ned(_VELOCITY_ONLY, nan3, (0.5, 0.2, -0.1), nan3, 0.1, math.nan)
+    ap.set_position_target_local_ned(VELOCITY_YAW_TYPE_MASK, nan3, (0.5, 0.2, -0.1), nan3, 0.1, math.nan)
     ap.run_for(PHASE_S)
-    ap.set_position_target_local_ned(_POSITION_ONLY, tuple(start_ned), nan3, nan3, 0.0, math.nan)
+    ap.set_position_target_local_ned(POSITION_YAW_TYPE_MASK, tuple(start_ned), nan3, nan3, 0.0, math.nan)
     ap.run_for(PHASE_S)
-    ap.set_attitude_target(_ATTITUDE_ONLY, (1.0, 0.0, 0.0, 0.0), (0.0, 0.0, 0.0), 0.5)
+    ap.set_attitude_target(ATTITUDE_THRUST_TYPE_MASK, (1.0, 0.0, 0.0, 0.0), (0.0, 0.0, 0.0), 0.5)
     ap.run_for(PHASE_S)
     ap.hold()
     ap.run_for(PHASE_S)

@@ -1,10 +1,11 @@
 """`snakefly`: one command line for the whole project.
 
-Each layer registers its own sub-commands (`sim.cli`, later `policy.cli` and `bridge.cli`), so the
-companion-computer path never imports the training stack. A user's mistake (`UserInputError`) is
-printed without a traceback and exits with code 2, and so is a command run without the optional extra it
-needs (`pip install .` leaves out `[sim]` and `[train]`): one line names the command, the missing package,
-the extra and the install command. Any other missing module is a bug and keeps its traceback.
+Each layer registers its own sub-commands (`sim.cli`, `policy.cli`, `bridge.cli` and the workstation's
+`lab.cli`), so the companion-computer path never imports the training stack. A user's mistake
+(`UserInputError`) is printed without a traceback and exits with code 2, and so is a command run without
+the optional extra it needs (`pip install .` leaves out `[sim]` and `[train]`): one line names the
+command, the missing package, the extra and the install command. Any other missing module is a bug and
+keeps its traceback.
 """
 
 from __future__ import annotations
@@ -29,6 +30,7 @@ _IMPORTED_BEFORE_PARSING = {"train": "policy.train"}
 def build_parser() -> argparse.ArgumentParser:
     """The full argument parser with every layer's sub-commands."""
     from bridge import cli as bridge_cli
+    from lab import cli as lab_cli
     from policy import cli as policy_cli
     from sim import cli as sim_cli
     from sim import sitl
@@ -43,13 +45,16 @@ def build_parser() -> argparse.ArgumentParser:
     sim_cli.register(sub)
     sitl.register(sub)
     policy_cli.register(sub)
+    # The lab's `fly` and `replay` around the companion computer's `bridge`: the order `snakefly --help` lists.
+    lab_cli.register_fly(sub)
     bridge_cli.register(sub)
+    lab_cli.register_replay(sub)
     # `evaluate` spans two layers: --pipeline env runs in the policy's env, --pipeline full through SITL,
-    # MAVLink and the bridge. Only this top level knows both.
+    # MAVLink and the bridge (the lab). Only this top level knows both.
     evaluate = sub.choices["evaluate"]
-    bridge_cli.register_evaluate_full_options(evaluate)
+    lab_cli.register_evaluate_full_options(evaluate)
     env_evaluate = evaluate.get_default("func")
-    evaluate.set_defaults(func=lambda args: bridge_cli.evaluate_full_command(args)
+    evaluate.set_defaults(func=lambda args: lab_cli.evaluate_full_command(args)
                           if args.pipeline == "full" else env_evaluate(args))
     # `reproduce` trains (policy) and evaluates through the bridge: it lives at this top level too.
     reproduce.register(sub)

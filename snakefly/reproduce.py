@@ -16,7 +16,7 @@ With `--use-shipped`, a shipped `shallow_vec` actor is evaluated on its own when
 otherwise the shipped `wo_smooth` stands for it, and the tables say so.
 
 Each trial i of a scene uses seed `--seed` + i, for every model alike. `--pipeline full` flies every
-trial through SITL + MAVLink + bridge (`bridge.evaluate_full`); `--pipeline env` runs the bundle in the
+trial through SITL + MAVLink + bridge (`lab.evaluate_full`); `--pipeline env` runs the bundle in the
 Gymnasium env in process (`policy.evaluate`), a faster path. Rates get Wilson 95 % intervals and means
 Student-t 95 % intervals (`sim.metrics`), all recomputed from the per-trial CSVs.
 
@@ -346,7 +346,7 @@ def bundle_facts(path: Path, name: str) -> dict[str, Any]:
     return {"bundle": str(path), "sha256": _sha256(path), "untrained": bool(training.get("untrained", False)),
             "variant": variant, "mission": training.get("mission"), "checkpoint": training.get("checkpoint"),
             "env_steps": training.get("env_steps"), "seed": training.get("seed"),
-            # Bundles before session 5 lack selected_on: they were chosen on every mission they evaluated.
+            # Older bundles lack selected_on: they were chosen on every mission they evaluated.
             "selected_on": (list(training.get("selected_on") or sorted(reports))
                             if training.get("checkpoint") == "best" else []),
             "command": training.get("command")}
@@ -458,7 +458,7 @@ def train_model(entry: ModelEntry, run: Any, overrides: Mapping[str, Any], out_d
 
 
 def _metric_fields() -> tuple[str, ...]:
-    from bridge.evaluate_full import METRIC_FIELDS
+    from lab.evaluate_full import METRIC_FIELDS
 
     return METRIC_FIELDS
 
@@ -501,7 +501,7 @@ class EnvTrialRunner:
 
     def __call__(self, spec: EnvTrialSpec) -> dict[str, Any]:
         """Fly one trial; its CSV row."""
-        from bridge.evaluate_full import jittered_start
+        from lab.evaluate_full import jittered_start
         from policy.bundle import ActorBundle
         from policy.evaluate import evaluation_env, run_trial
 
@@ -608,13 +608,13 @@ def evaluate_model(entry: ModelEntry, config: ReproduceConfig, console: Any, pro
     console.print(f"  {entry.name}: evaluating {entry.bundle} on {', '.join(SCENES)}: {total} trials, "
                   f"{config.pipeline} pipeline, {min(config.workers, total)} worker(s)")
     if config.pipeline == "full":
-        from bridge.evaluate_full import FullEvalConfig, evaluate_full
+        from lab.evaluate_full import FullEvalConfig, evaluate_full
 
         evaluate_full(entry.bundle, list(SCENES), config.trials, config.seed, workers=config.workers,
                       out_dir=eval_dir, config=FullEvalConfig(trial_timeout_s=config.trial_timeout_s),
                       time_limit_s=config.time_limit_s, progress=progress)
     else:
-        from bridge.evaluate_full import summarize_rows
+        from lab.evaluate_full import summarize_rows
 
         specs = [EnvTrialSpec(scene, i, config.seed + i, str(entry.bundle.resolve()), config.time_limit_s)
                  for scene in SCENES for i in range(config.trials)]

@@ -1,11 +1,11 @@
 """`snakefly fly` / `snakefly bridge` options `--after-link-loss land|resume` and `--realtime [PRIORITY]`.
 
-The options are parsed by the real command line (bridge.cli.register on a fresh parser, as `snakefly`
-does), bad values exit with code 2 and a message naming the option, the value and what to give, and
-the choice reaches the flight: `_prepare` and `_build_flight` (what `fly` and `bridge` run before they
-connect) build the real MissionFlight, whose SafetyConfig and policy-log meta record must carry it,
-without opening its link. Then two whole `fly --json` runs (lockstep SITL, a constant forward actor in
-an open corridor, about 6 s each) show the options end to end.
+The options are parsed by the real command line (lab.cli.register_fly and bridge.cli.register on a fresh
+parser, as `snakefly` does), bad values exit with code 2 and a message naming the option, the value and
+what to give, and the choice reaches the flight: `prepare_inputs` and `build_flight` (what `fly` and
+`bridge` run before they connect) build the real MissionFlight, whose SafetyConfig and policy-log meta
+record must carry it, without opening its link. Then two whole `fly --json` runs (lockstep SITL, a
+constant forward actor in an open corridor, about 6 s each) show the options end to end.
 
 `--realtime` really asks the kernel for SCHED_FIFO, in child processes (the test process itself stays
 under the normal scheduler): once with the privilege taken away (RLIMIT_RTPRIO 0 and, for root,
@@ -34,6 +34,7 @@ from bridge.config import AFTER_LINK_LOSS_RESUME, DEFAULT_SAFETY_CONFIG
 from bridge.mission_log import read_policy_log
 from bridge.realtime import DEFAULT_REALTIME_PRIORITY
 from bridge.sequence import QuietReporter
+from lab import cli as lab_cli
 
 ROOT = Path(__file__).resolve().parent.parent
 PR_CAPBSET_DROP = 24
@@ -44,7 +45,9 @@ CAP_SYS_NICE = 23
 
 def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="snakefly")
-    cli.register(parser.add_subparsers(dest="command", required=True))
+    subparsers = parser.add_subparsers(dest="command", required=True)
+    lab_cli.register_fly(subparsers)
+    cli.register(subparsers)
     return parser
 
 
@@ -79,7 +82,7 @@ def test_bad_values_exit_2_naming_option_and_fix(command: str, extra: list[str],
                                                  capsys: pytest.CaptureFixture[str]) -> None:
     base = ["fly", "--mission", "ts1"] if command == "fly" else _bridge_argv()
     with pytest.raises(SystemExit) as exit_info:
-        cli.main([*base, *extra])
+        (lab_cli if command == "fly" else cli).main([*base, *extra])
     assert exit_info.value.code == 2
     err = capsys.readouterr().err
     assert "Traceback" not in err
@@ -95,9 +98,9 @@ def _build(tmp_path: Path, *extra: str) -> cli.MissionFlight:
     log_dir = tmp_path / "log"
     args = _parser().parse_args(["bridge", "--connect", "udpin:127.0.0.1:14540", "--mission", str(mission),
                                  "--policy", str(bundle), "--log-dir", str(log_dir), *extra])
-    mission_obj, log_dir, runtime, note = cli._prepare(args, "bridge")
-    flight, mission_log = cli._build_flight(args.connect, mission_obj, runtime, log_dir, QuietReporter(), note, None,
-                                            cli.safety_config(args))
+    mission_obj, log_dir, runtime, note = cli.prepare_inputs(args, "bridge")
+    flight, mission_log = cli.build_flight(args.connect, mission_obj, runtime, log_dir, QuietReporter(), note, None,
+                                           cli.safety_config(args))
     mission_log.close()
     assert flight.link is None  # nothing was opened
     return flight
@@ -120,6 +123,7 @@ _REALTIME_CHILD = """
 import json, subprocess, sys, argparse
 from bridge import cli
 from bridge.realtime import scheduler_name
+from lab import cli as lab_cli
 
 class Recorder:
     def __init__(self): self.steps, self.warnings = [], []
@@ -128,7 +132,7 @@ class Recorder:
     def warn(self, text): self.warnings.append(text)
 
 parser = argparse.ArgumentParser()
-cli.register(parser.add_subparsers(dest="command", required=True))
+lab_cli.register_fly(parser.add_subparsers(dest="command", required=True))
 args = parser.parse_args(["fly", "--mission", "ts1", "--realtime", "10"])
 rec = Recorder()
 line = cli.apply_realtime(args, rec)
@@ -190,7 +194,7 @@ def test_fly_with_the_options_arrives_and_reports_them(tmp_path: Path, privilege
     choice = "land" if privileged else AFTER_LINK_LOSS_RESUME
     env = dict(os.environ)
     env["PYTHONPATH"] = os.pathsep.join(p for p in (str(ROOT), env.get("PYTHONPATH", "")) if p)
-    proc = subprocess.run([sys.executable, "-m", "bridge.cli", "fly", "--json", "--mission", str(mission), "--policy",
+    proc = subprocess.run([sys.executable, "-m", "lab.cli", "fly", "--json", "--mission", str(mission), "--policy",
                            str(bundle), "--log-dir", str(tmp_path / "log"), "--after-link-loss", choice, "--realtime"],
                           capture_output=True, text=True, cwd=ROOT, env=env, timeout=300,
                           preexec_fn=None if privileged else _without_realtime_privilege)

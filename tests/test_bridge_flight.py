@@ -1,8 +1,8 @@
 """The bridge flies the real SITL over UDP on 127.0.0.1: the whole checklist, its logs, and its failures.
 
 Nothing is mocked: the SITL is `python -m sim.sitl` (JSBSim, the PX4-like autopilot, real sockets), the
-bridge is `bridge.cli` in-process or as its own process, and the actors are real ONNX models run by
-onnxruntime. The actors here are tiny hand-built ONNX graphs (onnx.helper) with a real bundle manifest:
+bridge is `fly` (lab/cli.py) or `bridge` (bridge/cli.py) as its own process, and the actors are real ONNX
+models run by onnxruntime. The actors here are tiny hand-built ONNX graphs (onnx.helper) with a real bundle manifest:
 a constant action (fly forward), NaN, so that each path is exercised on purpose; the untrained actor of
 `policy.export` is flown by `snakefly fly --policy untrained` in `test_fly_untrained_policy`.
 """
@@ -40,8 +40,10 @@ trials: {count: 1, time_limit_s: 30.0}
 
 
 def run_cli(*argv: str) -> tuple[int, str, str]:
-    """`python -m bridge.cli ARGV` as a user runs it; (exit code, stdout, stderr)."""
-    proc = subprocess.run([sys.executable, "-m", "bridge.cli", *argv], capture_output=True, text=True, cwd=ROOT,
+    """`python -m lab.cli ARGV` (fly) or `python -m bridge.cli ARGV` (bridge) as a user runs it; (exit code, stdout,
+    stderr)."""
+    module = "bridge.cli" if argv[0] == "bridge" else "lab.cli"
+    proc = subprocess.run([sys.executable, "-m", module, *argv], capture_output=True, text=True, cwd=ROOT,
                           timeout=180)
     return proc.returncode, proc.stdout, proc.stderr
 
@@ -393,7 +395,7 @@ def test_telemetry_blackout_commands_hold_within_half_a_second(tmp_path: Path, o
 
 def test_ctrl_c_holds_then_lands(tmp_path: Path, open_mission: Path, forward_bundle: Path) -> None:
     """SIGINT (Ctrl-C) to `fly` in the actor phase: HOLD, then land; the SITL (own session) flies on meanwhile."""
-    proc = subprocess.Popen([sys.executable, "-m", "bridge.cli", "fly", "--json", "--speed", "2", "--mission",
+    proc = subprocess.Popen([sys.executable, "-m", "lab.cli", "fly", "--json", "--speed", "2", "--mission",
                              str(open_mission), "--policy", str(forward_bundle), "--log-dir", str(tmp_path)],
                             cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:

@@ -24,9 +24,6 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from bridge.config import LinkConfig
 from bridge.link import (
-    POSITION_YAW_TYPE_MASK,
-    VELOCITY_YAW_RATE_TYPE_MASK,
-    VELOCITY_YAW_TYPE_MASK,
     CommandError,
     ConnectionSpec,
     ConnectionStringError,
@@ -35,9 +32,14 @@ from bridge.link import (
     RestartDetector,
     TimeSync,
     parse_connection_string,
+)
+from sim.px4 import (
+    POSITION_YAW_TYPE_MASK,
+    VELOCITY_YAW_RATE_TYPE_MASK,
+    VELOCITY_YAW_TYPE_MASK,
+    px4_custom_mode,
     px4_mode_name,
 )
-from sim.px4_modes import px4_custom_mode
 
 M = mavlink2
 

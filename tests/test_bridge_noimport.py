@@ -1,8 +1,8 @@
-"""The companion-computer path never imports torch or jsbsim (nor the SITL, the env or the trainer).
+"""The companion-computer path never imports torch or jsbsim (nor the SITL, the env, the trainer or the lab).
 
-Checked in a fresh interpreter, so nothing another test imported can hide an import: the bridge's
-modules are imported, a bundle is loaded and the actor runs one step through `PolicyRuntime`, a
-`MissionFlight` is built, and then `sys.modules` is inspected.
+Checked in a fresh interpreter, so nothing another test imported can hide an import: every module of
+`bridge/` is imported (found on disk, so a new one is checked too), a bundle is loaded and the actor runs
+one step through `PolicyRuntime`, a `MissionFlight` is built, and then `sys.modules` is inspected.
 """
 
 from __future__ import annotations
@@ -15,14 +15,18 @@ from pathlib import Path
 from test_bridge_flight import write_constant_bundle
 
 ROOT = Path(__file__).resolve().parent.parent
-FORBIDDEN_PACKAGES = ("torch", "jsbsim", "gymnasium")
+FORBIDDEN_PACKAGES = ("torch", "jsbsim", "gymnasium", "lab")
 FORBIDDEN_MODULES = ("sim.sitl", "sim.autopilot", "sim.vehicle", "sim.mavlink_endpoint", "policy.env",
                      "policy.export", "policy.ddpg", "policy.networks")
 
 _PROGRAM = """
-import json, sys
+import importlib, json, pkgutil, sys
 import numpy as np
-from bridge import cli, config, depth_source, ekf, link, mission_log, runtime, safety, sequence
+import bridge
+imported = []
+for info in pkgutil.iter_modules(bridge.__path__, "bridge."):
+    importlib.import_module(info.name)
+    imported.append(info.name)
 from bridge.depth_source import RenderedDepthSource
 from bridge.mission_log import MissionLog
 from bridge.runtime import PolicyRuntime, bundle_camera, load_policy
@@ -40,7 +44,7 @@ out = rt.act(rt.observe(frame.depth_m, start, np.zeros(3)))
 log = MissionLog(sys.argv[2])
 flight = MissionFlight("udpin:127.0.0.1:14999", mission, rt, depth, log)
 log.close()
-print(json.dumps({"action": out.action.tolist(), "modules": sorted(sys.modules)}))
+print(json.dumps({"action": out.action.tolist(), "imported": imported, "modules": sorted(sys.modules)}))
 """
 
 
@@ -53,5 +57,8 @@ def test_bridge_path_imports_neither_torch_nor_jsbsim(tmp_path: Path) -> None:
     assert result["action"] == [0.25, -0.5]  # the actor really ran
     modules = set(result["modules"])
     assert "onnxruntime" in modules and "bridge.sequence" in modules
+    bridge_modules = sorted(f"bridge.{p.stem}" for p in (ROOT / "bridge").glob("*.py") if p.stem != "__init__")
+    assert result["imported"] == bridge_modules  # every module of bridge/, the command line included
+    assert "bridge.cli" in bridge_modules
     leaked = sorted(m for m in modules if m.split(".")[0] in FORBIDDEN_PACKAGES or m in FORBIDDEN_MODULES)
     assert leaked == [], f"the bridge path imported {leaked}"

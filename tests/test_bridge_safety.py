@@ -17,7 +17,7 @@ from bridge.ekf import EkfHealth
 from bridge.safety import ActionGuard, Corridor, VehicleMonitor, VelocityLimiter, Watchdog
 from sim.frames import mission_to_ned
 from sim.mission import Route
-from sim.px4_modes import px4_custom_mode
+from sim.px4 import px4_custom_mode
 from sim.route import RouteFrame
 
 HEALTHY = EkfHealth(True, False, (), 0.0, 0, 0.01)

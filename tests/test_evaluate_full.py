@@ -15,11 +15,11 @@ import numpy as np
 import pytest
 from bundles import write_constant_bundle, write_open_mission
 from sitl_fixtures import WireClient, free_udp_port, write_empty_mission
-from test_sitl_pymavlink import _lockstep_takeoff_to_offboard
+from test_sitl_pymavlink import lockstep_takeoff_to_offboard
 
-from bridge.evaluate_full import CSV_NAME, JSON_NAME, MARKDOWN_NAME, FullEvalConfig, evaluate_full, jittered_start
-from bridge.replay import replay_log
-from bridge.sitl_fork import ForkedSitl, SitlForkServer
+from lab.evaluate_full import CSV_NAME, JSON_NAME, MARKDOWN_NAME, FullEvalConfig, evaluate_full, jittered_start
+from lab.replay import replay_log
+from lab.sitl_fork import ForkedSitl, SitlForkServer
 from sim.mission import load_mission
 from sim.sitl import SitlProcess
 
@@ -106,7 +106,7 @@ def _lockstep_flight(server: SitlForkServer | None, mission: Path, seed: int, lo
     trace: list[tuple[int, float, float, float]] = []
     try:
         sitl.start()
-        _lockstep_takeoff_to_offboard(c, [0.8, -0.3, 0.0])
+        lockstep_takeoff_to_offboard(c, [0.8, -0.3, 0.0])
 
         def record(t_s: float) -> None:
             c.send_velocity_ned(0.8, -0.3, 0.0, time_boot_ms=round(t_s * 1000))

@@ -15,8 +15,8 @@ import numpy as np
 import pytest
 
 from bridge.config import DEFAULT_SAFETY_CONFIG, SafetyConfig
-from bridge.evaluate_full import FullEvalConfig, run_trial, trial_specs
 from bridge.safety import VelocityLimiter
+from lab.evaluate_full import FullEvalConfig, run_trial, trial_specs
 from policy.action import ActionConfig, action_to_setpoint
 from policy.bundle import ActorBundle
 from policy.shipped import resolve_actor

@@ -1,6 +1,6 @@
 """`snakefly replay`: real flights (SITL + bridge over UDP) replayed from their logs, and a tlog of pymavlink.
 
-Nothing is mocked: the flights are `python -m bridge.cli fly` as a user runs it (the forward actor of
+Nothing is mocked: the flights are `python -m lab.cli fly` as a user runs it (the forward actor of
 tests/bundles.py down an open corridor; the untrained LSTM actor of `policy.export` in ts1), and the
 foreign tlog is written by pymavlink's own `mavutil` logging (`setup_logfile`) while a plain pymavlink
 script flies the SITL. The replay re-runs EKF, renderer and actor and must reproduce every setpoint.
@@ -22,8 +22,8 @@ import yaml
 from bundles import write_constant_bundle, write_open_mission
 
 from bridge.mission_log import read_tlog
-from bridge.replay import SETPOINT_TOLERANCE_MPS, replay_log, replay_tlog
-from bridge.report import write_log_report
+from lab.replay import SETPOINT_TOLERANCE_MPS, replay_log, replay_tlog
+from lab.report import write_log_report
 from policy.bundle import ActorBundle
 from sim.mission import load_mission, resolve_mission_path
 
@@ -32,8 +32,8 @@ PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
 
 def run_cli(*argv: str, timeout_s: float = 180.0) -> tuple[int, str, str]:
-    """`python -m bridge.cli ARGV`; (exit code, stdout, stderr)."""
-    proc = subprocess.run([sys.executable, "-m", "bridge.cli", *argv], capture_output=True, text=True, cwd=ROOT,
+    """`python -m lab.cli ARGV`; (exit code, stdout, stderr)."""
+    proc = subprocess.run([sys.executable, "-m", "lab.cli", *argv], capture_output=True, text=True, cwd=ROOT,
                           timeout=timeout_s)
     return proc.returncode, proc.stdout, proc.stderr
 

@@ -259,7 +259,7 @@ def test_fly_with_signing_key_flies_end_to_end_signed_both_ways(tmp_path: Path, 
     root = Path(__file__).resolve().parent.parent
     bundle = write_constant_bundle(tmp_path / "forward.snakefly", (0.75, 0.0))
     log_dir = tmp_path / "fly"
-    proc = subprocess.run([sys.executable, "-m", "bridge.cli", "fly", "--json", "--mission",
+    proc = subprocess.run([sys.executable, "-m", "lab.cli", "fly", "--json", "--mission",
                            str(write_open_mission(tmp_path)), "--policy", str(bundle), "--log-dir", str(log_dir),
                            "--signing-key", str(key_file)], capture_output=True, text=True, cwd=root, timeout=240)
     lines = [ln for ln in proc.stdout.splitlines() if ln.strip()]

@@ -20,15 +20,11 @@ from sitl_fixtures import WireClient, free_udp_port, mavlink2, write_empty_missi
 from sim.mavlink_endpoint import (
     NORMAL_RATES_HZ,
     ONBOARD_RATES_HZ,
-    Px4AutoSubMode,
-    Px4MainMode,
     StreamScheduler,
     decode_param_value,
     encode_param_value,
-    px4_base_mode,
-    px4_custom_mode,
-    px4_mode_parts,
 )
+from sim.px4 import Px4AutoSubMode, Px4MainMode, px4_base_mode, px4_custom_mode, px4_mode_parts
 from sim.sitl import READY_LINE, LockstepConfig, SitlConfig, SitlProcess, SitlServer
 from sim.truth_log import read_truth_log
 
@@ -271,7 +267,7 @@ def test_parameter_protocol_speaks_px4(mission_path: Path) -> None:
         assert sitl.runner.endpoint.counters()["rx_unknown_params"] == 1
 
 
-def _lockstep_takeoff_to_offboard(c: WireClient, setpoint: list[float]) -> None:
+def lockstep_takeoff_to_offboard(c: WireClient, setpoint: list[float]) -> None:
     """As a lockstep client: boot, arm, take off, enter offboard streaming `setpoint` (NED m/s) each boundary."""
     c.lockstep_advance(0.0)
     assert c.command(M.MAV_CMD_SET_MESSAGE_INTERVAL, M.MAVLINK_MSG_ID_HEARTBEAT, 50_000) == MAV_RESULT_ACCEPTED
@@ -296,7 +292,7 @@ def test_offboard_loss_failsafe_leaves_offboard_in_time_and_holds(mission_path: 
     with SitlServer(cfg) as sitl:
         c = WireClient(remote)
         try:
-            _lockstep_takeoff_to_offboard(c, [0.5, 0.0, 0.0])
+            lockstep_takeoff_to_offboard(c, [0.5, 0.0, 0.0])
             last_setpoint_s = {"t": 0.0}
 
             def stream(t_s: float) -> None:
@@ -347,7 +343,7 @@ def test_lockstep_dead_client_times_out_and_failsafe_fires(mission_path: Path) -
     with SitlServer(cfg) as sitl:
         c = WireClient(remote)
         try:
-            _lockstep_takeoff_to_offboard(c, [0.0, 0.0, 0.0])
+            lockstep_takeoff_to_offboard(c, [0.0, 0.0, 0.0])
             # The client dies: no answers, no setpoints. After 0.3 s wall the SITL runs on (4x) and the
             # offboard-loss failsafe switches to hold.
             time.sleep(1.5)
@@ -365,7 +361,7 @@ def _lockstep_trace(mission: Path, seed: int) -> list[tuple[int, float, float, f
     with SitlServer(cfg):
         c = WireClient(remote)
         try:
-            _lockstep_takeoff_to_offboard(c, [0.8, -0.3, 0.0])
+            lockstep_takeoff_to_offboard(c, [0.8, -0.3, 0.0])
 
             def record(t_s: float) -> None:
                 c.send_velocity_ned(0.8, -0.3, 0.0, time_boot_ms=round(t_s * 1000))

@@ -3,9 +3,10 @@
     evaluation = evaluate_full("runs/w_smooth/actor.snakefly", ["ts1"], trials=100, seed=0, workers=2)
     evaluation.per_mission["ts1"]["success_rate"]
 
-Each trial is what `snakefly fly` does, in a worker process: the SITL as its own child process
-(`python -m sim.sitl --speed max --lockstep --seed S`, truth log on) and the bridge (`MissionFlight`)
-in the worker, talking MAVLink over UDP on 127.0.0.1. Trial i of a mission uses seed `seed + i`:
+Each trial is what `snakefly fly` does (`lab.local_flight.LocalSitlFlight`), in a worker process: the
+SITL as its own child process (`python -m sim.sitl --speed max --lockstep --seed S`, truth log on) and
+the bridge (`MissionFlight`) in the worker, talking MAVLink over UDP on 127.0.0.1. Trial i of a mission
+uses seed `seed + i`:
 
 * start jitter: `numpy.random.default_rng(seed + i).uniform(-j, j)` with j the mission's
   `trials.start_jitter_m`, added to the route start: the point the bridge flies to (and holds at)
@@ -40,6 +41,7 @@ import traceback
 from collections import deque
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field
+from functools import partial
 from multiprocessing import get_context
 from multiprocessing.connection import Connection, wait
 from pathlib import Path
@@ -75,7 +77,7 @@ class FullEvalConfig:
     """Extra wall seconds after the trial's limit before the parent kills the worker and its SITL."""
     sitl_startup_timeout_s: float = 60.0
     fork_sitl: bool = True
-    """Fork each trial's SITL from a warm server per worker (bridge/sitl_fork.py: the same SITL program in
+    """Fork each trial's SITL from a warm server per worker (lab/sitl_fork.py: the same SITL program in
     a process of its own, without ~1.2 s of interpreter start, imports and kernel loading per trial);
     False starts a fresh `python -m sim.sitl` per trial."""
     lockstep_timeout_s: float = 5.0
@@ -188,12 +190,13 @@ class _WorkerState:
             self.bundles[path] = ActorBundle.load(path)
         return self.bundles[path]
 
-    def sitl(self, spec: TrialSpec, args: list[str]) -> tuple[Any, str]:
-        """The trial's SITL (not started) and how it is launched: 'forked' from the warm server or 'process'."""
+    def sitl_launcher(self, spec: TrialSpec) -> tuple[Callable[[list[str]], Any], str]:
+        """What makes the trial's SITL from its arguments, and how it is launched: 'forked' from the warm
+        server or 'process'."""
         from sim.sitl import SitlProcess
 
         if spec.fork_sitl and self.fork_server_error is None:
-            from bridge.sitl_fork import ForkedSitl, ForkServerError, SitlForkServer
+            from lab.sitl_fork import ForkedSitl, ForkServerError, SitlForkServer
 
             if self.fork_server is None or not self.fork_server.alive:
                 try:
@@ -201,10 +204,10 @@ class _WorkerState:
                 except ForkServerError as exc:
                     self.fork_server_error = str(exc)
             if self.fork_server is not None and self.fork_server_error is None:
-                return ForkedSitl(self.fork_server, args, startup_timeout_s=spec.startup_timeout_s), "forked"
+                return partial(ForkedSitl, self.fork_server, startup_timeout_s=spec.startup_timeout_s), "forked"
         # Not a session of its own (unlike `snakefly fly`): the SITL stays in the worker's process group,
         # so the parent's kill of a hung worker takes its SITL with it.
-        return SitlProcess(args, startup_timeout_s=spec.startup_timeout_s), "process"
+        return partial(SitlProcess, startup_timeout_s=spec.startup_timeout_s), "process"
 
     def drop_fork_server(self) -> None:
         """Stop the fork server (after a trial cut short: its request and answer may be out of step)."""
@@ -244,15 +247,22 @@ def run_trial(spec: TrialSpec, state: _WorkerState | None = None) -> dict[str, A
         signal.signal(signal.SIGALRM, previous)
 
 
+def _disarm_timer() -> None:
+    """The trial's wall-clock timer off: the clean-up (stopping the SITL) must not be cut short."""
+    signal.setitimer(signal.ITIMER_REAL, 0.0)
+
+
 def _fly_trial(spec: TrialSpec, state: _WorkerState, log_dir: Path, t0: float) -> dict[str, Any]:
     from dataclasses import replace
 
-    from bridge import cli
+    from bridge.cli import SUMMARY_NAME, flight_meta
     from bridge.config import DEFAULT_SAFETY_CONFIG, FlightConfig
     from bridge.depth_source import RenderedDepthSource
     from bridge.mission_log import MissionLog
     from bridge.runtime import PolicyRuntime, bundle_camera
-    from bridge.sequence import MissionFlight, PreflightError
+    from bridge.sequence import MissionFlight
+    from lab.local_flight import SITL_OUTPUT_NAME, LocalSitlConfig, LocalSitlFlight
+    from lab.truth import truth_segment
     from sim.geometry import Scene
     from sim.metrics import compute_metrics
 
@@ -264,44 +274,39 @@ def _fly_trial(spec: TrialSpec, state: _WorkerState, log_dir: Path, t0: float) -
     runtime = PolicyRuntime(bundle, mission, bundle_camera(bundle))
     depth = RenderedDepthSource(mission, runtime.camera)
     mission_log = MissionLog(log_dir)
-    sitl = None
     try:
-        port = cli._free_udp_port()
+        launcher, launch = state.sitl_launcher(spec)
+        local = LocalSitlFlight(LocalSitlConfig(mission=spec.mission_path, log_dir=log_dir, speed=math.inf,
+                                                lockstep=True, lockstep_timeout_s=spec.lockstep_timeout_s,
+                                                seed=spec.seed),
+                                launcher=launcher, stop_timeout_s=SITL_STOP_TIMEOUT_S,
+                                output_path=log_dir / SITL_OUTPUT_NAME, start_failure_is_user_error=False)
         safety = replace(DEFAULT_SAFETY_CONFIG,
                          max_state_age_s=max(DEFAULT_SAFETY_CONFIG.max_state_age_s, spec.local_clock_limit_s),
                          max_inference_s=max(DEFAULT_SAFETY_CONFIG.max_inference_s, spec.local_clock_limit_s))
-        flight = MissionFlight(f"udpin:127.0.0.1:{port}", mission, runtime, depth, mission_log, safety=safety,
+        flight = MissionFlight(local.connection, mission, runtime, depth, mission_log, safety=safety,
                                flight=FlightConfig(route_timeout_s=spec.time_limit_s), start_m=spec.start_m)
-        sitl, launch = state.sitl(spec, ["--mission", spec.mission_path, "--speed", "max", "--lockstep",
-                                         "--lockstep-timeout", repr(spec.lockstep_timeout_s), "--seed", str(spec.seed),
-                                         "--log", str(log_dir), "--offboard-port", "0",
-                                         "--offboard-remote-port", str(port), "--no-gcs"])
-        meta = cli._flight_meta(mission, runtime, flight, spec.bundle_path)
+        meta = flight_meta(mission, runtime, flight, spec.bundle_path)
         meta["trial"] = {"mission": spec.mission, "index": spec.index, "seed": spec.seed, "start_m": spec.start_m,
-                         "sitl_launch": launch, "sitl_args": list(sitl.args),
+                         "sitl_launch": launch, "sitl_args": list(local.sitl.args),
                          "fork_server_error": state.fork_server_error}
         mission_log.start_policy_log(meta, runtime.spec.depth_shape)
-        flight.open_link()
-        sitl.start()
-        try:
-            result = flight.run()
-        except PreflightError as exc:
-            return _empty_row(spec, "failed", f"the vehicle never became ready: {exc}", time.monotonic() - t0)
+        flown = local.fly(flight, stopping=_disarm_timer)
     finally:
-        signal.setitimer(signal.ITIMER_REAL, 0.0)  # the clean-up (stopping the SITL) must not be cut short
+        _disarm_timer()
         mission_log.close()
-        if sitl is not None:
-            sitl.stop(timeout_s=SITL_STOP_TIMEOUT_S)
-            (log_dir / cli.SITL_OUTPUT_NAME).write_text("".join(sitl.output), encoding="utf-8")
-    truth_path = cli._truth_log_path(sitl.output, log_dir)
-    trajectory = cli.truth_segment(truth_path, result, mission.route)[0] if truth_path is not None else None
+    result = flown.result
+    if result is None:
+        return _empty_row(spec, "failed", f"the vehicle never became ready: {flown.not_ready}", time.monotonic() - t0)
+    truth_path = flown.truth_log
+    trajectory = truth_segment(truth_path, result, mission.route)[0] if truth_path is not None else None
     row = _empty_row(spec, result.outcome, result.reason, time.monotonic() - t0)
     row["steps"] = result.steps
     row["collided"] = result.collided
     if trajectory is not None:
         row.update(compute_metrics(trajectory, mission, Scene.from_mission(mission).distance).as_dict())
-    (log_dir / cli.SUMMARY_NAME).write_text(json.dumps({**row, "bridge": result.as_dict()}, indent=2, default=str),
-                                            encoding="utf-8")
+    (log_dir / SUMMARY_NAME).write_text(json.dumps({**row, "bridge": result.as_dict()}, indent=2, default=str),
+                                        encoding="utf-8")
     return row
 
 
@@ -312,6 +317,7 @@ def _worker_main(conn: Connection) -> None:
     # time, and onnxruntime turns a timer signal during its import into an ImportError.
     import bridge.cli  # noqa: F401
     import sim.sitl  # noqa: F401
+    from lab import local_flight, truth  # noqa: F401
 
     state = _WorkerState()
     while True:
@@ -606,7 +612,7 @@ def add_full_pipeline_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run_command(args: argparse.Namespace) -> int:
-    """`snakefly evaluate --pipeline full` (and `python -m bridge.evaluate_full`): run, print the table or JSON."""
+    """`snakefly evaluate --pipeline full` (and `python -m lab.evaluate_full`): run, print the table or JSON."""
     try:
         from policy.shipped import resolve_actor
 
@@ -633,8 +639,8 @@ def run_command(args: argparse.Namespace) -> int:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """`python -m bridge.evaluate_full --policy P --mission M [M ...] [--trials N] ...`."""
-    parser = argparse.ArgumentParser(prog="python -m bridge.evaluate_full", description=__doc__.splitlines()[0])
+    """`python -m lab.evaluate_full --policy P --mission M [M ...] [--trials N] ...`."""
+    parser = argparse.ArgumentParser(prog="python -m lab.evaluate_full", description=__doc__.splitlines()[0])
     parser.add_argument("--policy", required=True, metavar="P", help="bundle file or shipped actor name")
     parser.add_argument("--mission", required=True, nargs="+", metavar="M", help="missions (names or YAML paths)")
     parser.add_argument("--trials", type=int, default=None, metavar="N", help="trials per mission")

@@ -31,7 +31,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from bridge.replay import LogReplay, TlogReplay, sha256_file
+from lab.replay import LogReplay, TlogReplay, sha256_file
 from sim.frames import ned_to_mission
 from sim.geometry import Scene
 from sim.metrics import DEFAULT_CONFIG, FlightMetrics, Trajectory, compute_metrics, smooth
@@ -99,8 +99,8 @@ def segment_trajectory(t_s: NDArray[np.float64], position_ned_m: NDArray[np.floa
 
 def log_trajectories(replay: LogReplay) -> tuple[Trajectory | None, NDArray[np.float64] | None, str]:
     """(route-following segment, whole flight in the mission frame, where they come from) of a replayed log."""
-    from bridge.cli import truth_segment
     from bridge.sequence import FlightResult
+    from lab.truth import truth_segment
 
     start, end = replay.route_start_vehicle_s, replay.route_end_vehicle_s
     truth_path = _truth_log_in(replay.log_dir)

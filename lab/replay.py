@@ -42,7 +42,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 from bridge.config import DEFAULT_FLIGHT_CONFIG, DEFAULT_LINK_CONFIG, EkfConfig, FlightConfig, SafetyConfig
 from bridge.depth_source import RenderedDepthSource
 from bridge.ekf import PositionVelocityEkf, TelemetryFusion
-from bridge.link import PX4_MAIN_OFFBOARD, RestartDetector, message_vehicle_time_s, px4_mode_parts
+from bridge.link import RestartDetector, message_vehicle_time_s
 from bridge.mission_log import LogError, PolicyLog, read_policy_log, read_tlog
 from bridge.runtime import PolicyRuntime, bundle_camera
 from bridge.safety import ActionGuard, Corridor, VelocityLimiter
@@ -51,6 +51,7 @@ from policy.bundle import ActorBundle, BundleError, onnx_sha256, read_bundle
 from sim.errors import UserInputError
 from sim.frames import GeodeticPoint, geodetic_to_ned
 from sim.mission import Mission
+from sim.px4 import PX4_MAIN_OFFBOARD, px4_mode_parts
 from sim.render import CameraConfig
 
 M = mavlink2

@@ -3,7 +3,7 @@
 A fresh `python -m sim.sitl` spends about 1.2 s before it listens: the interpreter, the imports (numba,
 scipy, JSBSim) and the first `SitlRunner` (the numba kernels loaded from their cache, the JSBSim model);
 a second runner in the same process takes 0.01 s. Full-pipeline evaluation starts one SITL per trial,
-so that cost is paid 100 times per scene. Here a fork server (`python -m bridge.sitl_fork`, one per
+so that cost is paid 100 times per scene. Here a fork server (`python -m lab.sitl_fork`, one per
 evaluation worker) pays it once: it imports the SITL, builds and flies one throw-away runner for a
 fraction of a simulated second (so every kernel has run once), and then forks a child per trial.
 
@@ -48,7 +48,7 @@ class ForkServerError(RuntimeError):
 
 
 class SitlForkServer:
-    """The client side: starts `python -m bridge.sitl_fork` and asks it for SITL children.
+    """The client side: starts `python -m lab.sitl_fork` and asks it for SITL children.
 
     warm_up_mission: the mission (name or path) the server's throw-away runner uses to load everything.
     """
@@ -59,7 +59,7 @@ class SitlForkServer:
         env["PYTHONPATH"] = os.pathsep.join(p for p in (str(_ROOT), env.get("PYTHONPATH", "")) if p)
         # The server's own messages go to a file, not a pipe nobody reads (a full pipe would block it).
         self._stderr = tempfile.TemporaryFile(mode="w+", encoding="utf-8", errors="replace")  # noqa: SIM115
-        self.proc = subprocess.Popen([sys.executable, "-m", "bridge.sitl_fork", str(child.fileno()), warm_up_mission],
+        self.proc = subprocess.Popen([sys.executable, "-m", "lab.sitl_fork", str(child.fileno()), warm_up_mission],
                                      pass_fds=[child.fileno()], cwd=_ROOT, env=env, stdout=subprocess.DEVNULL,
                                      stderr=self._stderr)
         child.close()
@@ -333,7 +333,7 @@ def serve(sock_fd: int, warm_up_mission: str) -> int:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """`python -m bridge.sitl_fork SOCKET_FD WARM_UP_MISSION` (started by `SitlForkServer`)."""
+    """`python -m lab.sitl_fork SOCKET_FD WARM_UP_MISSION` (started by `SitlForkServer`)."""
     argv = list(sys.argv[1:] if argv is None else argv)
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the worker stops the server; Ctrl-C is the parent's
     return serve(int(argv[0]), argv[1])

@@ -1,0 +1,17 @@
+"""The workstation's lab: flying missions against a local SITL, replaying flights, reports, evaluation.
+
+The lab runs on the workstation only, never on the companion computer. It sits above the three layers
+and imports them all: `sim` (the SITL it starts and forks, the ground truth it measures), `policy` (the
+bundles it evaluates) and `bridge` (the program it flies and replays). Nothing in `sim`, `policy` or
+`bridge` imports it, so the companion computer's install never needs it (tests/test_bridge_noimport.py).
+
+* `lab.local_flight`: one mission flown by the bridge against a SITL started on this machine
+  (`LocalSitlFlight`), the SITL's arguments built in one place; `snakefly fly`, the full-pipeline
+  evaluation and benchmarks/bridge.py fly through it.
+* `lab.truth`: the route-following segment of a flight from the SITL's ground-truth log.
+* `lab.cli`: the `snakefly fly` and `snakefly replay` commands and the hooks of `snakefly evaluate
+  --pipeline full`.
+* `lab.evaluate_full`: seeded trials through SITL + MAVLink + bridge, spread over worker processes.
+* `lab.sitl_fork`: SITL processes forked from a warm server (each trial's SITL without the start-up cost).
+* `lab.replay`, `lab.report`: re-running a flight's EKF, depth and actor on its log; the report folder.
+"""

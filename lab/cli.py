@@ -1,0 +1,232 @@
+"""The lab's commands: `snakefly fly` (start a local SITL and fly a mission with the actor), `snakefly replay`
+(re-run a flight's log and write a report) and the hooks of `snakefly evaluate --pipeline full`.
+
+`fly` checks its input exactly as `snakefly bridge` does (bridge/cli.py: mission, bundle, camera against
+the manifest, signing key; exit code 2 before anything is armed when one is wrong), then flies through
+`lab.local_flight.LocalSitlFlight`: the SITL is a child process in a session of its own, so that Ctrl-C
+reaches only the bridge, which then holds and lands. Exit code 0: the mission succeeded; 1: the flight
+ran but did not succeed, or the vehicle never became ready. Neither command imports torch: the
+untrained actor is made by `policy.export` in a child process.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from pathlib import Path
+
+from bridge.cli import (
+    SUMMARY_NAME,
+    ConsoleReporter,
+    add_common_arguments,
+    apply_realtime,
+    build_flight,
+    prepare_inputs,
+    print_not_ready,
+    print_summary,
+    report_link_loss_choice,
+    run_parsed,
+    safety_config,
+    signing_setup,
+    summarize_flight,
+)
+from bridge.runtime import load_policy
+from bridge.sequence import QuietReporter, Reporter
+from lab.local_flight import SITL_OUTPUT_NAME, LocalSitlConfig, LocalSitlFlight
+from lab.truth import truth_segment
+from sim.errors import UserInputError
+from sim.mission import load_mission, resolve_mission_path
+from sim.timebase import parse_speed
+
+TRAJECTORY_PLOT_NAME = "trajectory.png"
+REPLAY_DIR_NAME = "replay"
+
+
+# ---------------------------------------------------------------------------------------------------
+# fly
+# ---------------------------------------------------------------------------------------------------
+
+
+def run_fly(args: argparse.Namespace) -> int:
+    """`snakefly fly`: start the SITL, fly the mission with the actor, print the metrics, write logs and plot."""
+    reporter: Reporter = QuietReporter() if args.json else ConsoleReporter()
+    mission, log_dir, runtime, policy_note = prepare_inputs(args, "fly")
+    reporter.step(f"policy: {policy_note}")
+    speed = args.speed
+    signing = signing_setup(args)
+    if signing is not None:
+        reporter.step(f"MAVLink signing on both sides with {signing.key_path}")
+    local = LocalSitlFlight(LocalSitlConfig(mission=str(resolve_mission_path(args.mission)), log_dir=log_dir,
+                                            speed=speed, lockstep=not args.no_lockstep, seed=int(args.seed),
+                                            signing=signing),
+                            output_path=log_dir / SITL_OUTPUT_NAME)
+    flight, mission_log = build_flight(local.connection, mission, runtime, log_dir, reporter, policy_note, signing,
+                                       safety_config(args))
+    report_link_loss_choice(flight.safety, reporter)
+    # Before the SITL starts: it is a child and keeps the normal scheduler (SCHED_RESET_ON_FORK).
+    scheduler = apply_realtime(args, reporter)
+    wall_start = time.monotonic()
+
+    def started(_sitl: object) -> None:
+        reporter.step(f"SITL started: mission {mission.name}, speed {'max' if math.isinf(speed) else f'{speed:g}x'}"
+                      f"{'' if args.no_lockstep else ', lockstep'}, seed {args.seed}")
+
+    flown = local.fly(flight, started=started)
+    result = flown.result
+    if result is None:
+        assert flown.not_ready is not None
+        print_not_ready(flown.not_ready)
+        return 1
+    truth_path = flown.truth_log
+    trajectory, whole = truth_segment(truth_path, result, mission.route) if truth_path is not None else (None, None)
+    plot = None
+    if whole is not None and len(whole) >= 2:
+        from sim.scene_plot import plot_scene
+
+        plot = plot_scene(mission, log_dir / TRAJECTORY_PLOT_NAME, trajectories=[whole],
+                          title=f"{mission.name}: {result.outcome}")
+    summary = summarize_flight(mission, result, trajectory, log_dir, "SITL ground truth", {
+        "policy": policy_note, "untrained_policy": runtime.untrained, "tlog": str(mission_log.tlog_path),
+        "policy_log": str(log_dir / "policy.jsonl"), "truth_log": None if truth_path is None else str(truth_path),
+        "plot": None if plot is None else str(plot), "wall_time_s": time.monotonic() - wall_start,
+        "after_link_loss": flight.safety.after_link_loss, "scheduler": scheduler})
+    (log_dir / SUMMARY_NAME).write_text(json.dumps(summary, indent=2, default=str), encoding="utf-8")
+    print_summary(summary, args.json)
+    return 0 if summary["success"] else 1
+
+
+def register_fly(subparsers: argparse._SubParsersAction) -> None:
+    """Add `fly` to the `snakefly` command line."""
+    fly = subparsers.add_parser("fly", help="start the SITL and fly a mission with the actor (the demo)",
+                                description="Start the SITL (fast, lockstep), fly the mission with the actor over "
+                                            "MAVLink, print the flight's metrics, write the logs and a top-view "
+                                            "plot. See docs/bridge.md.")
+    add_common_arguments(fly, policy_required=False)
+    fly.add_argument("--speed", type=parse_speed, default=math.inf, metavar="max|N",
+                     help="SITL speed: max (default, with lockstep) or N times real time")
+    fly.add_argument("--no-lockstep", action="store_true", help="let the SITL run without waiting for the bridge")
+    fly.set_defaults(func=run_fly)
+
+
+# ---------------------------------------------------------------------------------------------------
+# replay
+# ---------------------------------------------------------------------------------------------------
+
+
+def run_replay(args: argparse.Namespace) -> int:
+    """`snakefly replay LOG_DIR | --tlog FILE --mission M`: re-run EKF, renderer and actor; write the report.
+
+    Exit code 0: replayed (a snakefly log: every setpoint reproduced within 1e-6); 1: a snakefly log
+    whose setpoints were not all reproduced (or that ends before its last step), or a tlog without an
+    autopilot's messages; 2: bad input (no such directory, mission, bundle).
+    """
+    from lab.replay import SETPOINT_TOLERANCE_MPS, replay_log, replay_tlog
+    from lab.report import write_log_report, write_tlog_report
+
+    if (args.log_dir is None) == (args.tlog is None):
+        raise UserInputError("replay: give either a LOG_DIR of snakefly fly/bridge or --tlog FILE --mission M, "
+                             "not both and not neither")
+    if args.tlog is not None:
+        if args.mission is None:
+            raise UserInputError(f"replay --tlog {args.tlog}: also give --mission NAME_OR_PATH (the scene the flight "
+                                 f"was flown in), e.g. --mission ts1")
+        mission = load_mission(args.mission)  # MissionError is a UserInputError naming the file and the field
+        bundle = load_policy(args.policy) if args.policy is not None else None
+        tlog = Path(args.tlog)
+        out = Path(args.out) if args.out is not None else tlog.with_name(f"{tlog.stem}_replay")
+        replay = replay_tlog(tlog, mission, bundle)
+        report = write_tlog_report(replay, out)
+        ok = replay.autopilot is not None  # nothing of a vehicle in the file: say so with exit code 1
+    else:
+        if args.mission is not None:
+            raise UserInputError("replay LOG_DIR: the mission is the one the log recorded; drop --mission (it is "
+                                 "for --tlog)")
+        log_dir = Path(args.log_dir)
+        out = Path(args.out) if args.out is not None else log_dir / REPLAY_DIR_NAME
+        replay = replay_log(log_dir, args.policy)
+        report = write_log_report(replay, out)
+        ok = replay.reproduced
+        print(f"largest setpoint difference: {replay.max_setpoint_diff_mps:.3g} m/s over {len(replay.steps)} of "
+              f"{replay.recorded_steps} steps (tolerance {SETPOINT_TOLERANCE_MPS:g}): "
+              f"{'reproduced' if ok else 'NOT reproduced'}")
+    for line in report.lines:
+        print(line)
+    if report.metrics is not None:
+        m = report.metrics
+        print(f"metrics ({report.metrics_source}): success {m.success}, collided {m.collided}, avg acceleration "
+              f"{m.avg_acceleration_mps2:.4g} m/s^2, avg curvature {m.avg_curvature_per_m:.4g} 1/m, CAC "
+              f"{m.cac_percent:.4g} %")
+    print(f"report: {report.files['report']}")
+    return 0 if ok else 1
+
+
+def register_replay(subparsers: argparse._SubParsersAction) -> None:
+    """Add `replay` to the `snakefly` command line."""
+    p = subparsers.add_parser("replay", help="replay a flight's log: recompute setpoints and metrics, write a report",
+                              description="Re-run the EKF, the depth renderer and the actor on a flight's recorded "
+                                          "messages, compare the setpoints with the ones sent (largest difference), "
+                                          "recompute the metrics and write a report folder with plots. With --tlog, "
+                                          "replay a .tlog of another tool (MAVProxy, QGroundControl, PX4). See "
+                                          "docs/replay.md.")
+    p.add_argument("log_dir", nargs="?", default=None, metavar="LOG_DIR",
+                   help="log directory of snakefly fly / snakefly bridge (its --log-dir)")
+    p.add_argument("-o", "--out", default=None, metavar="REPORT_DIR",
+                   help="report folder (default LOG_DIR/replay, or FILE_replay next to the --tlog)")
+    p.add_argument("--tlog", default=None, metavar="FILE", help="a .tlog recorded by another tool")
+    p.add_argument("--mission", default=None, metavar="NAME_OR_PATH", help="with --tlog: the mission flown")
+    p.add_argument("--policy", default=None, metavar="FILE",
+                   help="with LOG_DIR: the bundle that flew, if it is no longer where the log says; with --tlog: "
+                        "the actor whose would-be commands to show")
+    p.set_defaults(func=run_replay)
+
+
+# ---------------------------------------------------------------------------------------------------
+# The full-pipeline evaluation's hooks into `snakefly evaluate`
+# ---------------------------------------------------------------------------------------------------
+
+
+def evaluate_full_command(args: argparse.Namespace) -> int:
+    """`snakefly evaluate --pipeline full`: seeded trials through SITL + MAVLink + bridge (lab.evaluate_full).
+
+    Reads the `snakefly evaluate` options policy, mission (list), trials, seed, json, and, when the
+    parser has them, workers, out, trial_timeout_s (see `register_evaluate_full_options`).
+    """
+    from lab.evaluate_full import run_command
+
+    return run_command(args)
+
+
+def register_evaluate_full_options(parser: argparse.ArgumentParser) -> None:
+    """The options only the full pipeline uses, for `snakefly evaluate` (the top level hooks them in)."""
+    from lab.evaluate_full import add_full_pipeline_arguments
+
+    add_full_pipeline_arguments(parser)
+
+
+# ---------------------------------------------------------------------------------------------------
+# Command line
+# ---------------------------------------------------------------------------------------------------
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    """Add `fly` and `replay` (for `python -m lab.cli`; `snakefly` registers them around `bridge`)."""
+    register_fly(subparsers)
+    register_replay(subparsers)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """`python -m lab.cli fly|replay ...`: the same commands without the snakefly entry point."""
+    import logging
+
+    parser = argparse.ArgumentParser(prog="python -m lab.cli")
+    register(parser.add_subparsers(dest="command", required=True))
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    return run_parsed(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
