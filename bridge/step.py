@@ -1,7 +1,7 @@
 """One actor step: EKF state -> depth -> observation -> action -> guarded velocity setpoint.
 
 This is the only place the actor phase's per-step logic lives. The flight loop
-(`MissionFlight`, bridge/sequence.py) and the replay (bridge/replay.py) both run `PolicyStep.run`, so
+(`MissionFlight`, bridge/sequence.py) and the replay (lab/replay.py) both run `PolicyStep.run`, so
 a replay recomputes exactly what the bridge sent and the two cannot drift apart
 (tests/test_replay.py checks every setpoint of real flights).
 
