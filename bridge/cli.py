@@ -40,7 +40,7 @@ from bridge.sequence import (
     Reporter,
 )
 from policy.bundle import ActorBundle
-from sim.errors import UserInputError
+from sim.errors import UserInputError, run_command_line
 from sim.mission import Mission, load_mission
 from sim.render import CameraConfig
 from sim.signing import SigningSetup
@@ -433,14 +433,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def run_parsed(args: argparse.Namespace) -> int:
     """Run a parsed command: a user's mistake prints one line and gives exit code 2, Ctrl-C 130."""
-    try:
-        return int(args.func(args))
-    except UserInputError as exc:
-        print(f"snakefly: error: {exc}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print("snakefly: interrupted", file=sys.stderr)
-        return 130
+    return run_command_line(lambda: args.func(args))
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -49,7 +49,7 @@ from typing import Any
 
 import numpy as np
 
-from sim.errors import UserInputError
+from sim.errors import UserInputError, run_command_line
 from sim.metrics import FlightMetrics, summarize
 from sim.mission import Mission, load_mission, resolve_mission_path
 
@@ -648,11 +648,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     add_full_pipeline_arguments(parser)
     args = parser.parse_args(argv)
-    try:
-        return run_command(args)
-    except UserInputError as exc:
-        print(f"snakefly: error: {exc}", file=sys.stderr)
-        return 2
+    return run_command_line(lambda: run_command(args))
 
 
 if __name__ == "__main__":

@@ -19,7 +19,7 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
-from sim.errors import UserInputError
+from sim.errors import UserInputError, run_command_line
 
 PIPELINES = ("env", "full")
 _OPTION_ALIASES = {"train.steps": "--steps"}
@@ -90,11 +90,7 @@ def _guarded(command: Callable[[argparse.Namespace], int]) -> Callable[[argparse
     """Run a command; a UserInputError becomes one line on stderr and exit code 2."""
 
     def run(args: argparse.Namespace) -> int:
-        try:
-            return command(args)
-        except UserInputError as exc:
-            print(f"snakefly: error: {exc}", file=sys.stderr)
-            return 2
+        return run_command_line(lambda: command(args))
 
     run.__doc__ = command.__doc__
     return run

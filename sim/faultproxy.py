@@ -39,7 +39,7 @@ from enum import StrEnum
 
 import numpy as np
 
-from sim.errors import UserInputError
+from sim.errors import UserInputError, run_command_line
 
 # Larger than any UDP datagram (65,507 bytes of payload over IPv4), so nothing is ever truncated.
 MAX_DATAGRAM_BYTES = 65_536
@@ -447,23 +447,20 @@ def _format_counters(counters: dict[Direction, DirectionCounters]) -> str:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the proxy in the foreground until Ctrl-C; return the process exit code."""
-    return run(build_parser().parse_args(argv))
+    args = build_parser().parse_args(argv)
+    return run_command_line(lambda: run(args), prog="faultproxy")
 
 
 def run(args: argparse.Namespace) -> int:
     """Run the proxy with parsed options (`build_parser`) until Ctrl-C; return the exit code."""
-    try:
-        faults = LinkFaults(loss_pct=args.loss, delay_ms=args.delay_ms, jitter_ms=args.jitter_ms,
-                            duplicate_pct=args.duplicate, reorder_pct=args.reorder,
-                            reorder_depth=args.reorder_depth, blackouts=tuple(args.blackout))
-        config = FaultProxyConfig(
-            target=args.target, listen=args.listen, seed=args.seed,
-            to_target=faults if args.only in (None, Direction.TO_TARGET.value) else LinkFaults(),
-            to_client=faults if args.only in (None, Direction.TO_CLIENT.value) else LinkFaults())
-        proxy = FaultProxy(config)
-    except UserInputError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
+    faults = LinkFaults(loss_pct=args.loss, delay_ms=args.delay_ms, jitter_ms=args.jitter_ms,
+                        duplicate_pct=args.duplicate, reorder_pct=args.reorder,
+                        reorder_depth=args.reorder_depth, blackouts=tuple(args.blackout))
+    config = FaultProxyConfig(
+        target=args.target, listen=args.listen, seed=args.seed,
+        to_target=faults if args.only in (None, Direction.TO_TARGET.value) else LinkFaults(),
+        to_client=faults if args.only in (None, Direction.TO_CLIENT.value) else LinkFaults())
+    proxy = FaultProxy(config)  # a bad option is a UserInputError: one line and exit code 2 (main, snakefly)
     host, port = proxy.listen_address
     print(f"faultproxy: listening on {host}:{port}, forwarding to {args.target[0]}:{args.target[1]}; "
           f"faults {asdict(faults)} on {args.only or 'both directions'}; seed {args.seed}; Ctrl-C stops",

@@ -31,7 +31,7 @@ from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 from typing import IO, Any
 
-from sim.errors import UserInputError
+from sim.errors import UserInputError, run_command_line
 from sim.faults import Fault, FaultSchedule, parse_fault
 from sim.mavlink_endpoint import (
     MAVLINK_MSG_ID_HEARTBEAT,
@@ -725,11 +725,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     add_arguments(parser)
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
-    try:
-        return run_command(args)
-    except UserInputError as exc:
-        print(f"snakefly sitl: error: {exc}", file=sys.stderr)
-        return 2
+    return run_command_line(lambda: run_command(args), prog="snakefly sitl")
 
 
 if __name__ == "__main__":

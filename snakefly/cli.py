@@ -16,7 +16,7 @@ import importlib.util
 import sys
 from collections.abc import Sequence
 
-from sim.errors import UserInputError
+from sim.errors import EXIT_USER_ERROR, run_command_line
 
 # The optional extras of pyproject.toml, by the top-level packages they bring (mavsdk, pytest and the rest of
 # `[test]` are needed by the tests only).
@@ -71,28 +71,25 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Run the command line; returns the process exit code."""
     argv = sys.argv[1:] if argv is None else list(argv)
     command = next((a for a in argv if not a.startswith("-")), None)  # the top level's options take no value
-    try:
+
+    def parse_and_run() -> int | None:
         if command in _IMPORTED_BEFORE_PARSING:
             importlib.import_module(_IMPORTED_BEFORE_PARSING[command])
-        parser = build_parser()
-        args = parser.parse_args(argv)
+        args = build_parser().parse_args(argv)
         for package in _needed_by_child_processes(args):
             if not _installed(package):
                 raise ModuleNotFoundError(f"No module named {package!r}", name=package)
-        return int(args.func(args) or 0)
-    except UserInputError as exc:
-        print(f"snakefly: error: {exc}", file=sys.stderr)
-        return 2
+        return args.func(args)
+
+    try:
+        return run_command_line(parse_and_run)
     except ModuleNotFoundError as exc:
         package = (exc.name or "").partition(".")[0]
         extra = EXTRA_OF_PACKAGE.get(package)
         if extra is None or _installed(package):  # not an extra, or an extra that is there but broken: a bug
             raise
         print(missing_extra_message(command or "", package, extra), file=sys.stderr, flush=True)
-        return 2
-    except KeyboardInterrupt:
-        print("snakefly: interrupted", file=sys.stderr)
-        return 130
+        return EXIT_USER_ERROR
 
 
 def missing_extra_message(command: str, package: str, extra: str) -> str:
