@@ -19,6 +19,7 @@ import os
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import fields, replace
 from pathlib import Path
 from typing import Any
@@ -436,15 +437,22 @@ def run_parsed(args: argparse.Namespace) -> int:
     return run_command_line(lambda: args.func(args))
 
 
-def main(argv: list[str] | None = None) -> int:
-    """`python -m bridge.cli bridge ...`: the command without the snakefly entry point."""
+def module_main(prog: str, register_commands: Callable[[argparse._SubParsersAction], None],
+                argv: list[str] | None = None) -> int:
+    """`python -m PACKAGE.cli COMMAND ...`: the commands `register_commands` adds, without the snakefly entry
+    point (warnings logged, a user's mistake exit code 2)."""
     import logging
 
-    parser = argparse.ArgumentParser(prog="python -m bridge.cli")
-    register(parser.add_subparsers(dest="command", required=True))
+    parser = argparse.ArgumentParser(prog=prog)
+    register_commands(parser.add_subparsers(dest="command", required=True))
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     return run_parsed(args)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """`python -m bridge.cli bridge ...`: the command without the snakefly entry point."""
+    return module_main("python -m bridge.cli", register, argv)
 
 
 if __name__ == "__main__":

@@ -71,7 +71,14 @@ from bridge.step import PolicyStep, StepSchedule, step_record
 from sim.errors import UserInputError
 from sim.frames import mission_to_ned, ned_to_mission
 from sim.mission import Mission
-from sim.px4 import PX4_MAIN_AUTO, PX4_SUB_AUTO_LOITER, px4_mode_parts
+from sim.px4 import (
+    PX4_MAIN_AUTO,
+    PX4_SUB_AUTO_LOITER,
+    PX4_SUB_AUTO_TAKEOFF,
+    px4_custom_mode,
+    px4_mode_name,
+    px4_mode_parts,
+)
 
 log = logging.getLogger(__name__)
 M = mavlink2
@@ -89,6 +96,7 @@ BRIDGE_LINK_CONFIG = LinkConfig(max_reads_per_poll=1)
 """The link as the flight loop uses it: one datagram per `poll()`, so that each message is handled (and a
 policy step it triggers runs) the moment it is read, not after a burst of later ones. With a lockstep
 SITL this also keeps the simulation within about one lockstep period of the bridge."""
+_TAKEOFF_MODE_NAME = px4_mode_name(px4_custom_mode(PX4_MAIN_AUTO, PX4_SUB_AUTO_TAKEOFF))
 _REFUSAL_TEXT_WAIT_S = 0.5
 """Local seconds to wait for the STATUSTEXT that says why a command was refused."""
 _MAX_CATCH_UP_READS = 1000
@@ -361,7 +369,7 @@ class MissionFlight:
                 return True
             # PX4 raises a take-off below MIS_TAKEOFF_ALT to it ("Using minimum takeoff altitude"): then the
             # take-off is done where the vehicle holds after it, and the way to the start fixes the altitude.
-            took_off = any(name == "AUTO.TAKEOFF" for _, name in self.monitor.mode_changes[modes_before:])
+            took_off = any(name == _TAKEOFF_MODE_NAME for _, name in self.monitor.mode_changes[modes_before:])
             return took_off and abs(float(state.velocity_ned_mps[2])) <= self.flight.start_max_speed_mps
 
         self._wait(at_altitude, self.flight.takeoff_timeout_s, "take-off")

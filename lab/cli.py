@@ -24,11 +24,11 @@ from bridge.cli import (
     add_common_arguments,
     apply_realtime,
     build_flight,
+    module_main,
     prepare_inputs,
     print_not_ready,
     print_summary,
     report_link_loss_choice,
-    run_parsed,
     safety_config,
     signing_setup,
     summarize_flight,
@@ -219,13 +219,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     """`python -m lab.cli fly|replay ...`: the same commands without the snakefly entry point."""
-    import logging
-
-    parser = argparse.ArgumentParser(prog="python -m lab.cli")
-    register(parser.add_subparsers(dest="command", required=True))
-    args = parser.parse_args(argv)
-    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
-    return run_parsed(args)
+    return module_main("python -m lab.cli", register, argv)
 
 
 if __name__ == "__main__":
