@@ -51,8 +51,8 @@ from bridge.runtime import PolicyRuntime, bundle_camera
 from bridge.sequence import MissionFlight
 from lab.local_flight import LocalSitlConfig, LocalSitlFlight
 from policy.bundle import ActorBundle
-from sim.mission import load_mission
 from sim.timebase import parse_speed
+from sim.world.mission import load_mission
 
 LATENCY_TARGET_P99_MS = 5.0
 

@@ -31,7 +31,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from policy.bundle import ActorBundle
 from policy.evaluate import evaluation_env, run_trial
 from policy.shipped import resolve_actor
-from sim.mission import Obstacle
+from sim.world.mission import Obstacle
 
 
 @dataclass(frozen=True)

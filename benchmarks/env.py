@@ -23,7 +23,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from benchmarks.machine import describe_machine
 from policy.env import NavEnv
-from sim.render import CameraConfig
+from sim.world.render import CameraConfig
 
 
 def reset_ms(env: NavEnv, resets: int = 300) -> tuple[float, float]:

@@ -21,8 +21,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from sim.geometry import Scene
-from sim.mission import load_mission
+from sim.world.geometry import Scene
+from sim.world.mission import load_mission
 
 
 def free_spans(scene: Scene, xs: np.ndarray, y_m: float, z_m: float, clearance_m: float) -> list[tuple[float, float]]:

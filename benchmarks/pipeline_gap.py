@@ -51,11 +51,11 @@ from policy.observation import (
     target_observation,
     velocity_observation,
 )
-from sim.frames import mission_to_ned
-from sim.geometry import Scene
-from sim.mission import Mission
-from sim.render import DepthRenderer
-from sim.truth_log import TruthLog, read_truth_log
+from sim.world.frames import mission_to_ned
+from sim.world.geometry import Scene
+from sim.world.mission import Mission
+from sim.world.render import DepthRenderer
+from sim.world.truth_log import TruthLog, read_truth_log
 
 SITL_LOCKSTEP_PERIOD_S = 0.04
 """The SITL's default `--lockstep-period` (sim.sitl.LockstepConfig; not imported: sim.sitl imports jsbsim)."""

@@ -29,11 +29,11 @@ from scipy.spatial.transform import Rotation
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from benchmarks.machine import describe_machine
-from sim import _raycast as rk
-from sim.frames import mission_to_ned
-from sim.geometry import Scene
-from sim.mission import bundled_names, load_mission
-from sim.render import CameraConfig, DepthRenderer
+from sim.world import _raycast as rk
+from sim.world.frames import mission_to_ned
+from sim.world.geometry import Scene
+from sim.world.mission import bundled_names, load_mission
+from sim.world.render import CameraConfig, DepthRenderer
 
 TARGET_SCENE = "ts1"
 TARGET_MRAYS_PER_S = 30.0
@@ -60,7 +60,7 @@ def poses(scene: Scene, count: int, seed: int) -> list[tuple[np.ndarray, np.ndar
             continue
         yaw_mission = heading + rng.uniform(-HEADING_JITTER_DEG, HEADING_JITTER_DEG)
         roll, pitch = rng.uniform(-TILT_JITTER_DEG, TILT_JITTER_DEG, 2)
-        # NED yaw is minus mission yaw (sim.frames); scipy gives x, y, z, w.
+        # NED yaw is minus mission yaw (sim.world.frames); scipy gives x, y, z, w.
         x, y, z, w = Rotation.from_euler("ZYX", [-yaw_mission, pitch, roll], degrees=True).as_quat()
         out.append((mission_to_ned(p), np.array([w, x, y, z])))
     return out

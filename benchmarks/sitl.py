@@ -25,9 +25,9 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from benchmarks.machine import describe_machine
-from sim.autopilot import Autopilot, NavState
-from sim.mission import Mission, load_mission, parse_mission
-from sim.sensors import SensorNoise
+from sim.autopilot.stack import Autopilot, NavState
+from sim.vehicle.sensors import SensorNoise
+from sim.world.mission import Mission, load_mission, parse_mission
 
 VELOCITY_ONLY_MASK = 3527
 

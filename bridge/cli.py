@@ -42,9 +42,9 @@ from bridge.sequence import (
 )
 from policy.bundle import ActorBundle
 from sim.errors import UserInputError, run_command_line
-from sim.mission import Mission, load_mission
-from sim.render import CameraConfig
-from sim.signing import SigningSetup
+from sim.mavlink.signing import SigningSetup
+from sim.world.mission import Mission, load_mission
+from sim.world.render import CameraConfig
 
 DEFAULT_RUNS_DIR = Path("runs")
 UNTRAINED_BUNDLE_NAME = "untrained_actor.snakefly"
@@ -160,7 +160,7 @@ def _percentiles(values: list[float], scale: float) -> dict[str, float | None]:
 def estimate_segment(log_dir: Path, result: FlightResult) -> Any:
     """The route-following segment as the bridge's EKF saw it (for `snakefly bridge`: no truth log)."""
     from bridge.mission_log import read_policy_log
-    from sim.metrics import Trajectory
+    from sim.world.metrics import Trajectory
 
     steps = read_policy_log(log_dir).steps
     if len(steps) < 2:
@@ -177,8 +177,8 @@ def estimate_segment(log_dir: Path, result: FlightResult) -> Any:
 def summarize_flight(mission: Mission, result: FlightResult, trajectory: Any, log_dir: Path,
                      metrics_source: str, extra: dict[str, Any]) -> dict[str, Any]:
     """The JSON object printed with --json (and written to summary.json)."""
-    from sim.geometry import Scene
-    from sim.metrics import compute_metrics
+    from sim.world.geometry import Scene
+    from sim.world.metrics import compute_metrics
 
     metrics: dict[str, Any] = {"success": False, "collided": result.collided, "avg_acceleration_mps2": None,
                                "avg_curvature_per_m": None, "cac_percent": None}

@@ -13,7 +13,7 @@ from types import MappingProxyType
 from pymavlink.dialects.v20 import common as mavlink2
 
 from bridge.realtime import DEFAULT_LATENCY_SLICE_S, SLICE_RANGE_S
-from sim.signing import SigningSetup
+from sim.mavlink.signing import SigningSetup
 
 # The messages the bridge needs and the rates it asks for with SET_MESSAGE_INTERVAL. The EKF predicts
 # with every HIGHRES_IMU and needs an attitude at about the same rate; the position sources are updates.

@@ -4,7 +4,7 @@
 (H, W) float32, the camera it was taken with, and its time in the vehicle's clock. The bridge asks for
 one frame per policy step at the EKF's pose and checks the frame's camera against the policy bundle's.
 
-`RenderedDepthSource` renders the mission's map with `sim.render.DepthRenderer` at the given pose: this
+`RenderedDepthSource` renders the mission's map with `sim.world.render.DepthRenderer` at the given pose: this
 is what the SITL flights use, and a real flight over a surveyed scene can use too.
 
 How a real depth camera implements the interface (docs/bridge-ekf.md, "Adding a depth camera"): keep
@@ -27,10 +27,10 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from sim.errors import UserInputError
-from sim.frames import mission_to_ned
-from sim.geometry import Scene
-from sim.mission import Mission
-from sim.render import CameraConfig, DepthRenderer
+from sim.world.frames import mission_to_ned
+from sim.world.geometry import Scene
+from sim.world.mission import Mission
+from sim.world.render import CameraConfig, DepthRenderer
 
 
 class CameraMismatchError(UserInputError):
@@ -88,7 +88,7 @@ def require_camera(source: DepthSource, expected: CameraConfig, expected_from: s
 
 
 class RenderedDepthSource:
-    """Depth frames rendered from the mission's map at the given pose (`sim.render.DepthRenderer`).
+    """Depth frames rendered from the mission's map at the given pose (`sim.world.render.DepthRenderer`).
 
     camera: the camera to render; None = `CameraConfig()` (the renderer's default).
     """

@@ -11,7 +11,7 @@ with white acceleration noise and a bias random walk (`EkfConfig`). f is the spe
 accelerometer reads (about (0, 0, -9.81) in hover).
 
 Updates: position and velocity measurements from LOCAL_POSITION_NED, GPS_RAW_INT and (optionally)
-GLOBAL_POSITION_INT, the geodetic ones mapped to NED around the home with `sim.frames.geodetic_to_ned`.
+GLOBAL_POSITION_INT, the geodetic ones mapped to NED around the home with `sim.world.frames.geodetic_to_ned`.
 Every measurement is gated BEFORE `update()`, as PX4 EKF2 does: per axis the test ratio
     innovation^2 / (gate_sigma^2 * innovation_variance)
 and a group (horizontal position, vertical position, velocity) is fused only if its largest ratio is at
@@ -43,7 +43,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from bridge.config import DEFAULT_EKF_CONFIG, EkfConfig
 from bridge.link import message_vehicle_time_s
-from sim.frames import GeodeticPoint, geodetic_to_ned
+from sim.world.frames import GeodeticPoint, geodetic_to_ned
 
 STANDARD_GRAVITY_MPS2 = 9.80665
 _GRAVITY_NED = np.array([0.0, 0.0, STANDARD_GRAVITY_MPS2])

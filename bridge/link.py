@@ -40,8 +40,7 @@ from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink2
 
 from bridge.config import DEFAULT_LINK_CONFIG, LinkConfig
-from sim.frames import GeodeticPoint
-from sim.px4 import (
+from sim.mavlink.px4 import (
     POSITION_YAW_RATE_TYPE_MASK,
     POSITION_YAW_TYPE_MASK,
     PX4_MAIN_AUTO,
@@ -51,7 +50,8 @@ from sim.px4 import (
     VELOCITY_YAW_TYPE_MASK,
     px4_mode_name,
 )
-from sim.signing import RejectionLog, SigningPolicy, share_signing, sync_rejection_counters
+from sim.mavlink.signing import RejectionLog, SigningPolicy, share_signing, sync_rejection_counters
+from sim.world.frames import GeodeticPoint
 
 log = logging.getLogger(__name__)
 

@@ -11,7 +11,7 @@ One directory per flight (docs/bridge.md, "Logs"):
   sent, the watchdog's state) and `event` lines (checklist phases, commands, guard trips).
 * `policy_depth.u8`: the depth stack (k, H, W) uint8 of every step that rendered one, appended raw;
   the step line's `depth_index` says which one.
-* for `snakefly fly`, the SITL's ground-truth log (`*.csv`, sim/truth_log.py) and `trajectory.png`.
+* for `snakefly fly`, the SITL's ground-truth log (`*.csv`, sim/world/truth_log.py) and `trajectory.png`.
 
 The flight loop flushes every file at the end of each loop turn (`MissionLog.flush`: one datagram read,
 its message handled, the policy step it triggered sent and logged), so a crash of the bridge loses at

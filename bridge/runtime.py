@@ -37,10 +37,10 @@ from policy.observation import (
     target_observation,
     velocity_observation,
 )
-from sim.frames import mission_to_ned, yaw_mission_to_ned
-from sim.mission import Mission
-from sim.render import CameraConfig
-from sim.route import RouteFrame
+from sim.world.frames import mission_to_ned, yaw_mission_to_ned
+from sim.world.mission import Mission
+from sim.world.render import CameraConfig
+from sim.world.route import RouteFrame
 
 VELOCITY_BOUND_PER_SPEED_LIMIT = 3.0
 """The env's velocity-observation bound is three times the speed limit (policy.env.EnvConfig); the

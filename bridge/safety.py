@@ -30,9 +30,9 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from bridge.config import DEFAULT_SAFETY_CONFIG, SafetyConfig
 from bridge.ekf import EkfHealth
-from sim.frames import ned_to_mission
-from sim.px4 import PX4_MAIN_OFFBOARD, px4_mode_name, px4_mode_parts
-from sim.route import RouteFrame
+from sim.mavlink.px4 import PX4_MAIN_OFFBOARD, px4_mode_name, px4_mode_parts
+from sim.world.frames import ned_to_mission
+from sim.world.route import RouteFrame
 
 M = mavlink2
 

@@ -69,9 +69,7 @@ from bridge.runtime import PolicyRuntime
 from bridge.safety import ActionGuard, Corridor, StateTrip, VehicleMonitor, VelocityLimiter, Watchdog
 from bridge.step import PolicyStep, StepSchedule, step_record
 from sim.errors import UserInputError
-from sim.frames import mission_to_ned, ned_to_mission
-from sim.mission import Mission
-from sim.px4 import (
+from sim.mavlink.px4 import (
     PX4_MAIN_AUTO,
     PX4_SUB_AUTO_LOITER,
     PX4_SUB_AUTO_TAKEOFF,
@@ -79,6 +77,8 @@ from sim.px4 import (
     px4_mode_name,
     px4_mode_parts,
 )
+from sim.world.frames import mission_to_ned, ned_to_mission
+from sim.world.mission import Mission
 
 log = logging.getLogger(__name__)
 M = mavlink2

@@ -42,7 +42,7 @@ from bridge.ekf import STATE_NAMES, EkfHealth, EkfState, PositionVelocityEkf, Te
 from bridge.runtime import ActorOutput, PolicyRuntime
 from bridge.safety import ActionGuard, Corridor, VelocityLimiter, Watchdog, WatchdogState
 from sim.errors import UserInputError
-from sim.frames import mission_to_ned, ned_to_mission
+from sim.world.frames import mission_to_ned, ned_to_mission
 
 SETPOINT_ACTOR = "actor"
 """Setpoint kind: the actor's velocity through the limiter."""

@@ -38,8 +38,8 @@ from bridge.sequence import QuietReporter, Reporter
 from lab.local_flight import SITL_OUTPUT_NAME, LocalSitlConfig, LocalSitlFlight
 from lab.truth import truth_segment
 from sim.errors import UserInputError
-from sim.mission import load_mission, resolve_mission_path
 from sim.timebase import parse_speed
+from sim.world.mission import load_mission, resolve_mission_path
 
 TRAJECTORY_PLOT_NAME = "trajectory.png"
 REPLAY_DIR_NAME = "replay"
@@ -84,7 +84,7 @@ def run_fly(args: argparse.Namespace) -> int:
     trajectory, whole = truth_segment(truth_path, result, mission.route) if truth_path is not None else (None, None)
     plot = None
     if whole is not None and len(whole) >= 2:
-        from sim.scene_plot import plot_scene
+        from sim.world.scene_plot import plot_scene
 
         plot = plot_scene(mission, log_dir / TRAJECTORY_PLOT_NAME, trajectories=[whole],
                           title=f"{mission.name}: {result.outcome}")

@@ -15,7 +15,7 @@ uses seed `seed + i`:
   at the same point in both pipelines);
 * sensor noise: the SITL's `--seed seed + i`.
 
-Metrics are `sim.metrics.compute_metrics` on the SITL's ground truth over the route-following segment
+Metrics are `sim.world.metrics.compute_metrics` on the SITL's ground truth over the route-following segment
 (as `snakefly fly` measures). A trial that fails (an exception, the vehicle never ready) or hangs
 (its wall-clock limit passes: a timer in the worker, and a harder one in the parent that kills the
 worker and its SITL) is a row with outcome `failed` / `hung`, its seed and its log directory, and
@@ -50,8 +50,8 @@ from typing import Any
 import numpy as np
 
 from sim.errors import UserInputError, run_command_line
-from sim.metrics import FlightMetrics, summarize
-from sim.mission import Mission, load_mission, resolve_mission_path
+from sim.world.metrics import FlightMetrics, summarize
+from sim.world.mission import Mission, load_mission, resolve_mission_path
 
 CSV_NAME = "trials.csv"
 MARKDOWN_NAME = "results.md"
@@ -263,8 +263,8 @@ def _fly_trial(spec: TrialSpec, state: _WorkerState, log_dir: Path, t0: float) -
     from bridge.sequence import MissionFlight
     from lab.local_flight import SITL_OUTPUT_NAME, LocalSitlConfig, LocalSitlFlight
     from lab.truth import truth_segment
-    from sim.geometry import Scene
-    from sim.metrics import compute_metrics
+    from sim.world.geometry import Scene
+    from sim.world.metrics import compute_metrics
 
     mission = load_mission(spec.mission_path)
     if spec.time_limit_s is not None:

@@ -26,7 +26,7 @@ from typing import Any
 from bridge.sequence import FlightResult, MissionFlight, PreflightError
 from lab.truth import truth_log_from_output
 from sim.errors import UserInputError
-from sim.signing import SigningSetup
+from sim.mavlink.signing import SigningSetup
 
 SITL_OUTPUT_NAME = "sitl_output.txt"
 """The SITL's console, in the flight's log directory."""

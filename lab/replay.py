@@ -49,10 +49,10 @@ from bridge.safety import ActionGuard, Corridor, VelocityLimiter
 from bridge.step import LoggedClockWatchdog, PolicyStep, StepResult, StepSchedule
 from policy.bundle import ActorBundle, BundleError, onnx_sha256, read_bundle
 from sim.errors import UserInputError
-from sim.frames import GeodeticPoint, geodetic_to_ned
-from sim.mission import Mission
-from sim.px4 import PX4_MAIN_OFFBOARD, px4_mode_parts
-from sim.render import CameraConfig
+from sim.mavlink.px4 import PX4_MAIN_OFFBOARD, px4_mode_parts
+from sim.world.frames import GeodeticPoint, geodetic_to_ned
+from sim.world.mission import Mission
+from sim.world.render import CameraConfig
 
 M = mavlink2
 SETPOINT_TOLERANCE_MPS = 1e-6

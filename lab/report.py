@@ -6,10 +6,10 @@
 Files (each figure only when there is something to draw):
 
 * `top_view.png`: the scene from above at the route's altitude with obstacles, the route and the
-  hard and soft margin zones, and the flown trajectory (`sim.scene_plot.plot_scene`, as the paper's
+  hard and soft margin zones, and the flown trajectory (`sim.world.scene_plot.plot_scene`, as the paper's
   Figs. 5 and 6);
 * `timeseries.png`: speed, acceleration, curvature and clearance over the measured segment, from the
-  same smoothed trajectory the metrics use (`sim.metrics.smooth`);
+  same smoothed trajectory the metrics use (`sim.world.metrics.smooth`);
 * `depth_strip.png`: the newest depth frame of evenly spaced policy steps;
 * `setpoints.png`: per NED axis, the setpoints the bridge sent and the replayed ones (a snakefly log),
   or what the actor would have commanded against the velocity the vehicle flew (a foreign tlog);
@@ -32,10 +32,10 @@ import numpy as np
 from numpy.typing import NDArray
 
 from lab.replay import LogReplay, TlogReplay, sha256_file
-from sim.frames import ned_to_mission
-from sim.geometry import Scene
-from sim.metrics import DEFAULT_CONFIG, FlightMetrics, Trajectory, compute_metrics, smooth
-from sim.mission import Mission
+from sim.world.frames import ned_to_mission
+from sim.world.geometry import Scene
+from sim.world.metrics import DEFAULT_CONFIG, FlightMetrics, Trajectory, compute_metrics, smooth
+from sim.world.mission import Mission
 
 REPORT_NAME = "report.md"
 TOP_VIEW_NAME = "top_view.png"
@@ -76,7 +76,7 @@ class Report:
 
 def _truth_log_in(log_dir: Path) -> Path | None:
     """The SITL's truth log in a `snakefly fly` log directory (the newest readable *.csv), or None."""
-    from sim.truth_log import read_truth_log
+    from sim.world.truth_log import read_truth_log
 
     for path in sorted(log_dir.glob("*.csv"), key=lambda p: p.stat().st_mtime, reverse=True):
         try:
@@ -173,7 +173,7 @@ def plot_timeseries(traj: Trajectory, mission: Mission, path: Path, config: Repo
         ax.plot(series["t_s"], series[key], lw=1.0)
         ax.set_ylabel(label)
         ax.grid(True, lw=0.3, alpha=0.5)
-    from sim.config import DEFAULT_MARGINS
+    from sim.world.margins import DEFAULT_MARGINS
 
     axes[3].axhline(DEFAULT_MARGINS.d_soft_m, color="#f4a582", lw=1.0, ls="--", label="soft margin")
     axes[3].axhline(DEFAULT_MARGINS.d_hard_m, color="#b2182b", lw=1.0, ls="--", label="hard margin")
@@ -246,7 +246,7 @@ def _metrics_table(metrics: FlightMetrics | None, source: str) -> list[str]:
 
 def _figures(report: Report, traj: Trajectory | None, whole: NDArray[np.float64] | None, mission: Mission,
              title: str, config: ReportConfig) -> None:
-    from sim.scene_plot import plot_scene
+    from sim.world.scene_plot import plot_scene
 
     out = report.out_dir
     if whole is not None and len(whole) >= 2:

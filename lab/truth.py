@@ -35,9 +35,9 @@ def truth_segment(truth_path: Path, result: FlightResult, route: Any = None) -> 
     enters the goal ball (before any collision), as an env episode does: what the vehicle does after
     arriving (braking, holding) is not route following.
     """
-    from sim.frames import ned_to_mission
-    from sim.metrics import Trajectory, arrival_time_s
-    from sim.truth_log import read_truth_log
+    from sim.world.frames import ned_to_mission
+    from sim.world.metrics import Trajectory, arrival_time_s
+    from sim.world.truth_log import read_truth_log
 
     truth = read_truth_log(truth_path)
     whole = ned_to_mission(truth.position_ned_m)

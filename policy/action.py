@@ -15,8 +15,8 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from sim.frames import mission_to_ned, ned_to_mission, yaw_mission_to_ned
-from sim.route import RouteFrame
+from sim.world.frames import mission_to_ned, ned_to_mission, yaw_mission_to_ned
+from sim.world.route import RouteFrame
 
 
 @dataclass(frozen=True)

@@ -62,7 +62,7 @@ class BundleError(UserInputError):
 
 @dataclass(frozen=True)
 class CameraSpec:
-    """The depth camera a bundle was trained with (the fields of `sim.render.CameraConfig`)."""
+    """The depth camera a bundle was trained with (the fields of `sim.world.render.CameraConfig`)."""
 
     width_px: int
     height_px: int
@@ -402,7 +402,7 @@ class ActorBundle:
 
     @property
     def depth_full_scale_m(self) -> float:
-        """Depth (m) of uint8 code 255: encode images with `sim.render.depth_to_uint8(depth, this)`."""
+        """Depth (m) of uint8 code 255: encode images with `sim.world.render.depth_to_uint8(depth, this)`."""
         return float(self.manifest["depth"]["uint8_full_scale_m"])
 
     @property

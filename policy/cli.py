@@ -39,7 +39,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="a shipped actor's name (e.g. w_smooth) or a bundle file (e.g. runs/NAME/actor.snakefly)")
     p.add_argument("--mission", required=True, nargs="+", metavar="M",
                    help="one or more missions: bundled names (train, ts1, ts2, ts3), YAML paths, or 'generated' "
-                        "(a new unseen scene per trial seed, sim/scenegen.py)")
+                        "(a new unseen scene per trial seed, sim/world/scenegen.py)")
     p.add_argument("--trials", type=int, default=None, metavar="N",
                    help="trials per mission (default: the mission's trials.count)")
     p.add_argument("--seed", type=int, default=0, metavar="S", help="trial i uses env seed S + i (default 0)")

@@ -13,7 +13,7 @@ import math
 from dataclasses import dataclass
 from typing import Literal
 
-from sim.config import DEFAULT_MARGINS
+from sim.world.margins import DEFAULT_MARGINS
 
 DepthMode = Literal["shallow", "deep"]
 DEPTH_MODES: tuple[DepthMode, ...] = ("shallow", "deep")
@@ -35,9 +35,9 @@ class RewardConfig:
     c2_margin_hard_m: float = 1.2
     """C2: hard-zone penalty scale (reward * m); -C2/d_obs is -2 at d_hard = 0.6 m, twice the soft zone's worst."""
     d_soft_m: float = DEFAULT_MARGINS.d_soft_m
-    """Outer edge of the soft margin zone, metres from the nearest obstacle surface (sim.config)."""
+    """Outer edge of the soft margin zone, metres from the nearest obstacle surface (sim.world.margins)."""
     d_hard_m: float = DEFAULT_MARGINS.d_hard_m
-    """Outer edge of the hard margin zone, metres from the nearest obstacle surface (sim.config)."""
+    """Outer edge of the hard margin zone, metres from the nearest obstacle surface (sim.world.margins)."""
     d_obs_floor_m: float = 0.05
     """d_obs is clamped to at least this in -C2/d_obs, so a touch or collision (d_obs <= 0) scores -C2/floor = -24."""
     c3_collinearity_per_m: float = 20.0
@@ -98,7 +98,7 @@ class RewardConfig:
         return 2 if self.target_encoding == "unit_vector" else 1
 
     def depth_full_scale_m(self, camera_max_range_m: float) -> float:
-        """The depth that the stored uint8 code 255 means (0 means 0 m), as `sim.render.depth_to_uint8`'s max_m.
+        """The depth that the stored uint8 code 255 means (0 means 0 m), as `sim.world.render.depth_to_uint8`'s max_m.
 
         Shallow depth spends all 256 codes on [0, shallow_truncate_m] (1.2 cm steps at 3 m); deep depth on
         the camera's whole range. The env encodes with it, the bundle's manifest records it, the bridge

@@ -2,9 +2,9 @@
 
 dm_control style, the env only orchestrates; each concern lives elsewhere:
 
-    physics      sim.autopilot.Autopilot    JSBSim quadrotor, PX4-like controller, sensors, estimate, commander
-    camera       sim.render.DepthRenderer   depth at the TRUE pose (what a camera sees)
-    geometry     sim.geometry.Scene         exact d_obs for the margin reward
+    physics      sim.autopilot.stack.Autopilot    JSBSim quadrotor, PX4-like controller, sensors, estimate, commander
+    camera       sim.world.render.DepthRenderer   depth at the TRUE pose (what a camera sees)
+    geometry     sim.world.geometry.Scene         exact d_obs for the margin reward
     action       policy.action              action (vx, vy) in [-1, 1]^2 -> NED velocity setpoint (as the bridge)
     observation  policy.observation         depth stack, route-frame velocity and target, the spaces
     task         policy.rewards             the paper's reward terms (policy.config.RewardConfig)
@@ -16,7 +16,7 @@ the TRUE trajectory. Each episode starts airborne, hovering at the jittered rout
 (`Autopilot.reset_airborne`): no take-off per episode.
 
 Generated scenes (`EnvConfig.scene_generator`, or `mission="generated"`): every `reset()` draws a new
-mission from `sim.scenegen.generate_mission(self.np_random, ...)` and rebuilds what depends on it (route
+mission from `sim.world.scenegen.generate_mission(self.np_random, ...)` and rebuilds what depends on it (route
 frame, Scene, renderer, Autopilot); the observation space is fixed by the generator's largest container.
 
 Ends: terminated on a collision (`Autopilot.crashed`: obstacle, wall, floor) or on arrival (true position
@@ -53,15 +53,15 @@ from policy.observation import (
     velocity_observation,
 )
 from policy.rewards import step_reward
-from sim.autopilot import Autopilot, NavState
-from sim.frames import mission_to_ned, yaw_mission_to_ned
-from sim.geometry import Scene
-from sim.mission import Mission, load_mission
-from sim.px4 import VELOCITY_YAW_TYPE_MASK
-from sim.render import CameraConfig, DepthRenderer
-from sim.route import RouteFrame
-from sim.scenegen import GENERATED_MISSION_NAME, SceneGenConfig, generate_mission
-from sim.sensors import SensorNoise
+from sim.autopilot.stack import Autopilot, NavState
+from sim.mavlink.px4 import VELOCITY_YAW_TYPE_MASK
+from sim.vehicle.sensors import SensorNoise
+from sim.world.frames import mission_to_ned, yaw_mission_to_ned
+from sim.world.geometry import Scene
+from sim.world.mission import Mission, load_mission
+from sim.world.render import CameraConfig, DepthRenderer
+from sim.world.route import RouteFrame
+from sim.world.scenegen import GENERATED_MISSION_NAME, SceneGenConfig, generate_mission
 
 _ZERO3 = (0.0, 0.0, 0.0)
 
@@ -94,7 +94,7 @@ class EnvConfig:
     velocity_bound_mps: float | None = None
     """Bound of the velocity observation's Box (clipped to it); None: three times the speed limit."""
     scene_generator: SceneGenConfig | None = None
-    """Draw a new scene (sim.scenegen) at every reset instead of flying `mission` (then "train" or "generated")."""
+    """Draw a new scene (sim.world.scenegen) at every reset instead of flying `mission` ("train" or "generated")."""
 
     def __post_init__(self) -> None:
         if not isinstance(self.mission, str | Mission):

@@ -1,4 +1,4 @@
-"""Seeded evaluation trials of a policy in the env, measured with the world layer's metrics (sim.metrics).
+"""Seeded evaluation trials of a policy in the env, measured with the world layer's metrics (sim.world.metrics).
 
     env = evaluation_env(bundle, "ts1")                  # the env a bundle was trained for
     results = evaluate(bundle, "ts1", trials=100, seed=0, env=env)
@@ -10,7 +10,7 @@ onnxruntime, the artefact the bridge flies) or a `DDPGAgent` during training. Ac
 trials, seed) gives the same trials; the start jitter and the sensor noise of each trial follow from it.
 
 Each trial's TRUE trajectory (the route-following segment: route start to arrival, collision or the
-end of the episode, sampled at the policy rate) goes to `sim.metrics.compute_metrics`. Success is the
+end of the episode, sampled at the policy rate) goes to `sim.world.metrics.compute_metrics`. Success is the
 metrics' definition (goal ball reached without collision within the mission's time limit); the env's
 own reason for ending the episode is kept beside it as `outcome`. A collision is dated at the end of
 the policy step in which it happened (within 1 / policy_rate_hz s).
@@ -31,10 +31,10 @@ from policy.action import ActionConfig
 from policy.bundle import ActorBundle
 from policy.config import RewardConfig
 from policy.env import EnvConfig, NavEnv
-from sim.metrics import FlightMetrics, MetricsSummary, Trajectory, compute_metrics, summarize
-from sim.mission import Mission, load_mission
-from sim.render import CameraConfig
-from sim.scenegen import GENERATED_MISSION_NAME
+from sim.world.metrics import FlightMetrics, MetricsSummary, Trajectory, compute_metrics, summarize
+from sim.world.mission import Mission, load_mission
+from sim.world.render import CameraConfig
+from sim.world.scenegen import GENERATED_MISSION_NAME
 
 
 class Policy(Protocol):
@@ -205,7 +205,7 @@ GENERATED_TRIALS_DEFAULT = 100
 def load_missions(names: Sequence[str]) -> dict[str, Mission | str]:
     """Missions by bundled name or path, keyed as given; raises MissionError (a UserInputError) on a bad one.
 
-    The name "generated" stays a name: the env then draws a new scene (sim.scenegen) from each trial's seed,
+    The name "generated" stays a name: the env then draws a new scene (sim.world.scenegen) from each trial's seed,
     so trial i of seed S flies the same unseen scene every time, none of them a training episode's.
     """
     return {name: name if name == GENERATED_MISSION_NAME else load_mission(name) for name in names}

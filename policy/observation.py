@@ -24,9 +24,9 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from policy.config import DEPTH_MODES, TARGET_ENCODINGS, DepthMode, TargetEncoding
-from sim.frames import ned_to_mission
-from sim.render import depth_to_uint8, shallow_depth
-from sim.route import RouteFrame
+from sim.world.frames import ned_to_mission
+from sim.world.render import depth_to_uint8, shallow_depth
+from sim.world.route import RouteFrame
 
 if TYPE_CHECKING:
     from gymnasium import spaces

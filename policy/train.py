@@ -61,10 +61,10 @@ from policy.export import deployment_spec, export_actor
 from policy.replay import ReplayBuffer
 from sim.errors import UserInputError
 from sim.machine import describe_machine
-from sim.mission import load_mission
-from sim.render import CameraConfig
-from sim.scenegen import SceneGenConfig
 from sim.version import snakefly_version
+from sim.world.mission import load_mission
+from sim.world.render import CameraConfig
+from sim.world.scenegen import SceneGenConfig
 
 GENERATED_MISSION = "generated"
 

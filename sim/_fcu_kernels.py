@@ -3,8 +3,9 @@
 Why: at 250 Hz the vehicle's Python (rotor model, IMU, estimator prediction, attitude and rate control,
 mixer) cost about 50 us per step against JSBSim's few microseconds; numpy on 3-vectors does not help
 (each call costs more than the arithmetic). These numba kernels do that work on preallocated float64
-arrays, one call per concern and step. The modules that own the concepts (`sim.vehicle`, `sim.sensors`,
-`sim.estimator`, `sim.controller`) hold the arrays and call the kernels; nothing else should.
+arrays, one call per concern and step. The modules that own the concepts (`sim.vehicle.quadrotor`,
+`sim.vehicle.sensors`, `sim.autopilot.estimator`, `sim.autopilot.controller`) hold the arrays and call the
+kernels; nothing else should.
 
 Each array's layout is given by the named indices below (`VEH_*`, `SENS_*`, `EST_*`, `RATE_*`, ...).
 
@@ -34,7 +35,7 @@ _kernel = njit(cache=True)
 ROTOR_SPIN = (1.0, 1.0, -1.0, -1.0)
 
 # ------------------------------------------------------------------------------------------------------
-# Vehicle (sim.vehicle.QuadrotorVehicle.kernel_state): ground truth in local NED, SI units.
+# Vehicle (sim.vehicle.quadrotor.QuadrotorVehicle.kernel_state): ground truth in local NED, SI units.
 # ------------------------------------------------------------------------------------------------------
 VEH_PX, VEH_PY, VEH_PZ = 0, 1, 2
 VEH_VX, VEH_VY, VEH_VZ = 3, 4, 5
@@ -46,7 +47,7 @@ VEH_QW, VEH_QX, VEH_QY, VEH_QZ = 15, 16, 17, 18
 """Attitude quaternion of (roll, pitch, yaw), body FRD -> NED."""
 VEH_SIZE = 19
 
-# Rotor force outputs (sim.vehicle: one BODY force per rotor in lbf, then the yaw moment in lbf ft).
+# Rotor force outputs (sim.vehicle.quadrotor: one BODY force per rotor in lbf, then the yaw moment in lbf ft).
 ROTOR_FORCE_YAW = 4
 ROTOR_FORCES_SIZE = 5
 
@@ -124,7 +125,7 @@ def clip_rotor_commands(commands, u) -> None:
 
 
 # ------------------------------------------------------------------------------------------------------
-# Sensors (sim.sensors.SensorSuite.kernel_state) and their per-step constants.
+# Sensors (sim.vehicle.sensors.SensorSuite.kernel_state) and their per-step constants.
 # ------------------------------------------------------------------------------------------------------
 SENS_ACCEL = 0
 """3 values: accelerometer, specific force FRD, m/s^2."""
@@ -187,7 +188,7 @@ def sensors_step(s, params, normals, row: int, v, u, armed: bool) -> None:
 
 
 # ------------------------------------------------------------------------------------------------------
-# Estimator (sim.estimator.StateEstimator.kernel_state).
+# Estimator (sim.autopilot.estimator.StateEstimator.kernel_state).
 # ------------------------------------------------------------------------------------------------------
 EST_POS = 0
 """3 values: position NED, m."""
@@ -252,7 +253,7 @@ def estimator_step(x, params, v, sens, predict: bool, initialised: bool) -> None
 
 
 # ------------------------------------------------------------------------------------------------------
-# Controller: attitude control, rate control, mixer (sim.controller).
+# Controller: attitude control, rate control, mixer (sim.autopilot.controller).
 # ------------------------------------------------------------------------------------------------------
 ATT_GAIN = 0
 """3 values: MC_ROLL_P, MC_PITCH_P, MC_YAW_P."""
@@ -415,7 +416,7 @@ def rate_control(st, g, rate0: float, rate1: float, rate2: float, sp0: float, sp
 
 @_kernel
 def mix_rotors(thrust: float, roll: float, pitch: float, yaw: float, m, u) -> None:
-    """Quad X mixer with roll/pitch priority over yaw and collective shift (sim.controller.mix) into `u`.
+    """Quad X mixer with roll/pitch priority over yaw and collective shift (sim.autopilot.controller.mix) into `u`.
 
     Rotor i: u_i = thrust + s (-y_i roll + x_i pitch + spin_i yaw); layout 0 FR, 1 RL, 2 FL, 3 RR.
     """
@@ -452,7 +453,7 @@ def mix_rotors(thrust: float, roll: float, pitch: float, yaw: float, m, u) -> No
     u[3] = _constrain(t + rp3 - y, lo_lim, hi_lim)
 
 
-# Attitude setpoint as the inner-loop kernel reads it (sim.controller.AttitudeSetpoint).
+# Attitude setpoint as the inner-loop kernel reads it (sim.autopilot.controller.AttitudeSetpoint).
 ASP_QW, ASP_QX, ASP_QY, ASP_QZ = 0, 1, 2, 3
 ASP_THRUST = 4
 ASP_RATES = 5

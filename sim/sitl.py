@@ -32,8 +32,7 @@ from pathlib import Path
 from typing import IO, Any
 
 from sim.errors import UserInputError, run_command_line
-from sim.faults import Fault, FaultSchedule, parse_fault
-from sim.mavlink_endpoint import (
+from sim.mavlink.endpoint import (
     MAVLINK_MSG_ID_HEARTBEAT,
     MAVLINK_MSG_ID_TIMESYNC,
     PX4_GCS_LOCAL_PORT,
@@ -44,8 +43,9 @@ from sim.mavlink_endpoint import (
     MavlinkLink,
     px4_sitl_links,
 )
-from sim.signing import SigningSetup
+from sim.mavlink.signing import SigningSetup
 from sim.timebase import parse_speed
+from sim.vehicle.faults import Fault, FaultSchedule, parse_fault
 from sim.warmup import warm_up_flight_kernels
 
 log = logging.getLogger(__name__)
@@ -120,7 +120,7 @@ class SitlConfig:
     signing_state_dir: Path | None = None
     """Where the per-link signing timestamp files live; None = beside the key."""
     faults: tuple[Fault, ...] = ()
-    """Sensor faults to inject (`--fault`, sim/faults.py); none by default."""
+    """Sensor faults to inject (`--fault`, sim/vehicle/faults.py); none by default."""
 
     def __post_init__(self) -> None:
         if not (self.speed > 0.0) or math.isnan(self.speed):
@@ -154,8 +154,8 @@ class RunStats:
 
 def build_autopilot(config: SitlConfig, truth_log: Any | None = None) -> Any:
     """The Autopilot of a SITL config (mission, seed, noise, parameters), writing to `truth_log`."""
-    from sim.autopilot import Autopilot  # JSBSim and the controller load only when a SITL starts
-    from sim.mission import load_mission
+    from sim.autopilot.stack import Autopilot  # JSBSim and the controller load only when a SITL starts
+    from sim.world.mission import load_mission
 
     mission = load_mission(config.mission)
     kwargs: dict[str, Any] = {"seed": int(config.seed), "noise": _sensor_noise(config.noise_scale)}
@@ -181,7 +181,7 @@ def truth_log_path(log_dir: Path, config: SitlConfig) -> Path:
 def _open_truth_log(config: SitlConfig) -> tuple[Any, Path] | tuple[None, None]:
     if config.log_dir is None:
         return None, None
-    from sim.truth_log import TruthLogWriter
+    from sim.world.truth_log import TruthLogWriter
 
     try:
         Path(config.log_dir).mkdir(parents=True, exist_ok=True)
@@ -194,7 +194,7 @@ def _open_truth_log(config: SitlConfig) -> tuple[Any, Path] | tuple[None, None]:
 
 def _sensor_noise(scale: float) -> Any:
     """The default SensorNoise with every level multiplied by `scale` (correlation times kept)."""
-    from sim.sensors import SensorNoise
+    from sim.vehicle.sensors import SensorNoise
 
     base = SensorNoise()
     return replace(base, **{f.name: getattr(base, f.name) * scale
@@ -661,7 +661,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def console_line(time_s: float, severity: int, text: str) -> str:
     """A status text as one line of the SITL's console: `[  12.340 s] CRITICAL Crash detected: ...`, with the
     simulated time and the MAV_SEVERITY's name (docs/sitl.md, "Console")."""
-    from sim.autopilot import Severity
+    from sim.autopilot.stack import Severity
 
     name = Severity(severity).name if 0 <= severity <= 7 else str(severity)
     return f"[{time_s:8.3f} s] {name:<8} {text}"

@@ -1,7 +1,7 @@
 """Have every numba kernel of the flight code ready before a vehicle arms.
 
 The SITL's physics, sensors, estimator and controllers call numba kernels (`sim._fcu_kernels`,
-`sim._raycast`) that are compiled on their first call, or loaded from numba's on-disk cache when it
+`sim.world._raycast`) that are compiled on their first call, or loaded from numba's on-disk cache when it
 holds them. Some of them run only once the vehicle is armed and flying (the position and attitude
 controllers, the mixer), so on a machine with a cold cache their first call came seconds into the
 flight: measured on a 2-core machine, the first controlled step after take-off took 2.3 s, while the
@@ -24,7 +24,7 @@ from __future__ import annotations
 import math
 import time
 
-from sim.px4 import ATTITUDE_THRUST_TYPE_MASK, POSITION_YAW_TYPE_MASK, VELOCITY_YAW_TYPE_MASK
+from sim.mavlink.px4 import ATTITUDE_THRUST_TYPE_MASK, POSITION_YAW_TYPE_MASK, VELOCITY_YAW_TYPE_MASK
 
 WARM_UP_MISSION = "train"
 """The bundled mission the throw-away vehicle flies."""
@@ -34,9 +34,9 @@ PHASE_S = 0.05
 
 def warm_up_flight_kernels() -> float:
     """Fly a throw-away vehicle through every phase so each flight kernel is ready; wall seconds it took."""
-    from sim.autopilot import Autopilot
-    from sim.frames import mission_to_ned
-    from sim.mission import load_mission
+    from sim.autopilot.stack import Autopilot
+    from sim.world.frames import mission_to_ned
+    from sim.world.mission import load_mission
 
     begin = time.perf_counter()
     mission = load_mission(WARM_UP_MISSION)

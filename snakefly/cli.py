@@ -1,11 +1,11 @@
 """`snakefly`: one command line for the whole project.
 
-Each layer registers its own sub-commands (`sim.cli`, `policy.cli`, `bridge.cli` and the workstation's
-`lab.cli`), so the companion-computer path never imports the training stack. A user's mistake
-(`UserInputError`) is printed without a traceback and exits with code 2, and so is a command run without
-the optional extra it needs (`pip install .` leaves out `[sim]` and `[train]`): one line names the
-command, the missing package, the extra and the install command. Any other missing module is a bug and
-keeps its traceback.
+Each layer registers its own sub-commands (`sim.world.cli`, `sim.mavlink.cli`, `sim.sitl`, `policy.cli`,
+`bridge.cli`, `harness.cli` and the workstation's `lab.cli`), so the companion-computer path never imports
+the training stack. A user's mistake (`UserInputError`) is printed without a traceback and exits with
+code 2, and so is a command run without the optional extra it needs (`pip install .` leaves out `[sim]` and
+`[train]`): one line names the command, the missing package, the extra and the install command. Any other
+missing module is a bug and keeps its traceback.
 """
 
 from __future__ import annotations
@@ -30,10 +30,12 @@ _IMPORTED_BEFORE_PARSING = {"train": "policy.train"}
 def build_parser() -> argparse.ArgumentParser:
     """The full argument parser with every layer's sub-commands."""
     from bridge import cli as bridge_cli
+    from harness import cli as harness_cli
     from lab import cli as lab_cli
     from policy import cli as policy_cli
-    from sim import cli as sim_cli
     from sim import sitl
+    from sim.mavlink import cli as mavlink_cli
+    from sim.world import cli as scene_cli
     from snakefly import reproduce
 
     parser = argparse.ArgumentParser(
@@ -42,7 +44,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--version", action="version", version=f"snakefly {_version()}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
-    sim_cli.register(sub)
+    scene_cli.register(sub)
+    mavlink_cli.register(sub)
+    harness_cli.register(sub)
     sitl.register(sub)
     policy_cli.register(sub)
     # The lab's `fly` and `replay` around the companion computer's `bridge`: the order `snakefly --help` lists.

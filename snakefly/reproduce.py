@@ -18,7 +18,7 @@ otherwise the shipped `wo_smooth` stands for it, and the tables say so.
 Each trial i of a scene uses seed `--seed` + i, for every model alike. `--pipeline full` flies every
 trial through SITL + MAVLink + bridge (`lab.evaluate_full`); `--pipeline env` runs the bundle in the
 Gymnasium env in process (`policy.evaluate`), a faster path. Rates get Wilson 95 % intervals and means
-Student-t 95 % intervals (`sim.metrics`), all recomputed from the per-trial CSVs.
+Student-t 95 % intervals (`sim.world.metrics`), all recomputed from the per-trial CSVs.
 
 `--out DIR` holds everything:
 
@@ -482,7 +482,7 @@ class EnvTrialSpec:
 
 def scene_mission(name: str, time_limit_s: float | None) -> Any:
     """A scene's mission, with its trials.time_limit_s replaced when one is given."""
-    from sim.mission import load_mission
+    from sim.world.mission import load_mission
 
     mission = load_mission(name)
     if time_limit_s is None:
@@ -687,7 +687,7 @@ def _clean(x: float) -> float | None:
 def cell_stats(rows: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
     """Success rate (Wilson 95 %), means of acceleration and curvature (successful trials) and CAC (all
     trials, Student-t 95 %), and the outcome counts of some trial rows (one scene, or pooled scenes)."""
-    from sim.metrics import FlightMetrics, summarize
+    from sim.world.metrics import FlightMetrics, summarize
 
     names = [n for n in _metric_fields() if n not in ("success", "collided")]
     metrics = [FlightMetrics(success=bool(r["success"]), collided=bool(r["collided"]),
@@ -898,7 +898,7 @@ def results_markdown(results: Mapping[str, Any]) -> str:
         lines.append(f"The checkpoint of {', '.join(leaky)} was chosen by evaluations that included test scenes, so "
                      "for it those scenes are not entirely unseen.")
     lines += ["", "## How it was measured", "",
-              "- Metrics: `sim.metrics` (docs/metrics.md) on the true trajectory of the route-following segment; "
+              "- Metrics: `sim.world.metrics` (docs/metrics.md) on the true trajectory of the route-following segment; "
               "success = goal ball reached without collision within the time limit; CAC = share of the route flown "
               "before the first collision (100 % without one).",
               "- Intervals: Wilson score 95 % for rates; Student-t 95 % for means (mean ± t s/√n; the lower bound "

@@ -11,10 +11,10 @@ def warm_numba_cache() -> None:
     for tens of seconds on a 2-core machine, while tests that fly in real time count wall-clock seconds.
     Compiled here, the children load them from the cache in `sim/__pycache__`.
     """
-    from sim.geometry import Scene
-    from sim.mission import load_mission
-    from sim.render import DepthRenderer
     from sim.warmup import warm_up_flight_kernels
+    from sim.world.geometry import Scene
+    from sim.world.mission import load_mission
+    from sim.world.render import DepthRenderer
 
     mission = load_mission("train")
     scene = Scene.from_mission(mission)

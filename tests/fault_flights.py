@@ -1,7 +1,7 @@
 """Helpers for the fault flights: a real SITL process, the project's fault proxy, the bridge, their logs.
 
 Nothing is mocked: the SITL is `python -m sim.sitl` (JSBSim, the PX4-like autopilot, UDP on 127.0.0.1),
-the proxy is `sim.faultproxy.FaultProxy` (real sockets, its own thread), the bridge is `bridge.cli bridge`
+the proxy is `harness.faultproxy.FaultProxy` (real sockets, its own thread), the bridge is `bridge.cli bridge`
 as its own process, or `bridge.sequence.MissionFlight` in a thread of the test when a test needs a
 `SafetyConfig` the command line does not offer.
 """
@@ -21,12 +21,12 @@ import numpy as np
 
 from bridge.config import SafetyConfig
 from bridge.mission_log import read_policy_log
-from sim.frames import ned_to_mission
-from sim.mission import load_mission
-from sim.truth_log import TruthLog, read_truth_log
+from sim.world.frames import ned_to_mission
+from sim.world.mission import load_mission
+from sim.world.truth_log import TruthLog, read_truth_log
 
 ROOT = Path(__file__).resolve().parent.parent
-NAV_OFFBOARD = 14     # PX4 nav states, as sim.autopilot.NavState numbers them
+NAV_OFFBOARD = 14     # PX4 nav states, as sim.autopilot.stack.NavState numbers them
 NAV_AUTO_LOITER = 4
 NAV_AUTO_LAND = 18
 

@@ -3,7 +3,7 @@
 Run by tests/test_no_compile_in_flight.py as `python tests/flight_kernel_probe.py MISSION BUNDLE LOG_DIR
 [--skip-sitl-warm-up]`; prints one JSON object. The SITL (`sim.sitl.SitlServer`, lockstep, as fast as
 possible) and the bridge (`MissionFlight` with the runtime and depth source `snakefly fly` builds) share
-this process, so every numba dispatcher of `sim._fcu_kernels` and `sim._raycast` is the same object for
+this process, so every numba dispatcher of `sim._fcu_kernels` and `sim.world._raycast` is the same object for
 both: a dispatcher that gains an overload (compiled, or loaded from numba's disk cache) between the end
 of construction and the end of the flight is work done in flight. `--skip-sitl-warm-up` replaces the
 SITL's warm-up with nothing, to show that the probe sees what the warm-up prevents.
@@ -50,8 +50,8 @@ def main(argv: list[str]) -> int:
     from bridge.mission_log import MissionLog
     from bridge.runtime import PolicyRuntime, bundle_camera, load_policy
     from bridge.sequence import MissionFlight
-    from sim.mission import load_mission, resolve_mission_path
     from sim.sitl import LockstepConfig, SitlConfig, SitlServer
+    from sim.world.mission import load_mission, resolve_mission_path
 
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
         s.bind(("127.0.0.1", 0))

@@ -7,11 +7,11 @@ import math
 import numpy as np
 import pytest
 
-from sim.autopilot import Autopilot, CommandResult, LandedState, NavState, Severity
-from sim.frames import ned_to_mission
-from sim.mission import parse_mission
-from sim.sensors import SensorNoise
-from sim.truth_log import TruthLogWriter, read_truth_log
+from sim.autopilot.stack import Autopilot, CommandResult, LandedState, NavState, Severity
+from sim.vehicle.sensors import SensorNoise
+from sim.world.frames import ned_to_mission
+from sim.world.mission import parse_mission
+from sim.world.truth_log import TruthLogWriter, read_truth_log
 
 VELOCITY_ONLY = 3527          # ignore position, acceleration, yaw, yaw rate
 MAVSDK_VELOCITY_NED = 2503    # ignore position, acceleration, yaw rate (MAVSDK's set_velocity_ned)

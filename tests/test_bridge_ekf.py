@@ -26,7 +26,7 @@ from bridge.ekf import (
     quaternion_to_rotation,
 )
 from bridge.link import message_vehicle_time_s
-from sim.frames import PX4_SITL_HOME, ned_to_geodetic
+from sim.world.frames import PX4_SITL_HOME, ned_to_geodetic
 
 G_NED = np.array([0.0, 0.0, STANDARD_GRAVITY_MPS2])
 IMU_RATE_HZ = 50.0
@@ -332,7 +332,7 @@ def test_ekf_on_real_sitl_telemetry_tracks_the_truth(tmp_path) -> None:
     from bridge.config import LinkConfig
     from bridge.link import MavlinkLink
     from sim.sitl import SitlConfig, SitlServer
-    from sim.truth_log import read_truth_log
+    from sim.world.truth_log import read_truth_log
 
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
         s.bind(("127.0.0.1", 0))

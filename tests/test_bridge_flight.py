@@ -23,8 +23,8 @@ from bundles import write_constant_bundle
 
 from bridge import cli
 from bridge.mission_log import frame_source, read_policy_log, read_tlog
-from sim.faultproxy import Direction, FaultProxy, FaultProxyConfig
-from sim.truth_log import read_truth_log
+from harness.faultproxy import Direction, FaultProxy, FaultProxyConfig
+from sim.world.truth_log import read_truth_log
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -143,8 +143,8 @@ def test_policy_log_has_every_step(success_flight: tuple[int, dict, Path]) -> No
     assert stack is not None and stack.shape == (4, 24, 32) and stack.dtype == np.uint8
     # The actor's setpoints are the env's mapping at the logged EKF position (policy.action), rate-limited.
     from policy.action import ActionConfig, action_to_setpoint
-    from sim.mission import Route
-    from sim.route import RouteFrame
+    from sim.world.mission import Route
+    from sim.world.route import RouteFrame
 
     route = RouteFrame.from_route(Route(**plog.meta["mission"]["route"]))
     steady = [s for s in steps[20:] if s["setpoint"]["kind"] == "actor" and not s["setpoint"]["clamped"]]
@@ -158,7 +158,7 @@ def test_policy_log_has_every_step(success_flight: tuple[int, dict, Path]) -> No
 def test_capture_steps_head_straight_at_the_goal(success_flight: tuple[int, dict, Path]) -> None:
     """Inside the goal ball but outside the acceptance radius the setpoint goes straight at the goal, slowly."""
     from bridge.config import FlightConfig
-    from sim.frames import mission_to_ned
+    from sim.world.frames import mission_to_ned
 
     _, _, log_dir = success_flight
     plog = read_policy_log(log_dir)

@@ -33,7 +33,7 @@ from bridge.link import (
     TimeSync,
     parse_connection_string,
 )
-from sim.px4 import (
+from sim.mavlink.px4 import (
     POSITION_YAW_TYPE_MASK,
     VELOCITY_YAW_RATE_TYPE_MASK,
     VELOCITY_YAW_TYPE_MASK,

@@ -16,7 +16,7 @@ from test_bridge_flight import write_constant_bundle
 
 ROOT = Path(__file__).resolve().parent.parent
 FORBIDDEN_PACKAGES = ("torch", "jsbsim", "gymnasium", "lab")
-FORBIDDEN_MODULES = ("sim.sitl", "sim.autopilot", "sim.vehicle", "sim.mavlink_endpoint", "policy.env",
+FORBIDDEN_MODULES = ("sim.sitl", "sim.autopilot.stack", "sim.vehicle.quadrotor", "sim.mavlink.endpoint", "policy.env",
                      "policy.export", "policy.ddpg", "policy.networks")
 
 _PROGRAM = """
@@ -31,8 +31,8 @@ from bridge.depth_source import RenderedDepthSource
 from bridge.mission_log import MissionLog
 from bridge.runtime import PolicyRuntime, bundle_camera, load_policy
 from bridge.sequence import MissionFlight
-from sim.frames import mission_to_ned
-from sim.mission import load_mission
+from sim.world.frames import mission_to_ned
+from sim.world.mission import load_mission
 
 bundle = load_policy(sys.argv[1])
 mission = load_mission("ts1")

@@ -15,10 +15,10 @@ from pymavlink.dialects.v20 import common as mavlink2
 from bridge.config import SafetyConfig
 from bridge.ekf import EkfHealth
 from bridge.safety import ActionGuard, Corridor, VehicleMonitor, VelocityLimiter, Watchdog
-from sim.frames import mission_to_ned
-from sim.mission import Route
-from sim.px4 import px4_custom_mode
-from sim.route import RouteFrame
+from sim.mavlink.px4 import px4_custom_mode
+from sim.world.frames import mission_to_ned
+from sim.world.mission import Route
+from sim.world.route import RouteFrame
 
 HEALTHY = EkfHealth(True, False, (), 0.0, 0, 0.01)
 ENCODER = mavlink2.MAVLink(None, 1, 1)

@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 
 from benchmarks.collision_sites import collision_sites, main
-from sim.vehicle import VehicleConfig
+from sim.vehicle.quadrotor import VehicleConfig
 from tests.bundles import write_constant_bundle
 
 
@@ -30,7 +30,7 @@ def test_straight_flight_into_ts3_touches_its_first_obstacle(tmp_path: Path, cap
 
 def test_passing_sides_names_the_way_around_each_obstacle() -> None:
     from benchmarks.collision_sites import passing_sides
-    from sim.mission import load_mission
+    from sim.world.mission import load_mission
 
     obstacles = load_mission("ts3").obstacles  # cube (5, 0.3), cylinder (8.3, -0.5), door (11.5), sphere (15, 1.2)
     x = np.linspace(2.0, 18.0, 161)

@@ -7,8 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from sim.autopilot import Autopilot
-from sim.controller import (
+from sim.autopilot.controller import (
     AttitudeControl,
     MixerConfig,
     body_z_to_attitude,
@@ -16,10 +15,11 @@ from sim.controller import (
     quat_dcm_z,
     thrust_to_attitude,
 )
-from sim.estimator import quaternion_to_euler
-from sim.mission import parse_mission
-from sim.params import ParameterStore
-from sim.sensors import SensorNoise
+from sim.autopilot.estimator import quaternion_to_euler
+from sim.autopilot.params import ParameterStore
+from sim.autopilot.stack import Autopilot
+from sim.vehicle.sensors import SensorNoise
+from sim.world.mission import parse_mission
 
 # Velocity setpoint with yaw and yaw rate ignored (POSITION_TARGET_TYPEMASK: ignore x,y,z,ax,ay,az,yaw,yaw_rate).
 VELOCITY_ONLY = 3527

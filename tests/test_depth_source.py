@@ -18,10 +18,10 @@ from bridge.depth_source import (
     camera_differences,
     require_camera,
 )
-from sim.frames import mission_to_ned, yaw_mission_to_ned
-from sim.geometry import Scene
-from sim.mission import load_mission
-from sim.render import CameraConfig, DepthRenderer
+from sim.world.frames import mission_to_ned, yaw_mission_to_ned
+from sim.world.geometry import Scene
+from sim.world.mission import load_mission
+from sim.world.render import CameraConfig, DepthRenderer
 
 
 def yaw_quaternion(yaw_ned_rad: float) -> np.ndarray:

@@ -17,8 +17,8 @@ from gymnasium.utils.env_checker import check_env
 from policy.config import RewardConfig
 from policy.env import EnvConfig, NavEnv
 from policy.observation import ObservationSpec, encode_depth
-from sim.frames import mission_to_ned
-from sim.render import uint8_to_depth
+from sim.world.frames import mission_to_ned
+from sim.world.render import uint8_to_depth
 
 FORWARD = np.array([1.0, 0.0], dtype=np.float32)
 HOVER = np.array([0.0, 0.0], dtype=np.float32)

@@ -1,9 +1,9 @@
-"""Estimator faults injected in the SITL (sim/faults.py): a 50 m GPS jump, a 5 s GPS loss, an IMU bias step.
+"""Estimator faults injected in the SITL (sim/vehicle/faults.py): a 50 m GPS jump, a 5 s GPS loss, an IMU bias step.
 
 Three layers, each with real parts:
 
 1. The fault syntax (`snakefly sitl --fault`), its errors, and the SITL command line refusing a bad one.
-2. The autopilot's own estimate (sim/estimator.py) on a real `Autopilot` (JSBSim, sensors, controller)
+2. The autopilot's own estimate (sim/autopilot/estimator.py) on a real `Autopilot` (JSBSim, sensors, controller)
    hovering in place: the 5-sigma gate rejects a 50 m jump and EKF2's 7 s reset follows if it stays; a
    lost GPS is dead-reckoned with growing uncertainty, valid for EKF2_NOAID_TOUT (5 s).
 3. The bridge's EKF (bridge/ekf.py) fed MAVLink messages built from that autopilot's sensors and estimate
@@ -42,11 +42,11 @@ from bridge.config import DEFAULT_SAFETY_CONFIG, EkfConfig
 from bridge.ekf import PositionVelocityEkf, TelemetryFusion
 from bridge.mission_log import read_policy_log
 from bridge.safety import StateTrip, Watchdog
-from sim.autopilot import Autopilot
+from sim.autopilot.stack import Autopilot
 from sim.errors import UserInputError
-from sim.faults import Fault, FaultKind, FaultSchedule, parse_fault
-from sim.frames import mission_to_ned
-from sim.mission import parse_mission
+from sim.vehicle.faults import Fault, FaultKind, FaultSchedule, parse_fault
+from sim.world.frames import mission_to_ned
+from sim.world.mission import parse_mission
 
 HOVER_MISSION_YAML = """\
 name: estimator_fault_hover
@@ -204,7 +204,7 @@ LOCAL_EVERY_STEPS = 8      # 31 Hz (the bridge asks for 30)
 
 
 def _telemetry(ap: Autopilot, until_s: float) -> Iterator[mavlink2.MAVLink_message]:
-    """The messages the SITL would send while `ap` flies to `until_s`, in MAVLink units (sim/mavlink_endpoint.py)."""
+    """The messages the SITL would send while `ap` flies to `until_s`, in MAVLink units (sim/mavlink/endpoint.py)."""
     step = 0
     while ap.time_s < until_s:
         ap.step()

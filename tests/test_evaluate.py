@@ -20,7 +20,7 @@ from policy.evaluate import env_config_for_bundle, evaluate, evaluation_env, loa
 from policy.export import make_untrained_bundle
 from policy.shipped import resolve_actor, shipped_names
 from sim.errors import UserInputError
-from sim.mission import parse_mission
+from sim.world.mission import parse_mission
 
 EMPTY_MISSION = """\
 name: empty

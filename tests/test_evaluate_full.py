@@ -20,8 +20,8 @@ from test_sitl_pymavlink import lockstep_takeoff_to_offboard
 from lab.evaluate_full import CSV_NAME, JSON_NAME, MARKDOWN_NAME, FullEvalConfig, evaluate_full, jittered_start
 from lab.replay import replay_log
 from lab.sitl_fork import ForkedSitl, SitlForkServer
-from sim.mission import load_mission
 from sim.sitl import SitlProcess
+from sim.world.mission import load_mission
 
 
 @pytest.fixture(scope="module")

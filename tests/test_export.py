@@ -114,7 +114,7 @@ def test_export_refuses_fields_that_do_not_fit_the_network(tmp_path: Path) -> No
 
 
 def test_untrained_bundle_is_one_call(tmp_path: Path) -> None:
-    from sim.render import CameraConfig
+    from sim.world.render import CameraConfig
 
     camera = CameraConfig(width_px=16, height_px=12)
     path = make_untrained_bundle(tmp_path / "untrained.snakefly", seed=3, camera=camera)
@@ -193,7 +193,7 @@ def test_bad_bundles_fail_with_clear_errors(exported: tuple[DDPGAgent, Path], tm
 
 
 def test_check_camera(exported: tuple[DDPGAgent, Path]) -> None:
-    from sim.render import CameraConfig
+    from sim.world.render import CameraConfig
 
     bundle = ActorBundle.load(exported[1])
     bundle.check_camera(CameraConfig(width_px=16, height_px=12))
@@ -214,7 +214,7 @@ def test_check_camera(exported: tuple[DDPGAgent, Path]) -> None:
 
 
 def test_check_camera_deep_depth_needs_the_same_range(tmp_path: Path) -> None:
-    from sim.render import CameraConfig
+    from sim.world.render import CameraConfig
 
     path = make_untrained_bundle(tmp_path / "deep.snakefly", camera=CameraConfig(width_px=16, height_px=12),
                                  rewards=PAPER_VARIANTS["deep_vec"], stack_k=2)
@@ -248,7 +248,7 @@ from policy.bundle import ActorBundle
 bundle = ActorBundle.load({str(path)!r})
 obs = dict(np.load({str(path.parent / 'obs.npz')!r}))
 action = bundle.act(obs)
-heavy = ("torch", "jsbsim", "numba", "scipy", "pydantic", "onnx", "sim.render", "sim.mission", "matplotlib")
+heavy = ("torch", "jsbsim", "numba", "scipy", "pydantic", "onnx", "sim.world.render", "sim.world.mission", "matplotlib")
 print(json.dumps({{"action": action.tolist(), "loaded": [m for m in heavy if m in sys.modules]}}))
 """
     out = subprocess.run([sys.executable, "-c", script], cwd=REPO, capture_output=True, text=True, timeout=60,
@@ -262,7 +262,7 @@ def test_stack_stride_travels_in_the_manifest_to_env_and_runtime(tmp_path: Path)
     from bridge.runtime import PolicyRuntime, bundle_camera
     from policy.bundle import write_bundle
     from policy.evaluate import env_config_for_bundle
-    from sim.mission import load_mission
+    from sim.world.mission import load_mission
 
     agent = DDPGAgent(SMALL)
     path = tmp_path / "strided.snakefly"

@@ -20,8 +20,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from harness.faultproxy import Blackout, Direction, FaultProxy, FaultProxyConfig, LinkFaults
 from sim.errors import UserInputError
-from sim.faultproxy import Blackout, Direction, FaultProxy, FaultProxyConfig, LinkFaults
 
 ROOT = Path(__file__).resolve().parent.parent
 DATAGRAM = struct.Struct("<Id")  # sequence number, send time (time.monotonic)
@@ -307,7 +307,7 @@ def test_bad_fault_values_are_named() -> None:
 def test_command_line_proxy_forwards_and_stops_on_ctrl_c(peers) -> None:
     client, target = peers
     host, port = target.address
-    proc = subprocess.Popen([sys.executable, "-m", "sim.faultproxy", "--listen", "127.0.0.1:0",
+    proc = subprocess.Popen([sys.executable, "-m", "harness.faultproxy", "--listen", "127.0.0.1:0",
                              "--target", f"{host}:{port}", "--loss", "0", "--delay-ms", "5", "--seed", "3"],
                             cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:

@@ -30,11 +30,11 @@ from numba.core.registry import CPUDispatcher
 from pymavlink.dialects.v20 import common as mavlink2
 
 from sim import _fcu_kernels as k
-from sim import mavlink_endpoint as endpoint
-from sim.controller import AttitudeControl, MixerConfig, RateControl
-from sim.mavlink_endpoint import _PACKERS, FieldValues, LinkConfig, MavlinkLink, VehicleIdentity
-from sim.params import ParameterStore
-from sim.vehicle import QuadrotorVehicle
+from sim.autopilot.controller import AttitudeControl, MixerConfig, RateControl
+from sim.autopilot.params import ParameterStore
+from sim.mavlink import endpoint as endpoint
+from sim.mavlink.endpoint import _PACKERS, FieldValues, LinkConfig, MavlinkLink, VehicleIdentity
+from sim.vehicle.quadrotor import QuadrotorVehicle
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -46,8 +46,8 @@ if sys.argv[1] == "interpreted":  # before anything imports the kernels' users
     for name, obj in list(vars(kernels).items()):
         if isinstance(obj, CPUDispatcher):
             setattr(kernels, name, obj.py_func)
-from sim.autopilot import Autopilot
-from sim.mission import load_mission
+from sim.autopilot.stack import Autopilot
+from sim.world.mission import load_mission
 ap = Autopilot(load_mission("train"), seed=11)
 rows = []
 def run(seconds):

@@ -35,8 +35,8 @@ from fault_flights import (
 
 from bridge.config import SafetyConfig
 from bridge.sequence import FINAL_DISARMED, FINAL_FAILSAFE_PREFIX
-from sim.faultproxy import FaultProxy, FaultProxyConfig
-from sim.truth_log import TruthLog
+from harness.faultproxy import FaultProxy, FaultProxyConfig
+from sim.world.truth_log import TruthLog
 
 SITL_FREEZE_S = 0.8
 """How long the SITL process stands still after arming: above the bridge's 0.35 s stale-state limit."""

@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 
-from sim.frames import (
+from sim.world.frames import (
     PX4_SITL_HOME,
     GeodeticPoint,
     geodetic_to_ned,

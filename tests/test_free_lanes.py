@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from benchmarks.free_lanes import free_spans, main
-from sim.geometry import Scene
-from sim.mission import load_mission
+from sim.world.geometry import Scene
+from sim.world.mission import load_mission
 
 
 def test_ts3s_lane_behind_the_cylinder_is_narrow_at_the_hard_margin(capsys) -> None:

@@ -1,6 +1,6 @@
 """Fuzzing the policy bundle loader: `ActorBundle.load` may only raise BundleError, promptly.
 
-The seeded run mutates the shipped actor and a tiny bundle (`bridge.fuzz_target.example_bundles`):
+The seeded run mutates the shipped actor and a tiny bundle (`harness.bridge_target.example_bundles`):
 manifests with fields deleted, retyped, extreme or nested 200,000 deep; ONNX bytes corrupted with the
 checksum repaired; members missing, duplicated, renamed; compression bombs; truncated and flipped
 archives. The regression inputs below are the ones the fuzzer found before policy/bundle.py was
@@ -19,9 +19,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from bridge.fuzz_target import BundleLoaderTarget, bundle_inputs, example_bundles
+from harness.bridge_target import BundleLoaderTarget, bundle_inputs, example_bundles
+from harness.fuzz import Outcome, fuzz_target
 from policy.bundle import MANIFEST_MEMBER, MAX_MANIFEST_BYTES, MAX_ONNX_BYTES, ONNX_MEMBER, ActorBundle, BundleError
-from sim.fuzz import Outcome, fuzz_target
 
 FUZZ_SEED = 7
 FUZZ_INPUTS = 200
@@ -136,7 +136,7 @@ def test_corrupt_deflate_stream_is_a_damaged_archive(tmp_path: Path) -> None:
 
 def test_onnx_with_names_that_are_not_utf8_gives_a_bundle_error(tmp_path: Path) -> None:
     """Found by the 100,000-input run: onnxruntime loads such a graph, then raises UnicodeDecodeError on `.name`."""
-    from bridge.fuzz_target import tiny_bundle_bytes
+    from harness.bridge_target import tiny_bundle_bytes
 
     data = tiny_bundle_bytes()
     if data is None:

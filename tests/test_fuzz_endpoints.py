@@ -14,8 +14,8 @@ from collections.abc import Iterator
 
 import numpy as np
 
-from bridge.fuzz_target import AUTOPILOT_SYSTEM_ID, BridgeLinkTarget, bridge_link_inputs
-from sim.fuzz import FuzzReport, SitlEndpointTarget, Target, as_sender, frame_inputs, fuzz_target, valid_frames
+from harness.bridge_target import AUTOPILOT_SYSTEM_ID, BridgeLinkTarget, bridge_link_inputs
+from harness.fuzz import FuzzReport, SitlEndpointTarget, Target, as_sender, frame_inputs, fuzz_target, valid_frames
 
 CI_INPUTS = 2000
 SEED = 5

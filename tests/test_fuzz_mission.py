@@ -1,6 +1,6 @@
 """Fuzzing the mission loader (it may only raise MissionError), and the fuzz harness itself.
 
-The seeded run and the regression inputs below fail while sim/mission.py lets other exceptions out; the
+The seeded run and the regression inputs below fail while sim/world/mission.py lets other exceptions out; the
 inputs are the ones the fuzzer found (see docs/reliability.md).
 """
 
@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as mavlink2
 
-from sim.fuzz import (
+from harness.fuzz import (
     Outcome,
     UdpPingConfig,
     UdpPingTarget,
@@ -30,7 +30,7 @@ from sim.fuzz import (
     repair_crc,
     valid_frames,
 )
-from sim.mission import BUNDLED_DIR, MissionError
+from sim.world.mission import BUNDLED_DIR, MissionError
 
 FUZZ_SEED = 2024
 FUZZ_INPUTS = 1500

@@ -1,4 +1,4 @@
-"""Exact geometry (sim.geometry): signed distances, nearest points, collisions and ray hits against
+"""Exact geometry (sim.world.geometry): signed distances, nearest points, collisions and ray hits against
 answers worked out by hand, and property tests that tie raycast and distance together."""
 
 from __future__ import annotations
@@ -10,8 +10,8 @@ import pytest
 from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
-from sim.geometry import CONTAINER_INDEX, Scene
-from sim.mission import Mission, load_mission
+from sim.world.geometry import CONTAINER_INDEX, Scene
+from sim.world.mission import Mission, load_mission
 
 SQRT3 = math.sqrt(3.0)
 CONTAINER = {"length_m": 20.0, "width_m": 15.0, "height_m": 15.0}

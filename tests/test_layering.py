@@ -15,7 +15,7 @@ from collections import defaultdict
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
-LAYERS = ("sim", "policy", "bridge", "lab", "snakefly")
+LAYERS = ("sim", "policy", "bridge", "harness", "lab", "snakefly")
 
 
 def _modules() -> dict[str, Path]:

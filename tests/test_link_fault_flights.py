@@ -1,6 +1,6 @@
 """Whole flights through the project's fault proxy between the bridge and a real-time SITL.
 
-bridge <-> sim.faultproxy.FaultProxy <-> python -m sim.sitl (JSBSim, PX4-like autopilot), all on real UDP
+bridge <-> harness.faultproxy.FaultProxy <-> python -m sim.sitl (JSBSim, PX4-like autopilot), all on real UDP
 sockets on 127.0.0.1. The SITL runs in real time (speed 1, no lockstep), so the proxy's delays and
 blackouts are the wall-clock faults a radio link would have; the vehicle's side is read from its truth
 log (nav state, position), the bridge's from its policy log and summary.
@@ -43,11 +43,11 @@ from fault_flights import (
 
 from bridge.config import SafetyConfig
 from bridge.mission_log import read_policy_log
-from sim.faultproxy import FaultProxy, FaultProxyConfig, LinkFaults
-from sim.truth_log import TruthLog
+from harness.faultproxy import FaultProxy, FaultProxyConfig, LinkFaults
+from sim.world.truth_log import TruthLog
 
 BLACKOUT_S = 3.0
-COM_OF_LOSS_T_S = 1.0  # the SITL's default (sim/params.py), as PX4's
+COM_OF_LOSS_T_S = 1.0  # the SITL's default (sim/autopilot/params.py), as PX4's
 LOSS_PCT = 10.0
 DELAY_MS = 50.0
 LOADED_MACHINE_INFERENCE_LIMIT_S = 0.5
@@ -83,8 +83,8 @@ def _proxy(sitl_port: int, faults: LinkFaults = NO_FAULTS, seed: int = 7) -> Fau
 
 
 def _proxy_process(listen_port: int, sitl_port: int) -> subprocess.Popen:
-    """`python -m sim.faultproxy` with the loss and delay both ways, as a user runs it; ready when it says so."""
-    proc = subprocess.Popen([sys.executable, "-m", "sim.faultproxy", "--listen", str(listen_port), "--target",
+    """`python -m harness.faultproxy` with the loss and delay both ways, as a user runs it; ready when it says so."""
+    proc = subprocess.Popen([sys.executable, "-m", "harness.faultproxy", "--listen", str(listen_port), "--target",
                              f"127.0.0.1:{sitl_port}", "--loss", str(LOSS_PCT), "--delay-ms", str(DELAY_MS),
                              "--seed", "7"], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     first = proc.stdout.readline()
@@ -151,7 +151,7 @@ def test_ts1_flights_survive_10_percent_loss_and_50_ms_delay(tmp_path: Path) -> 
     Not all 3: the actor trained without link delay, and 50 ms each way puts a whole 10 Hz policy period
     between what the vehicle did and the setpoint that answers it; it arrived in most such flights seen,
     and collided in some (seed 0 once, seed 1 once; other runs of seed 0 arrived). Every flight that
-    did not crash must end landed and disarmed. The proxy is `python -m sim.faultproxy` in its own
+    did not crash must end landed and disarmed. The proxy is `python -m harness.faultproxy` in its own
     process. The bridge runs in-process with the default safety limits except `max_inference_s`: on the
     shared 2-core test machine a load spike can stall one inference past 100 ms, which that guard (tested
     on its own in tests/test_bridge_safety.py) rightly stops; this test is about the link, not the CPU.

@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 
 from lab.local_flight import LocalSitlConfig, LocalSitlFlight, sitl_arguments
-from sim.signing import SigningSetup
+from sim.mavlink.signing import SigningSetup
 
 
 def test_fly_arguments(tmp_path: Path) -> None:

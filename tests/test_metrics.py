@@ -8,8 +8,8 @@ import math
 import numpy as np
 import pytest
 
-from sim.frames import mission_to_ned
-from sim.metrics import (
+from sim.world.frames import mission_to_ned
+from sim.world.metrics import (
     FlightMetrics,
     MetricsConfig,
     Trajectory,
@@ -28,7 +28,7 @@ from sim.metrics import (
     summarize,
     wilson_interval,
 )
-from sim.mission import Mission, Route
+from sim.world.mission import Mission, Route
 
 ROUTE = Route(start=(1.0, 0.0, 5.0), goal=(19.0, 0.0, 5.0), goal_radius_m=1.0)  # L = 18 m
 
@@ -252,8 +252,8 @@ def test_min_clearance_from_values_and_from_a_distance_function():
 
 def test_min_clearance_with_the_scene_distance_of_a_bundled_mission():
     # The real exact geometry, imported here so that the rest of this file does not depend on it.
-    from sim.geometry import Scene
-    from sim.mission import load_mission
+    from sim.world.geometry import Scene
+    from sim.world.mission import load_mission
 
     mission = load_mission("train")
     scene = Scene.from_mission(mission)

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 
-from sim.mission import MissionError, load_mission, parse_mission
+from sim.world.mission import MissionError, load_mission, parse_mission
 
 BAD = Path(__file__).parent / "data" / "bad_missions"
 
@@ -124,7 +124,7 @@ def test_issue_example_is_accepted() -> None:
 
 
 def test_bundled_name_and_path_load_the_same_mission(tmp_path: Path) -> None:
-    from sim.mission import BUNDLED_DIR
+    from sim.world.mission import BUNDLED_DIR
 
     copy = tmp_path / "my_ts1.yaml"
     copy.write_text((BUNDLED_DIR / "ts1.yaml").read_text())

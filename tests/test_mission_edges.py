@@ -1,7 +1,7 @@
 """The mission check and the vehicle's geofence agree: what `snakefly scene check` accepts, `snakefly fly` flies.
 
 Routes whose start and goal sit right at the allowed room by each wall and the ceiling (1.5 m: the fence's
-1 m margin plus the 0.5 m the route needs inside it, sim.geofence), and a route 1 m over the floor, are
+1 m margin plus the 0.5 m the route needs inside it, sim.world.geofence), and a route 1 m over the floor, are
 accepted and flown end to end by the real `snakefly fly` (SITL process, MAVLink on 127.0.0.1, the bridge,
 a constant forward ONNX actor); 5 cm closer, the check refuses them, naming the field. A vehicle placed
 outside the fence anyway is denied arming by the SITL's pre-arm check, and the bridge reports PX4's reason
@@ -24,10 +24,10 @@ from bridge.depth_source import RenderedDepthSource
 from bridge.mission_log import MissionLog
 from bridge.runtime import PolicyRuntime, bundle_camera, load_policy
 from bridge.sequence import MissionFlight, PreflightError
-from sim.autopilot import Autopilot
-from sim.frames import mission_to_ned
-from sim.mission import MissionError, load_mission, parse_mission
+from sim.autopilot.stack import Autopilot
 from sim.sitl import LockstepConfig, SitlConfig, SitlServer
+from sim.world.frames import mission_to_ned
+from sim.world.mission import MissionError, load_mission, parse_mission
 
 ROOT = Path(__file__).resolve().parent.parent
 LENGTH_M, WIDTH_M, HEIGHT_M = 20.0, 8.0, 6.0

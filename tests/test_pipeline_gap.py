@@ -20,9 +20,9 @@ from lab.evaluate_full import FullEvalConfig, run_trial, trial_specs
 from policy.action import ActionConfig, action_to_setpoint
 from policy.bundle import ActorBundle
 from policy.shipped import resolve_actor
-from sim.frames import mission_to_ned
-from sim.mission import load_mission
-from sim.route import RouteFrame
+from sim.world.frames import mission_to_ned
+from sim.world.mission import load_mission
+from sim.world.route import RouteFrame
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "benchmarks"))
 import pipeline_gap  # benchmarks/ is not on the test path

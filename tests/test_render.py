@@ -1,4 +1,4 @@
-"""The depth renderer (sim.render) against analytic pinhole answers, and against the scalar raycast."""
+"""The depth renderer (sim.world.render) against analytic pinhole answers, and against the scalar raycast."""
 
 from __future__ import annotations
 
@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from sim.frames import mission_to_ned
-from sim.geometry import Scene
-from sim.mission import Mission, load_mission
-from sim.render import (
+from sim.world.frames import mission_to_ned
+from sim.world.geometry import Scene
+from sim.world.mission import Mission, load_mission
+from sim.world.render import (
     CameraConfig,
     DepthRenderer,
     depth_to_uint8,

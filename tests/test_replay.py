@@ -25,7 +25,7 @@ from bridge.mission_log import read_tlog
 from lab.replay import SETPOINT_TOLERANCE_MPS, replay_log, replay_tlog
 from lab.report import write_log_report
 from policy.bundle import ActorBundle
-from sim.mission import load_mission, resolve_mission_path
+from sim.world.mission import load_mission, resolve_mission_path
 
 ROOT = Path(__file__).resolve().parent.parent
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"

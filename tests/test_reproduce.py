@@ -6,7 +6,7 @@ limit), the "fly forward" actor of tests/bundles.py as wo_smooth (it collides at
 varies), and the repository's shipped, trained `w_smooth` actor, which reaches the goal in some trials of
 every test scene, so the tables have means with intervals to check. Every number of results.md and
 results.json is recomputed here from the CSVs with the formulas written out (Wilson score interval,
-Student t), not with sim.metrics.
+Student t), not with sim.world.metrics.
 """
 
 from __future__ import annotations

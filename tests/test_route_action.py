@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 
 from policy.action import ActionConfig, action_to_setpoint
-from sim.frames import mission_to_ned
-from sim.mission import Route
-from sim.route import RouteFrame
+from sim.world.frames import mission_to_ned
+from sim.world.mission import Route
+from sim.world.route import RouteFrame
 
 DIAGONAL = Route(start=(0.0, 0.0, 5.0), goal=(10.0, 10.0, 5.0), goal_radius_m=1.0)
 

@@ -13,9 +13,9 @@ import yaml
 from gymnasium.utils.env_checker import check_env
 
 from policy.env import EnvConfig, NavEnv
-from sim.geometry import Scene
-from sim.mission import Mission, load_mission, parse_mission
-from sim.scenegen import SceneGenConfig, SceneGenError, clearance_mask, generate_mission, is_flyable
+from sim.world.geometry import Scene
+from sim.world.mission import Mission, load_mission, parse_mission
+from sim.world.scenegen import SceneGenConfig, SceneGenError, clearance_mask, generate_mission, is_flyable
 
 CONFIG = SceneGenConfig()
 SCENES = 40

@@ -5,9 +5,9 @@ from collections import deque
 import numpy as np
 import pytest
 
-from sim.config import DEFAULT_MARGINS
-from sim.geometry import Scene
-from sim.mission import HexPrism, load_mission
+from sim.world.geometry import Scene
+from sim.world.margins import DEFAULT_MARGINS
+from sim.world.mission import HexPrism, load_mission
 
 # A ~1 kg quadrotor's footprint (0.23 m arms plus propellers), as a sphere.
 VEHICLE_RADIUS_M = 0.35
@@ -15,7 +15,7 @@ GRID_M = 0.1
 
 
 def test_bundled_names() -> None:
-    from sim.mission import bundled_names
+    from sim.world.mission import bundled_names
 
     assert bundled_names() == ["train", "ts1", "ts2", "ts3"]
 

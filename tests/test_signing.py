@@ -14,8 +14,8 @@ import warnings
 import pytest
 from pymavlink.dialects.v20 import common as mavlink2
 
-from sim.fuzz import repair_crc
-from sim.signing import (
+from harness.fuzz import repair_crc
+from sim.mavlink.signing import (
     KEY_BYTES,
     KeyFilePermissionWarning,
     SigningConfig,

@@ -1,7 +1,7 @@
 """ESTIMATOR_STATUS and SYS_STATUS's GPS health bit over a GPS loss, as a pymavlink client sees them.
 
 A lockstep SITL (real JSBSim, sensors, estimator, UDP on 127.0.0.1) with an injected `gps_loss` fault
-(sim/faults.py), the vehicle standing on the ground, and pymavlink's mavutil as the offboard-link
+(sim/vehicle/faults.py), the vehicle standing on the ground, and pymavlink's mavutil as the offboard-link
 client. Before the loss the estimator fuses GNSS: SYS_STATUS says GPS healthy and ESTIMATOR_STATUS
 (message 230, PX4's onboard rate 1 Hz) carries EKF2's GNSS-aided flags, finite test ratios below 1 and
 the steady position accuracy. During the loss the receiver reports no fix: the GPS health bit clears
@@ -21,9 +21,9 @@ from typing import Any
 import pytest
 from sitl_fixtures import WireClient, free_udp_port, mavlink2, write_empty_mission
 
-from sim.estimator import EstimatorConfig
-from sim.faults import parse_fault
+from sim.autopilot.estimator import EstimatorConfig
 from sim.sitl import LockstepConfig, SitlConfig, SitlServer
+from sim.vehicle.faults import parse_fault
 
 M = mavlink2
 LOSS_START_S = 4.0

@@ -16,7 +16,7 @@ from pathlib import Path
 
 from sitl_fixtures import WireClient, free_udp_port, mavlink2, write_empty_mission
 
-from sim.mavlink_endpoint import LinkConfig, MavlinkLink, VehicleIdentity
+from sim.mavlink.endpoint import LinkConfig, MavlinkLink, VehicleIdentity
 from sim.sitl import SitlConfig, SitlServer
 
 M = mavlink2

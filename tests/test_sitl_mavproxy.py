@@ -4,7 +4,7 @@ This proves that the ground station users script today (PyPI `MAVProxy`, `mavpro
 console, no map, no display) connects to the SITL's GCS link as to PX4 SITL's (`--master=udpin:...`),
 recognises a PX4 quadrotor (its mode names come from the HEARTBEAT's PX4 custom mode), and that its
 commands fly it: set the mode (Hold), `arm throttle`, `takeoff ALT`, land; and that the SITL's ground
-truth (`--log DIR`, sim.truth_log) shows the vehicle climbed to the commanded altitude and came back
+truth (`--log DIR`, sim.world.truth_log) shows the vehicle climbed to the commanded altitude and came back
 down disarmed, without a crash.
 
 How MAVProxy is driven: through its standard input, one command at a time, each step waiting for what
@@ -41,7 +41,7 @@ import pytest
 from sitl_fixtures import free_udp_port, write_empty_mission
 
 from sim.sitl import SitlProcess
-from sim.truth_log import read_truth_log
+from sim.world.truth_log import read_truth_log
 
 FLIGHT_TIMEOUT_S = 60.0
 TAKEOFF_ABOVE_HOME_M = 3.0

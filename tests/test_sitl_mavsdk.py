@@ -30,9 +30,9 @@ from mavsdk_grpc.offboard import VelocityNedYaw
 from mavsdk_grpc.telemetry import FlightMode
 from sitl_fixtures import free_tcp_port, free_udp_port, write_empty_mission
 
-from sim.frames import GeodeticPoint, ned_to_geodetic
 from sim.sitl import SitlProcess
-from sim.truth_log import read_truth_log
+from sim.world.frames import GeodeticPoint, ned_to_geodetic
+from sim.world.truth_log import read_truth_log
 
 # mavsdk_grpc 4.0.5 finds mavsdk_server with importlib.resources.path(), deprecated in Python 3.11: not ours.
 pytestmark = pytest.mark.filterwarnings("ignore:path is deprecated:DeprecationWarning")

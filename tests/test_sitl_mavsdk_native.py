@@ -32,10 +32,10 @@ from mavsdk.asyncio.plugins.telemetry import FlightMode, TelemetryAsync
 from sitl_fixtures import free_udp_port, write_empty_mission
 
 from sim.sitl import SitlProcess
-from sim.truth_log import read_truth_log
+from sim.world.truth_log import read_truth_log
 
 FLIGHT_TIMEOUT_S = 60.0
-TAKEOFF_ALT_M = 2.5  # MIS_TAKEOFF_ALT's default (sim/params.py), what action.takeoff() climbs to
+TAKEOFF_ALT_M = 2.5  # MIS_TAKEOFF_ALT's default (sim/autopilot/params.py), what action.takeoff() climbs to
 CRUISE_EAST_MPS = 1.0
 CRUISE_S = 4.0
 

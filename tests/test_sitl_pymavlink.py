@@ -17,16 +17,16 @@ from typing import Any
 import pytest
 from sitl_fixtures import WireClient, free_udp_port, mavlink2, write_empty_mission
 
-from sim.mavlink_endpoint import (
+from sim.mavlink.endpoint import (
     NORMAL_RATES_HZ,
     ONBOARD_RATES_HZ,
     StreamScheduler,
     decode_param_value,
     encode_param_value,
 )
-from sim.px4 import Px4AutoSubMode, Px4MainMode, px4_base_mode, px4_custom_mode, px4_mode_parts
+from sim.mavlink.px4 import Px4AutoSubMode, Px4MainMode, px4_base_mode, px4_custom_mode, px4_mode_parts
 from sim.sitl import READY_LINE, LockstepConfig, SitlConfig, SitlProcess, SitlServer
-from sim.truth_log import read_truth_log
+from sim.world.truth_log import read_truth_log
 
 M = mavlink2
 

@@ -15,8 +15,8 @@ from typing import Any
 import pytest
 from sitl_fixtures import WireClient, free_udp_port, mavlink2, write_empty_mission
 
-from sim.frames import GeodeticPoint, ned_to_geodetic
 from sim.sitl import LockstepConfig, SitlConfig, SitlServer
+from sim.world.frames import GeodeticPoint, ned_to_geodetic
 
 M = mavlink2
 PX4_HOLD = (4, 3)

@@ -241,7 +241,7 @@ def test_config_file_sets_fields_and_options_win(tmp_path: Path) -> None:
 
 def test_scene_door_probability_reaches_the_training_scenes_only() -> None:
     from policy.train import RunConfig
-    from sim.scenegen import SceneGenConfig
+    from sim.world.scenegen import SceneGenConfig
 
     run = RunConfig.build({"train.mission": "generated", "train.eval_missions": ("generated", "ts3"),
                            "train.scene_door_probability": 0.3})

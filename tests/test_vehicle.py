@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from sim.vehicle import STANDARD_GRAVITY_MPS2, QuadrotorVehicle, VehicleConfig
+from sim.vehicle.quadrotor import STANDARD_GRAVITY_MPS2, QuadrotorVehicle, VehicleConfig
 
 
 def test_sits_still_on_the_floor_without_thrust():

@@ -1,6 +1,6 @@
-"""Numba kernels behind `sim.geometry.Scene`: exact signed distances, closest points and ray hits.
+"""Numba kernels behind `sim.world.geometry.Scene`: exact signed distances, closest points and ray hits.
 
-The scene is a flat set of primitives in the mission frame (see `sim.geometry` for how obstacles are
+The scene is a flat set of primitives in the mission frame (see `sim.world.geometry` for how obstacles are
 compiled into them), held in numpy record arrays with the dtypes below:
 
 * convex vertical prisms (`PRISM_DTYPE`): a convex polygon (CCW vertices, outward unit edge normals,

@@ -10,7 +10,7 @@ their unit), the form `snakefly sitl --fault` takes (repeatable)::
 
 Times are simulated seconds since the SITL booted (the clock of time_boot_ms), so a lockstep or
 fast run puts the fault at the same point of the flight as a real-time one. Without ``+DURATION`` the
-fault lasts until the end of the run. The faults act on the sensors only (`sim.sensors.SensorSuite`):
+fault lasts until the end of the run. The faults act on the sensors only (`sim.vehicle.sensors.SensorSuite`):
 what the autopilot's estimator, the MAVLink stream and the bridge make of them is theirs to show.
 
 `FaultSchedule` is what the sensors ask, per fix or per step, cheaply: the sum of the active GPS

@@ -20,7 +20,7 @@ Used in a thread::
 
 or as a process (Ctrl-C prints the counters and stops it)::
 
-    python -m sim.faultproxy --listen 14540 --target 127.0.0.1:14541 --loss 10 --delay-ms 50
+    python -m harness.faultproxy --listen 14540 --target 127.0.0.1:14541 --loss 10 --delay-ms 50
 """
 
 from __future__ import annotations
@@ -420,8 +420,8 @@ def _blackout(text: str) -> Blackout:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    """The argument parser of `python -m sim.faultproxy`."""
-    p = argparse.ArgumentParser(prog="python -m sim.faultproxy", description=__doc__.split("\n\n")[0])
+    """The argument parser of `python -m harness.faultproxy`."""
+    p = argparse.ArgumentParser(prog="python -m harness.faultproxy", description=__doc__.split("\n\n")[0])
     p.add_argument("--listen", type=_host_port, default=("127.0.0.1", 14540),
                    help="HOST:PORT or PORT the client (bridge) sends to (default 127.0.0.1:14540)")
     p.add_argument("--target", type=_host_port, required=True, help="HOST:PORT of the target (SITL)")

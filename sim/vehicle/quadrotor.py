@@ -1,7 +1,7 @@
 """The simulated quadrotor: JSBSim rigid-body dynamics plus a rotor model, ground truth in local NED.
 
-JSBSim integrates the 6-DOF body (sim/models/snakefly_quad/snakefly_quad.xml: mass, inertia, body
-drag, landing legs) on a non-rotating spherical planet (sim/models/planet/local_sphere.xml), so there
+JSBSim integrates the 6-DOF body (sim/vehicle/models/snakefly_quad/snakefly_quad.xml: mass, inertia, body
+drag, landing legs) on a non-rotating spherical planet (sim/vehicle/models/planet/local_sphere.xml), so there
 is no Coriolis drift and no Earth rate in the body rates. This module adds what JSBSim's engine models
 would do less well (JSBSim issue #333 for the propeller model): for each rotor a first-order lag of the
 rotor speed, thrust = k_T omega^2 and drag torque = k_Q omega^2, applied as one BODY-frame force per

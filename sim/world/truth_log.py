@@ -11,7 +11,7 @@ Format (one file per flight, UTF-8 text):
 
   Positions, velocities and accelerations are true values in PX4 local NED (home = mission origin);
   the quaternion rotates body FRD into NED; rotorN is the commanded thrust fraction 0..1; nav_state is
-  PX4's vehicle_status nav_state number (`sim.autopilot.NavState`); armed and crashed are 0/1; event is
+  PX4's vehicle_status nav_state number (`sim.autopilot.stack.NavState`); armed and crashed are 0/1; event is
   empty or a short text (e.g. `collision`, `crash_floor`), written in an extra row at the event's time.
 
 Every row is flushed when written, so after a crash of the process the file is complete except for
@@ -49,7 +49,7 @@ class TruthLogWriter:
         except OSError as exc:
             raise OSError(f"cannot write the truth log {self.path}: {exc}; choose a writable path") from None
         self._file.write(f"# snakefly truth log, format {FORMAT_VERSION}; NED metres, m/s, m/s^2; "
-                         f"quaternion body FRD -> NED; rotor thrust fractions; see sim/truth_log.py\n")
+                         f"quaternion body FRD -> NED; rotor thrust fractions; see sim/world/truth_log.py\n")
         self._file.write(",".join(COLUMNS) + "\n")
         self._file.flush()
         self.rows_written = 0
@@ -103,8 +103,8 @@ class TruthLog:
         return None
 
     def trajectory(self):
-        """The flight as `sim.metrics.Trajectory` (mission frame), if that module is available."""
-        from sim.metrics import Trajectory  # written by the metrics engineer; imported only when asked
+        """The flight as `sim.world.metrics.Trajectory` (mission frame), if that module is available."""
+        from sim.world.metrics import Trajectory  # written by the metrics engineer; imported only when asked
 
         return Trajectory.from_ned(self.t_s, self.position_ned_m, self.collision_time_s)
 

@@ -105,7 +105,7 @@ def load_key(path: str | Path) -> bytes:
         mode = path.stat().st_mode
         data = path.read_bytes()
     except FileNotFoundError:
-        raise SigningError(f"{path}: no such key file; create one with sim.signing.create_key_file "
+        raise SigningError(f"{path}: no such key file; create one with sim.mavlink.signing.create_key_file "
                            f"(`snakefly keygen`) and copy it to the vehicle and the companion") from None
     except OSError as exc:
         raise SigningError(f"{path}: cannot read the key file ({exc.strerror})") from None

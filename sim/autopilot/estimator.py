@@ -39,8 +39,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from sim import _fcu_kernels as _k
-from sim.sensors import GpsSample, SensorNoise, SensorSuite
-from sim.vehicle import QuadrotorVehicle
+from sim.vehicle.quadrotor import QuadrotorVehicle
+from sim.vehicle.sensors import GpsSample, SensorNoise, SensorSuite
 
 
 @dataclass(frozen=True)

@@ -12,7 +12,7 @@ frame, metres):
   obstacles.
 
 All answers are closed-form (exact convex-polygon distance and extrusion, slab / quadratic ray hits), not
-sampled. The kernels are in `sim._raycast` (numba); the depth renderer (`sim.render`) uses the same arrays.
+sampled. The kernels are in `sim.world._raycast` (numba); the depth renderer (`sim.world.render`) uses the same arrays.
 
 Sign convention of distances: positive in free space, zero on a surface, negative inside an obstacle or
 outside the container. In free space the distance is exact. Inside an obstacle it is minus the depth
@@ -26,8 +26,8 @@ import math
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from sim import _raycast as rk
-from sim.mission_model import Box, Cylinder, Door, HexPrism, Mission, Sphere
+from sim.world import _raycast as rk
+from sim.world.mission_model import Box, Cylinder, Door, HexPrism, Mission, Sphere
 
 CONTAINER_INDEX = rk.CONTAINER_INDEX
 MAX_POLYGON_SIDES = rk.MAX_POLYGON_SIDES
@@ -67,7 +67,7 @@ class Scene:
     """A mission's obstacles and container as exact primitives; see the module docstring.
 
     Build with `Scene.from_mission`. The record arrays (`prisms`, `doors`, `cylinders`, `spheres`; dtypes
-    in `sim._raycast`) and `container_box` are read-only; the depth renderer reads them too.
+    in `sim.world._raycast`) and `container_box` are read-only; the depth renderer reads them too.
     """
 
     def __init__(self, mission: Mission) -> None:

@@ -9,7 +9,7 @@ pixels.
 Depth is either *planar* (distance along the optical axis, like AirSim's DepthPlanar) or *range*
 (distance along the pixel's ray). Every pixel reads the depth of the first surface on its ray, clipped at
 `max_range_m` (a pixel whose depth would exceed it reads `max_range_m`). Ray hits are exact for every
-shape and the container (see `sim.geometry`); the kernel is `sim._raycast.render_depth`.
+shape and the container (see `sim.world.geometry`); the kernel is `sim.world._raycast.render_depth`.
 
 `shallow_depth` truncates a depth image at a distance (the paper's "shallow depth", Fig. 1);
 `depth_to_uint8` / `uint8_to_depth` store depth in 8 bits; `write_depth_png` draws deep and shallow side
@@ -27,10 +27,10 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.spatial.transform import Rotation
 
-from sim import _raycast as rk
-from sim.frames import mission_to_ned, ned_to_mission, yaw_mission_to_ned
-from sim.geometry import Scene
-from sim.mission import Mission
+from sim.world import _raycast as rk
+from sim.world.frames import mission_to_ned, ned_to_mission, yaw_mission_to_ned
+from sim.world.geometry import Scene
+from sim.world.mission import Mission
 
 DepthKind = Literal["planar", "range"]
 DEPTH_KINDS = ("planar", "range")
@@ -108,7 +108,7 @@ class DepthRenderer:
         self._range_depth = cam.depth_kind == "range"
         self._focal_px = f
         self._max_range_m = float(cam.max_range_m)
-        # Columns: the NED basis vectors written in the mission frame (sim.frames owns the convention).
+        # Columns: the NED basis vectors written in the mission frame (sim.world.frames owns the convention).
         self._ned_to_mission = np.ascontiguousarray(ned_to_mission(np.eye(3)).T)
         self._body_to_camera = Rotation.from_euler("ZYX", cam.mount_rpy_deg[::-1], degrees=True).as_matrix()
         self._mount_offset_frd = np.asarray(cam.mount_offset_frd_m, dtype=np.float64)

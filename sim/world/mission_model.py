@@ -1,9 +1,9 @@
 """The mission model: a scene (container and obstacles), the route through it and how trials are drawn.
 
 Pydantic classes, validated field by field; every coordinate is in the mission frame (metres, z up; see
-`sim.frames` and docs/conventions.md). The file format is documented in docs/missions.md. Loading a file,
+`sim.world.frames` and docs/conventions.md). The file format is documented in docs/missions.md. Loading a file,
 the error messages that name file, line and field, and the checks that need the scene's geometry (start and
-goal outside obstacles and inside the geofence) are `sim.mission`'s; the geometry (`sim.geometry`) is built
+goal outside obstacles and inside the geofence) are `sim.world.mission`'s; the geometry (`sim.world.geometry`) is built
 from these classes.
 """
 
@@ -14,7 +14,7 @@ from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
-from sim.frames import PX4_SITL_HOME, GeodeticPoint
+from sim.world.frames import PX4_SITL_HOME, GeodeticPoint
 
 # Scenes are rooms, not planets: bounding every length and coordinate keeps the geometry kernels in the
 # range where float64 arithmetic is exact enough (1e308 or 5e-324 m would overflow or divide by zero).

@@ -3,7 +3,7 @@
 A policy trained on the single `train` scene learns that scene by heart. `generate_mission(rng, config)`
 draws a new container length and a row of obstacles along the route -- mostly the paper's hexagonal
 prisms, also boxes (standing pillars and cubes at route height), cylinders, spheres at route height and
-sometimes a door whose opening is off the route (the shapes of `sim.mission`). Most obstacles stand on the
+sometimes a door whose opening is off the route (the shapes of `sim.world.mission`). Most obstacles stand on the
 straight route (at least `min_blocking_obstacles` always do), the rest flank it where a detour would go.
 
 Every scene is built through the pydantic `Mission` model (validated like a file) and checked for
@@ -22,10 +22,10 @@ from typing import Any
 import numpy as np
 from scipy import ndimage
 
-from sim.config import DEFAULT_MARGINS
-from sim.geometry import Scene
-from sim.mission import Mission
-from sim.vehicle import VehicleConfig
+from sim.vehicle.quadrotor import VehicleConfig
+from sim.world.geometry import Scene
+from sim.world.margins import DEFAULT_MARGINS
+from sim.world.mission import Mission
 
 GENERATED_MISSION_NAME = "generated"
 

@@ -27,8 +27,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from sim import _fcu_kernels as _k
-from sim.params import ParameterStore
-from sim.vehicle import STANDARD_GRAVITY_MPS2
+from sim.autopilot.params import ParameterStore
+from sim.vehicle.quadrotor import STANDARD_GRAVITY_MPS2
 
 NAN = math.nan
 Vec3 = tuple[float, float, float]

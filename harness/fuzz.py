@@ -22,11 +22,11 @@ Generators (each takes a `numpy.random.Generator`, so a run is repeatable from i
   missing, renamed, duplicated or added; compression bombs; and whole-file byte mutations.
 
 Targets: `mission_target` (the mission loader) and `mavlink_parser_target` (pymavlink's robust parser),
-the bundle loader is `bridge.fuzz_target.bundle_target` (policy code lives above sim),
+the bundle loader is `harness.bridge_target.bundle_target` (policy code lives above sim),
 fed by `mission_texts` and `frame_inputs`. Network endpoints plug in as `UdpPingTarget`: it sends
 the input to the endpoint's UDP port, then a PING, and raises `EndpointUnresponsiveError` (a crash) unless
 the endpoint answers; `SitlEndpointTarget` does that against a real SITL it starts on free ports and
-reports whether the vehicle moved or armed. The bridge's link is `bridge.fuzz_target.BridgeLinkTarget`
+reports whether the vehicle moved or armed. The bridge's link is `harness.bridge_target.BridgeLinkTarget`
 (`as_sender` re-addresses inputs so they reach handlers that only trust one sender). Run everything with
 `benchmarks/fuzz.py`.
 """
@@ -689,9 +689,9 @@ def bundle_files(rng: np.random.Generator, count: int, examples: Sequence[bytes]
 def mission_target(data: bytes) -> None:
     """The mission loader: `parse_mission` on the input decoded as UTF-8 (undecodable bytes replaced).
 
-    Its contract: return a `Mission` or raise `sim.mission.MissionError`, nothing else, quickly.
+    Its contract: return a `Mission` or raise `sim.world.mission.MissionError`, nothing else, quickly.
     """
-    from sim.mission import parse_mission  # late: the fuzz module must not need pydantic to import
+    from sim.world.mission import parse_mission  # late: the fuzz module must not need pydantic to import
 
     parse_mission(data.decode("utf-8", errors="replace"), source="<fuzz>")
 

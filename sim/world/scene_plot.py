@@ -8,8 +8,8 @@ from pathlib import Path
 
 import numpy as np
 
-from sim.config import DEFAULT_MARGINS, MarginZones
-from sim.mission import Box, Cylinder, Door, HexPrism, Mission, Sphere
+from sim.world.margins import DEFAULT_MARGINS, MarginZones
+from sim.world.mission import Box, Cylinder, Door, HexPrism, Mission, Sphere
 
 # Grid spacing of the distance field that draws the margin zones; fine enough that a 0.6 m hard margin
 # shows as a band, coarse enough to draw a 45 m scene in well under a second.
@@ -59,7 +59,7 @@ def plot_scene(mission: Mission, out_path: str | Path, margins: MarginZones = DE
     import matplotlib.pyplot as plt
     from matplotlib.patches import Circle, Polygon, Rectangle
 
-    from sim.geometry import Scene
+    from sim.world.geometry import Scene
 
     out_path = Path(out_path)
     c = mission.container

@@ -1,9 +1,9 @@
 """Mission files: the loader with clear errors, and the checks that need the scene's geometry.
 
 A mission is named by a bundled name (`train`, `ts1`, ...) or by a path to a YAML file. All
-coordinates are in the mission frame (metres, z up; see `sim.frames` and docs/conventions.md).
+coordinates are in the mission frame (metres, z up; see `sim.world.frames` and docs/conventions.md).
 The format is documented field by field in docs/missions.md; the model itself (the pydantic classes,
-re-exported here) is `sim.mission_model`, which the geometry is built from.
+re-exported here) is `sim.world.mission_model`, which the geometry is built from.
 """
 
 from __future__ import annotations
@@ -14,7 +14,7 @@ import yaml
 from pydantic import ValidationError
 
 from sim.errors import UserInputError
-from sim.mission_model import (
+from sim.world.mission_model import (
     MAX_EXTENT_M,
     MIN_GOAL_RADIUS_M,
     MIN_SIZE_M,
@@ -54,7 +54,7 @@ class MissionError(UserInputError):
     """A mission file or name that cannot be used; the message names file, field, value and fix."""
 
 
-BUNDLED_DIR = Path(__file__).resolve().parent.parent / "missions"
+BUNDLED_DIR = Path(__file__).resolve().parents[2] / "missions"
 
 
 def bundled_names() -> list[str]:
@@ -240,7 +240,7 @@ def _placement_problems(mission: Mission) -> list[tuple[tuple, str, str]]:
 
     Returns (field location, field path, message) for each problem.
     """
-    from sim.geometry import Scene  # late: the geometry's numba kernels load only when a mission is checked
+    from sim.world.geometry import Scene  # late: the geometry's numba kernels load only when a mission is checked
 
     scene = Scene.from_mission(mission)
     c = mission.container
@@ -264,8 +264,8 @@ def _placement_problems(mission: Mission) -> list[tuple[tuple, str, str]]:
 
 def _fence_problems(mission: Mission, key: str, point: tuple[float, float, float]) -> list[tuple[tuple, str, str]]:
     """The route's `key` point (the start: every start its trials may draw) must keep ROUTE_FENCE_CLEARANCE_M
-    inside the vehicle's geofence, or the vehicle cannot arm, take off or hover there (sim.geofence)."""
-    from sim.geofence import GEOFENCE_MARGIN_M, ROUTE_FENCE_CLEARANCE_M, Geofence, start_box_corners
+    inside the vehicle's geofence, or the vehicle cannot arm, take off or hover there (sim.world.geofence)."""
+    from sim.world.geofence import GEOFENCE_MARGIN_M, ROUTE_FENCE_CLEARANCE_M, Geofence, start_box_corners
 
     fence = Geofence.of_container(mission.container)
     jitter = mission.trials.start_jitter_m if key == "start" else (0.0, 0.0, 0.0)

@@ -9,7 +9,7 @@ built from the Autopilot's *estimate* (never the ground truth) and stamped with 
 
 What PX4 behaviour is copied, and from where, is written in docs/sitl.md; the numbers (stream rates,
 sensor bits, capability bits) are gathered in the frozen tables below, PX4's mode numbers and their
-encoding in `sim.px4`. The endpoint does no timing of its own: the runner (`sim/sitl.py`) calls
+encoding in `sim.mavlink.px4`. The endpoint does no timing of its own: the runner (`sim/sitl.py`) calls
 `receive()` when a socket is readable and `publish()` after every simulation step.
 """
 
@@ -27,12 +27,12 @@ from typing import TYPE_CHECKING, Any, NamedTuple
 from pymavlink.dialects.v20 import common as mavlink2
 
 from sim.errors import UserInputError
-from sim.frames import GeodeticPoint, geodetic_to_ned, ned_to_geodetic
-from sim.px4 import px4_base_mode, px4_custom_mode, px4_mode_parts, px4_version_word
-from sim.signing import RejectionLog, SigningPolicy, SigningSetup, share_signing, sync_rejection_counters
+from sim.mavlink.px4 import px4_base_mode, px4_custom_mode, px4_mode_parts, px4_version_word
+from sim.mavlink.signing import RejectionLog, SigningPolicy, SigningSetup, share_signing, sync_rejection_counters
+from sim.world.frames import GeodeticPoint, geodetic_to_ned, ned_to_geodetic
 
 if TYPE_CHECKING:  # the endpoint only duck-types the Autopilot; importing it would load JSBSim
-    from sim.autopilot import Autopilot
+    from sim.autopilot.stack import Autopilot
 
 log = logging.getLogger(__name__)
 
@@ -390,7 +390,7 @@ class MavlinkLink:
     """A UDP socket with its own MAVLink encoder (sequence numbers), parser, schedule and counters.
 
     With a `SigningPolicy` the parser accepts only signed packets (the policy's allow-list aside) and
-    the encoder signs everything it sends, with the same signing state (`sim.signing.share_signing`).
+    the encoder signs everything it sends, with the same signing state (`sim.mavlink.signing.share_signing`).
     """
 
     def __init__(self, config: LinkConfig, identity: VehicleIdentity, signing: SigningPolicy | None = None) -> None:
@@ -889,7 +889,7 @@ class MavlinkEndpoint:
                                              px4_custom_mode(main, sub), self._system_status())
 
     def _prearm_ok(self) -> bool:
-        # The Autopilot's own arming checks (sim/autopilot.py arm()): a valid position estimate, not crashed.
+        # The Autopilot's own arming checks (sim/autopilot/stack.py arm()): a valid position estimate, not crashed.
         ap = self.autopilot
         est = self._estimate()
         return bool(est.position_valid and est.velocity_valid and ap.gps is not None and not ap.crashed)
@@ -1268,7 +1268,7 @@ class MavlinkEndpoint:
 
     def _param_value_message(self, link: MavlinkLink, name: str, index: int, count: int) -> MAVMessage:
         params = self.autopilot.params
-        ptype = int(params.type(name))  # MAV_PARAM_TYPE (sim.params)
+        ptype = int(params.type(name))  # MAV_PARAM_TYPE (sim.autopilot.params)
         wire = encode_param_value(params.get(name), ptype)
         return link.encoder.param_value_encode(name.encode("ascii"), wire, ptype, count, index)
 
@@ -1311,7 +1311,7 @@ class MavlinkEndpoint:
             link.send(link.encoder.statustext_encode(M.MAV_SEVERITY_ERROR,
                                                      f"[pm] unknown param: {name}"[:50].encode()))
             return
-        ptype = int(params.type(name))  # MAV_PARAM_TYPE (sim.params)
+        ptype = int(params.type(name))  # MAV_PARAM_TYPE (sim.autopilot.params)
         try:
             value = decode_param_value(float(msg.param_value), ptype)
         except (ValueError, struct.error, OverflowError):

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from sim.mission import Route
+from sim.world.mission import Route
 
 
 @dataclass(frozen=True)

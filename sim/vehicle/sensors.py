@@ -9,7 +9,7 @@ sensor, so a seed makes every run bit-identical, and a sensor's noise does not d
 others are sampled. The IMU draws its normals in blocks of one second (one numpy call instead of 250).
 The IMU and battery arithmetic of every physics step is compiled (`sim._fcu_kernels`).
 
-Faults (`sim.faults`, `snakefly sitl --fault`): `set_faults` gives the suite a schedule; a GPS jump
+Faults (`sim.vehicle.faults`, `snakefly sitl --fault`): `set_faults` gives the suite a schedule; a GPS jump
 offsets every fix, a GPS loss turns fixes into NO_FIX reports (no position), an IMU bias step adds to the
 accelerometer's walking bias at its start (and takes it off at its end).
 """
@@ -23,9 +23,9 @@ import numpy as np
 from numpy.typing import NDArray
 
 from sim import _fcu_kernels as _k
-from sim.faults import FaultSchedule
-from sim.frames import GeodeticPoint, ned_to_geodetic
-from sim.vehicle import QuadrotorVehicle
+from sim.vehicle.faults import FaultSchedule
+from sim.vehicle.quadrotor import QuadrotorVehicle
+from sim.world.frames import GeodeticPoint, ned_to_geodetic
 
 
 @dataclass(frozen=True)
@@ -54,7 +54,7 @@ class SensorNoise:
     gps_drift_time_s: float = 60.0
     gps_velocity_white_std_mps: float = 0.05
     attitude_error_std_rad: float = 0.004
-    """Roll/pitch error of the estimator's attitude (about 0.23 deg), see sim/estimator.py."""
+    """Roll/pitch error of the estimator's attitude (about 0.23 deg), see sim/autopilot/estimator.py."""
     heading_error_std_rad: float = 0.01
     """Yaw error of the estimator's attitude (about 0.6 deg)."""
     attitude_error_time_s: float = 5.0

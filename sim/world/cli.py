@@ -7,7 +7,7 @@ import math
 from pathlib import Path
 
 from sim.errors import UserInputError
-from sim.mission import bundled_names, load_mission
+from sim.world.mission import bundled_names, load_mission
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -40,18 +40,6 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="shallow-depth truncation distance, metres (default 3.0)")
     p.add_argument("-o", "--out", required=True, type=Path, help="output image (PNG)")
     p.set_defaults(func=_cmd_render)
-
-    p = sub.add_parser("keygen", help="write a new MAVLink 2 signing key file (see docs/reliability.md)")
-    p.add_argument("path", type=Path, help="key file to create (32 random bytes as hex, mode 0600)")
-    p.add_argument("--force", action="store_true", help="replace an existing key file")
-    p.set_defaults(func=_cmd_keygen)
-
-    from sim import faultproxy
-
-    p = sub.add_parser("faultproxy", parents=[faultproxy.build_parser()], add_help=False,
-                       description=faultproxy.build_parser().description,
-                       help="UDP proxy that injects loss, delay, jitter, duplication, reordering, blackouts")
-    p.set_defaults(func=faultproxy.run)
 
 
 def _xyz(text: str) -> tuple[float, float, float]:
@@ -89,7 +77,7 @@ def _cmd_check(args: argparse.Namespace) -> int:
 
 
 def _cmd_plot(args: argparse.Namespace) -> int:
-    from sim.scene_plot import plot_scene
+    from sim.world.scene_plot import plot_scene
 
     mission = load_mission(args.mission)
     path = plot_scene(mission, args.out)
@@ -100,7 +88,7 @@ def _cmd_plot(args: argparse.Namespace) -> int:
 def _cmd_render(args: argparse.Namespace) -> int:
     import dataclasses
 
-    from sim.render import CameraConfig, write_depth_png
+    from sim.world.render import CameraConfig, write_depth_png
 
     mission = load_mission(args.mission)
     camera = CameraConfig()
@@ -119,10 +107,3 @@ def _cmd_render(args: argparse.Namespace) -> int:
     print(f"wrote {args.out}")
     return 0
 
-
-def _cmd_keygen(args: argparse.Namespace) -> int:
-    from sim.signing import create_key_file
-
-    path = create_key_file(args.path, overwrite=args.force)
-    print(f"wrote {path} (load it on both sides with --signing-key {path})")
-    return 0

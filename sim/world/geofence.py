@@ -6,7 +6,7 @@ four walls and its ceiling (the floor is for landing): leaving it triggers PX4's
 every start its trials may draw) and its goal lie at least `ROUTE_FENCE_CLEARANCE_M` inside that
 fence: a vehicle hovering right on the fence breaches it with the first centimetre of drift, and the
 fence's prediction of where a braking vehicle stops adds its speed's stopping distance. The mission
-checker (`sim.mission`) enforces that rule, so every mission `snakefly scene check` accepts can be
+checker (`sim.world.mission`) enforces that rule, so every mission `snakefly scene check` accepts can be
 armed, taken off and flown. Coordinates are in the mission frame (metres, z up; docs/conventions.md).
 """
 
@@ -18,7 +18,7 @@ from typing import TYPE_CHECKING
 from numpy.typing import ArrayLike
 
 if TYPE_CHECKING:
-    from sim.mission_model import Container
+    from sim.world.mission_model import Container
 
 GEOFENCE_MARGIN_M = 1.0
 """The fence is the container less this on its walls and ceiling: more than the vehicle's collision radius

@@ -35,7 +35,7 @@ from enum import IntEnum
 import numpy as np
 from numpy.typing import ArrayLike
 
-from sim.controller import (
+from sim.autopilot.controller import (
     AttitudeControl,
     AttitudeSetpoint,
     InnerLoop,
@@ -45,12 +45,9 @@ from sim.controller import (
     TrajectorySetpoint,
     thrust_to_attitude,
 )
-from sim.estimator import EstimatorConfig, StateEstimator, VehicleEstimate
-from sim.frames import GeodeticPoint, mission_to_ned, ned_to_mission
-from sim.geofence import GEOFENCE_MARGIN_M, Geofence
-from sim.mission import Mission
-from sim.params import ParameterStore
-from sim.px4 import (
+from sim.autopilot.estimator import EstimatorConfig, StateEstimator, VehicleEstimate
+from sim.autopilot.params import ParameterStore
+from sim.mavlink.px4 import (
     AT_IGNORE_ATTITUDE,
     AT_IGNORE_PITCH_RATE,
     AT_IGNORE_ROLL_RATE,
@@ -89,9 +86,12 @@ from sim.px4 import (
     PX4_SUB_AUTO_TAKEOFF,
     px4_custom_mode,
 )
-from sim.sensors import BatteryState, GpsSample, ImuSample, SensorConfig, SensorNoise, SensorSuite
-from sim.truth_log import TruthLogWriter
-from sim.vehicle import QuadrotorVehicle, VehicleConfig, VehicleTruth
+from sim.vehicle.quadrotor import QuadrotorVehicle, VehicleConfig, VehicleTruth
+from sim.vehicle.sensors import BatteryState, GpsSample, ImuSample, SensorConfig, SensorNoise, SensorSuite
+from sim.world.frames import GeodeticPoint, mission_to_ned, ned_to_mission
+from sim.world.geofence import GEOFENCE_MARGIN_M, Geofence
+from sim.world.mission import Mission
+from sim.world.truth_log import TruthLogWriter
 
 NAN = math.nan
 
@@ -113,12 +113,12 @@ class NavState(IntEnum):
 
     @property
     def px4_main_mode(self) -> int:
-        """PX4 custom_mode main mode of this nav state (sim.px4.Px4MainMode numbers)."""
+        """PX4 custom_mode main mode of this nav state (sim.mavlink.px4.Px4MainMode numbers)."""
         return _PX4_MODES[self][0]
 
     @property
     def px4_sub_mode(self) -> int:
-        """PX4 custom_mode sub mode of this nav state (sim.px4.Px4AutoSubMode numbers for AUTO), else 0."""
+        """PX4 custom_mode sub mode of this nav state (sim.mavlink.px4.Px4AutoSubMode numbers for AUTO), else 0."""
         return _PX4_MODES[self][1]
 
     @property
@@ -182,7 +182,7 @@ class AutopilotConfig:
     idle_thrust: float = 0.05
     """Rotor thrust fraction while armed on the ground (PX4 spins armed motors at idle)."""
     geofence_margin_m: float = GEOFENCE_MARGIN_M
-    """The fence is the container shrunk by this much on its walls and ceiling (sim.geofence, where the
+    """The fence is the container shrunk by this much on its walls and ceiling (sim.world.geofence, where the
     mission checker takes the room a route needs inside it from)."""
     max_setpoint_position_m: float = 10_000.0
     max_setpoint_velocity_mps: float = 50.0
@@ -1048,9 +1048,9 @@ def _wrap_pi(a: float) -> float:
 
 
 def _load_scene(mission: Mission):
-    """The mission's exact geometry (sim.geometry, written separately); None if it is not available."""
+    """The mission's exact geometry (sim.world.geometry, written separately); None if it is not available."""
     try:
-        from sim.geometry import Scene
+        from sim.world.geometry import Scene
     except ImportError:  # pragma: no cover - geometry is part of the package; guard for partial checkouts
         return None
     return Scene.from_mission(mission)

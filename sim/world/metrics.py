@@ -29,10 +29,10 @@ from scipy.interpolate import CubicSpline
 from scipy.signal import savgol_filter
 from scipy.stats import t as student_t
 
-from sim.frames import ned_to_mission
+from sim.world.frames import ned_to_mission
 
 if TYPE_CHECKING:
-    from sim.mission import Mission, Route
+    from sim.world.mission import Mission, Route
 
 DistanceFn = Callable[[NDArray[np.float64]], float]
 
