@@ -25,11 +25,10 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from benchmarks.machine import describe_machine
+from sim.autopilot.controller import TrajectorySetpoint
 from sim.autopilot.stack import Autopilot, NavState
 from sim.vehicle.sensors import SensorNoise
 from sim.world.mission import Mission, load_mission, parse_mission
-
-VELOCITY_ONLY_MASK = 3527
 
 # Free space for the dynamics figures (the route missions have obstacles in the way).
 OPEN_MISSION_YAML = """
@@ -67,13 +66,13 @@ class StepResult:
 def velocity_step(noise: SensorNoise, seed: int = 3, speed_mps: float = 2.0, duration_s: float = 8.0) -> StepResult:
     """Offboard velocity step 0 -> `speed_mps` north from hover; figures from the true velocity."""
     ap = hovering_autopilot(open_mission(), noise, seed)
-    ap.set_position_target_local_ned(VELOCITY_ONLY_MASK, (0, 0, 0), (0, 0, 0), (0, 0, 0), 0.0, 0.0)
+    ap.set_trajectory_setpoint(TrajectorySetpoint(velocity_ned_mps=(0.0, 0.0, 0.0)))
     if ap.set_px4_mode(6) != 0:
         raise RuntimeError("benchmark: offboard refused")
     v = []
     for k in range(round(duration_s / ap.dt_s)):
         if k % 5 == 0:  # 50 Hz setpoint stream
-            ap.set_position_target_local_ned(VELOCITY_ONLY_MASK, (0, 0, 0), (speed_mps, 0, 0), (0, 0, 0), 0.0, 0.0)
+            ap.set_trajectory_setpoint(TrajectorySetpoint(velocity_ned_mps=(speed_mps, 0.0, 0.0)))
         ap.step()
         v.append(ap.truth.velocity_ned_mps[0])
     vel = np.array(v)

@@ -20,26 +20,20 @@ import subprocess
 import sys
 import time
 from collections.abc import Callable
-from dataclasses import fields, replace
+from dataclasses import dataclass, fields, replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from bridge.config import AFTER_LINK_LOSS_CHOICES, AFTER_LINK_LOSS_RESUME, DEFAULT_SAFETY_CONFIG, SafetyConfig
+from bridge.connection import ConnectionStringError, parse_connection_string
 from bridge.depth_source import RenderedDepthSource
-from bridge.link import ConnectionStringError, parse_connection_string
+from bridge.flight_result import FlightResult, QuietReporter, Reporter
 from bridge.mission_log import MissionLog
 from bridge.realtime import DEFAULT_REALTIME_PRIORITY, request_realtime
 from bridge.runtime import PolicyRuntime, bundle_camera, load_policy
-from bridge.sequence import (
-    BRIDGE_LINK_CONFIG,
-    FlightResult,
-    MissionFlight,
-    PreflightError,
-    QuietReporter,
-    Reporter,
-)
+from bridge.sequence import BRIDGE_LINK_CONFIG, MissionFlight, PreflightError
 from policy.bundle import ActorBundle
 from sim.errors import UserInputError, run_command_line
 from sim.mavlink.signing import SigningSetup
@@ -227,42 +221,96 @@ def print_summary(summary: dict[str, Any], as_json: bool) -> None:
 # ---------------------------------------------------------------------------------------------------
 
 
-def signing_setup(args: argparse.Namespace) -> SigningSetup | None:
+@dataclass(frozen=True)
+class FlightOptions:
+    """The options `snakefly bridge` and `snakefly fly` share, typed: built once from the parsed command line."""
+
+    mission: str
+    """--mission: a bundled mission's name or a mission YAML file."""
+    policy: str | None
+    """--policy: a shipped actor's name, a bundle file or 'untrained'; None: the shipped default."""
+    camera: str | None
+    """--camera: KEY=VALUE,... overrides of the bundle's depth camera."""
+    seed: int
+    """--seed: the SITL's sensor-noise seed and the untrained actor's."""
+    json: bool
+    """--json: one JSON object at the end, nothing else."""
+    log_dir: Path | None
+    """--log-dir; None: runs/<command>/<mission>_<time>."""
+    signing_key: Path | None
+    """--signing-key: the MAVLink 2 signing key file; None: no signing."""
+    signing_state_dir: Path | None
+    """--signing-state-dir: the folder of the signing timestamp files; None: the key's folder."""
+    after_link_loss: str
+    """--after-link-loss: 'land' or 'resume'."""
+    realtime: int | None
+    """--realtime: the SCHED_FIFO priority of the flight loop; None: the normal scheduler."""
+
+    @classmethod
+    def common_from_args(cls, args: argparse.Namespace) -> dict[str, Any]:
+        """The shared options' values from a namespace parsed with `add_common_arguments`."""
+        def path(value: str | None) -> Path | None:
+            return None if value is None else Path(value)
+
+        return {"mission": args.mission, "policy": args.policy, "camera": args.camera, "seed": int(args.seed),
+                "json": bool(args.json), "log_dir": path(args.log_dir), "signing_key": path(args.signing_key),
+                "signing_state_dir": path(args.signing_state_dir), "after_link_loss": args.after_link_loss,
+                "realtime": args.realtime}
+
+    @classmethod
+    def from_args(cls, args: argparse.Namespace) -> FlightOptions:
+        """The options of a namespace parsed with `add_common_arguments`."""
+        return cls(**cls.common_from_args(args))
+
+
+@dataclass(frozen=True)
+class BridgeOptions(FlightOptions):
+    """`snakefly bridge`'s options: the shared ones and the vehicle's connection."""
+
+    connect: str = ""
+    """--connect: the MAVLink connection string (docs/conventions.md)."""
+
+    @classmethod
+    def from_args(cls, args: argparse.Namespace) -> BridgeOptions:
+        """The options of a parsed `snakefly bridge` command line."""
+        return cls(**cls.common_from_args(args), connect=args.connect)
+
+
+def signing_setup(options: FlightOptions) -> SigningSetup | None:
     """The `--signing-key` / `--signing-state-dir` options, checked (a bad key file is a UserInputError)."""
-    key, state_dir = getattr(args, "signing_key", None), getattr(args, "signing_state_dir", None)
-    if key is None:
+    if options.signing_key is None:
         return None
-    setup = SigningSetup(Path(key), None if state_dir is None else Path(state_dir))
+    setup = SigningSetup(options.signing_key, options.signing_state_dir)
     setup.check()
     return setup
 
 
-def prepare_inputs(args: argparse.Namespace, command: str) -> tuple[Mission, Path, PolicyRuntime, str]:
+def prepare_inputs(options: FlightOptions, command: str) -> tuple[Mission, Path, PolicyRuntime, str]:
     """Everything that can be wrong in the user's input, checked before any connection or arming."""
-    signing_setup(args)  # the key first: a wrong key file needs no mission or bundle to be reported
-    mission = load_mission(args.mission)  # MissionError is a UserInputError naming the file and the field
-    log_dir = Path(args.log_dir) if args.log_dir is not None else default_log_dir(mission, command)
+    signing_setup(options)  # the key first: a wrong key file needs no mission or bundle to be reported
+    mission = load_mission(options.mission)  # MissionError is a UserInputError naming the file and the field
+    log_dir = options.log_dir if options.log_dir is not None else default_log_dir(mission, command)
     try:
         log_dir.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise UserInputError(f"--log-dir {log_dir}: cannot create it ({exc}); give a writable directory") from None
     from policy.shipped import DEFAULT_ACTOR, shipped_names
 
-    if args.policy is not None and args.policy != UNTRAINED_POLICY:
-        bundle = load_policy(args.policy)
-        policy_note = str(args.policy)
-    elif args.policy is None and DEFAULT_ACTOR in shipped_names():
+    if options.policy is not None and options.policy != UNTRAINED_POLICY:
+        bundle = load_policy(options.policy)
+        policy_note = str(options.policy)
+    elif options.policy is None and DEFAULT_ACTOR in shipped_names():
         bundle = load_policy(DEFAULT_ACTOR)
         policy_note = f"{DEFAULT_ACTOR} (shipped)"
     else:
-        path = make_untrained_bundle_file(log_dir / UNTRAINED_BUNDLE_NAME, args.seed)
+        path = make_untrained_bundle_file(log_dir / UNTRAINED_BUNDLE_NAME, options.seed)
         bundle = ActorBundle.load(path)
-        why = "as asked" if args.policy == UNTRAINED_POLICY else "no trained actor is shipped in this installation"
+        why = "as asked" if options.policy == UNTRAINED_POLICY else "no trained actor is shipped in this installation"
         policy_note = (f"UNTRAINED actor (random weights, made for this flight: {path}; {why}); pass --policy "
                        f"w_smooth or --policy FILE.snakefly for a trained one")
     camera = bundle_camera(bundle)
-    if args.camera:
-        camera = parse_camera_overrides(args.camera, camera)
+    if options.camera:
+        camera = parse_camera_overrides(options.camera, camera)
     runtime = PolicyRuntime(bundle, mission, camera)  # BundleError (camera mismatch) before anything flies
     return mission, log_dir, runtime, policy_note
 
@@ -280,20 +328,20 @@ def flight_meta(mission: Mission, runtime: PolicyRuntime, flight: MissionFlight,
             "bridge_ids": [flight.link_config.system_id, flight.link_config.component_id]}
 
 
-def safety_config(args: argparse.Namespace) -> SafetyConfig:
+def safety_config(options: FlightOptions) -> SafetyConfig:
     """The flight's SafetyConfig: the defaults with the command-line choices (`--after-link-loss`)."""
-    return replace(DEFAULT_SAFETY_CONFIG, after_link_loss=args.after_link_loss)
+    return replace(DEFAULT_SAFETY_CONFIG, after_link_loss=options.after_link_loss)
 
 
-def apply_realtime(args: argparse.Namespace, reporter: Reporter) -> str | None:
+def apply_realtime(options: FlightOptions, reporter: Reporter) -> str | None:
     """`--realtime [PRIORITY]`: put this process under SCHED_FIFO; the line saying what it runs under, or None.
 
     Called before the flight. Without the privilege the flight goes on under the normal scheduler, with a
     warning: real-time scheduling shortens the latency tail, the flight's safety does not depend on it.
     """
-    if args.realtime is None:
+    if options.realtime is None:
         return None
-    line = request_realtime(args.realtime)
+    line = request_realtime(options.realtime)
     if line.startswith("SCHED_FIFO"):
         reporter.step(f"scheduler: {line}")
     else:
@@ -323,20 +371,21 @@ def build_flight(connection: str, mission: Mission, runtime: PolicyRuntime, log_
 
 def run_bridge(args: argparse.Namespace) -> int:
     """`snakefly bridge`: fly a running vehicle (SITL, PX4 SITL, drone) with the actor."""
-    reporter: Reporter = QuietReporter() if args.json else ConsoleReporter()
+    options = BridgeOptions.from_args(args)
+    reporter: Reporter = QuietReporter() if options.json else ConsoleReporter()
     try:
-        parse_connection_string(args.connect)
+        parse_connection_string(options.connect)
     except ConnectionStringError as exc:
         raise UserInputError(f"--connect: {exc}") from None
-    mission, log_dir, runtime, policy_note = prepare_inputs(args, "bridge")
+    mission, log_dir, runtime, policy_note = prepare_inputs(options, "bridge")
     reporter.step(f"policy: {policy_note}")
-    signing = signing_setup(args)
+    signing = signing_setup(options)
     if signing is not None:
         reporter.step(f"MAVLink signing with {signing.key_path}")
-    flight, mission_log = build_flight(args.connect, mission, runtime, log_dir, reporter, policy_note, signing,
-                                       safety_config(args))
+    flight, mission_log = build_flight(options.connect, mission, runtime, log_dir, reporter, policy_note, signing,
+                                       safety_config(options))
     report_link_loss_choice(flight.safety, reporter)
-    scheduler = apply_realtime(args, reporter)
+    scheduler = apply_realtime(options, reporter)
     try:
         result = run_checklist(flight)
     finally:
@@ -349,7 +398,7 @@ def run_bridge(args: argparse.Namespace) -> int:
         "policy_log": str(log_dir / "policy.jsonl"), "after_link_loss": flight.safety.after_link_loss,
         "scheduler": scheduler})
     (log_dir / SUMMARY_NAME).write_text(json.dumps(summary, indent=2, default=str), encoding="utf-8")
-    print_summary(summary, args.json)
+    print_summary(summary, options.json)
     return 0 if summary["success"] else 1
 
 

@@ -14,6 +14,12 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from bridge.realtime import DEFAULT_LATENCY_SLICE_S, SLICE_RANGE_S
 from sim.mavlink.signing import SigningSetup
+from sim.validation import (
+    require_fields_positive,
+    require_non_negative,
+    require_positive,
+    require_whole_number,
+)
 
 # The messages the bridge needs and the rates it asks for with SET_MESSAGE_INTERVAL. The EKF predicts
 # with every HIGHRES_IMU and needs an attitude at about the same rate; the position sources are updates.
@@ -78,17 +84,12 @@ class LinkConfig:
             value = getattr(self, name)
             if not (isinstance(value, int) and 1 <= value <= 255):
                 raise ValueError(f"LinkConfig.{name} = {value!r}: must be a MAVLink id in 1..255")
-        for name in ("heartbeat_period_s", "link_lost_timeout_s", "command_timeout_s",
-                     "command_in_progress_timeout_s", "timesync_period_s", "timesync_max_rtt_s",
-                     "timesync_max_deviation_s", "time_jump_back_tolerance_s"):
-            value = getattr(self, name)
-            if not (isinstance(value, int | float) and value > 0.0):
-                raise ValueError(f"LinkConfig.{name} = {value!r}: must be a positive number of seconds")
-        if not (isinstance(self.command_retries, int) and self.command_retries >= 0):
-            raise ValueError(f"LinkConfig.command_retries = {self.command_retries!r}: must be a whole number >= 0")
+        require_fields_positive(self, ("heartbeat_period_s", "link_lost_timeout_s", "command_timeout_s",
+                                       "command_in_progress_timeout_s", "timesync_period_s", "timesync_max_rtt_s",
+                                       "timesync_max_deviation_s", "time_jump_back_tolerance_s"), unit="seconds")
+        require_whole_number("LinkConfig", "command_retries", self.command_retries)
         for msg_id, rate in self.message_rates_hz.items():
-            if not (isinstance(rate, int | float) and rate > 0.0):
-                raise ValueError(f"LinkConfig.message_rates_hz[{msg_id}] = {rate!r}: must be a positive rate in Hz")
+            require_positive("LinkConfig", f"message_rates_hz[{msg_id}]", rate, unit="Hz")
 
 
 EKF_SOURCES = ("local_position", "gps", "global_position")
@@ -161,18 +162,15 @@ class EkfConfig:
                      "max_accel_hold_s", "max_time_without_position_s", "max_position_variance_m2",
                      "diverged_position_variance_m2", "gps_aiding_timeout_s",
                      "vehicle_dead_reckoning_accel_error_mps2"):
-            value = getattr(self, name)
-            if not (isinstance(value, int | float) and value > 0.0):
-                raise ValueError(f"EkfConfig.{name} = {value!r}: must be a positive number")
+            require_positive("EkfConfig", name, getattr(self, name))
         if self.diverged_position_variance_m2 <= self.max_position_variance_m2:
             raise ValueError(f"EkfConfig: diverged_position_variance_m2 ({self.diverged_position_variance_m2}) must "
                              f"exceed max_position_variance_m2 ({self.max_position_variance_m2})")
         unknown = [name for name in self.sources if name not in EKF_SOURCES]
         if unknown or not self.sources:
             raise ValueError(f"EkfConfig.sources = {self.sources!r}: use one or more of {', '.join(EKF_SOURCES)}")
-        if not (isinstance(self.diverged_consecutive_rejections, int) and self.diverged_consecutive_rejections >= 1):
-            raise ValueError(f"EkfConfig.diverged_consecutive_rejections = {self.diverged_consecutive_rejections!r}: "
-                             f"must be a whole number >= 1")
+        require_whole_number("EkfConfig", "diverged_consecutive_rejections", self.diverged_consecutive_rejections,
+                             minimum=1)
 
 
 DEFAULT_LINK_CONFIG = LinkConfig()
@@ -232,23 +230,14 @@ class SafetyConfig:
         if self.after_link_loss not in AFTER_LINK_LOSS_CHOICES:
             raise ValueError(f"SafetyConfig.after_link_loss = {self.after_link_loss!r}: use one of "
                              f"{', '.join(AFTER_LINK_LOSS_CHOICES)}")
-        if isinstance(self.max_link_loss_resumes, bool) or not (
-                isinstance(self.max_link_loss_resumes, int) and self.max_link_loss_resumes >= 0):
-            raise ValueError(f"SafetyConfig.max_link_loss_resumes = {self.max_link_loss_resumes!r}: "
-                             f"must be a whole number >= 0")
-        for name in ("max_state_age_s", "max_inference_s", "max_horizontal_speed_mps", "max_vertical_speed_mps",
-                     "max_acceleration_mps2", "corridor_half_width_m", "max_position_sigma_m",
-                     "link_return_timeout_s"):
-            value = getattr(self, name)
-            if name == "max_acceleration_mps2" and value is None:
-                continue
-            if isinstance(value, bool) or not (isinstance(value, int | float) and 0.0 < value < float("inf")):
-                none = " or None (no rate limit)" if name == "max_acceleration_mps2" else ""
-                raise ValueError(f"SafetyConfig.{name} = {value!r}: must be a positive finite number{none}")
-        if isinstance(self.max_consecutive_bad_actions, bool) or not (
-                isinstance(self.max_consecutive_bad_actions, int) and self.max_consecutive_bad_actions >= 1):
-            raise ValueError(f"SafetyConfig.max_consecutive_bad_actions = {self.max_consecutive_bad_actions!r}: "
-                             f"must be a whole number >= 1")
+        require_whole_number("SafetyConfig", "max_link_loss_resumes", self.max_link_loss_resumes)
+        require_fields_positive(self, ("max_state_age_s", "max_inference_s", "max_horizontal_speed_mps",
+                                       "max_vertical_speed_mps", "corridor_half_width_m", "max_position_sigma_m",
+                                       "link_return_timeout_s"))
+        require_positive("SafetyConfig", "max_acceleration_mps2", self.max_acceleration_mps2, allow_none=True,
+                         none_means="no rate limit")
+        require_whole_number("SafetyConfig", "max_consecutive_bad_actions", self.max_consecutive_bad_actions,
+                             minimum=1)
 
 
 @dataclass(frozen=True)
@@ -296,25 +285,18 @@ class FlightConfig:
     privilege): about the p99 of a loop turn's CPU, so a step is not preempted half way; None = kernel default."""
 
     def __post_init__(self) -> None:
-        for name in ("connect_timeout_s", "health_timeout_s", "takeoff_timeout_s", "altitude_tolerance_m",
-                     "goto_start_timeout_s", "start_tolerance_m", "start_max_speed_mps", "setpoint_rate_hz",
-                     "hold_settle_s", "land_timeout_s", "loop_wake_s", "capture_speed_mps"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not (isinstance(value, int | float) and 0.0 < value < float("inf")):
-                raise ValueError(f"FlightConfig.{name} = {value!r}: must be a positive finite number")
-        for name in ("policy_rate_hz", "route_timeout_s"):
-            value = getattr(self, name)
-            if value is not None and (isinstance(value, bool) or not (isinstance(value, int | float)
-                                                                      and 0.0 < value < float("inf"))):
-                raise ValueError(f"FlightConfig.{name} = {value!r}: must be a positive finite number or None")
+        require_fields_positive(self, ("connect_timeout_s", "health_timeout_s", "takeoff_timeout_s",
+                                       "altitude_tolerance_m", "goto_start_timeout_s", "start_tolerance_m",
+                                       "start_max_speed_mps", "setpoint_rate_hz", "hold_settle_s", "land_timeout_s",
+                                       "loop_wake_s", "capture_speed_mps"))
+        require_fields_positive(self, ("policy_rate_hz", "route_timeout_s"), allow_none=True,
+                                none_means="the bundle's or the mission's")
         low, high = SLICE_RANGE_S
         if self.scheduler_slice_s is not None and (isinstance(self.scheduler_slice_s, bool) or not (
                 isinstance(self.scheduler_slice_s, int | float) and low <= self.scheduler_slice_s <= high)):
             raise ValueError(f"FlightConfig.scheduler_slice_s = {self.scheduler_slice_s!r}: must be seconds from "
                              f"{low:g} to {high:g} (the kernel's range), or None for the kernel's default")
-        margin = self.arrival_margin_m
-        if isinstance(margin, bool) or not (isinstance(margin, int | float) and 0.0 <= margin < float("inf")):
-            raise ValueError(f"FlightConfig.arrival_margin_m = {margin!r}: must be a finite number of metres >= 0")
+        require_non_negative("FlightConfig", "arrival_margin_m", self.arrival_margin_m, unit="metres")
 
 
 DEFAULT_SAFETY_CONFIG = SafetyConfig()

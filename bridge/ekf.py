@@ -42,7 +42,7 @@ from numpy.typing import ArrayLike, NDArray
 from pymavlink.dialects.v20 import common as mavlink2
 
 from bridge.config import DEFAULT_EKF_CONFIG, EkfConfig
-from bridge.link import message_vehicle_time_s
+from bridge.vehicle_clock import message_vehicle_time_s
 from sim.world.frames import GeodeticPoint, geodetic_to_ned
 
 STANDARD_GRAVITY_MPS2 = 9.80665

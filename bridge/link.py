@@ -19,27 +19,29 @@ process-wide dialect or protocol-version state is involved. It
 Nothing blocks except the explicit `command_long(..., wait_ack=True)` and `wait_for_autopilot()`; both
 keep the messages they receive meanwhile for the next `poll()`.
 
-Connection strings: pymavlink's forms and MAVSDK's URLs, parsed by `parse_connection_string`; the table
-is in docs/conventions.md.
+Connection strings: pymavlink's forms and MAVSDK's URLs, parsed by `bridge.connection`; the table is in
+docs/conventions.md. The vehicle's clock (stamps, TIMESYNC, restarts) is `bridge.vehicle_clock`, a command in
+flight `bridge.command`, what the link reports `bridge.link_status`.
 """
 
 from __future__ import annotations
 
 import logging
 import math
-import re
 import select
 import time
 from collections import deque
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
-from enum import Enum
 from typing import Any
 
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink2
 
+from bridge.command import CommandError, PendingCommand
 from bridge.config import DEFAULT_LINK_CONFIG, LinkConfig
+from bridge.connection import ConnectionSpec, parse_connection_string
+from bridge.link_status import AutopilotInfo, LinkCounters, LinkEvent, LinkEventKind, VehicleStatus
+from bridge.vehicle_clock import RestartDetector, TimeSync, message_vehicle_time_s
 from sim.mavlink.px4 import (
     POSITION_YAW_RATE_TYPE_MASK,
     POSITION_YAW_TYPE_MASK,
@@ -48,7 +50,6 @@ from sim.mavlink.px4 import (
     PX4_SUB_AUTO_LOITER,
     VELOCITY_YAW_RATE_TYPE_MASK,
     VELOCITY_YAW_TYPE_MASK,
-    px4_mode_name,
 )
 from sim.mavlink.signing import RejectionLog, SigningPolicy, share_signing, sync_rejection_counters
 from sim.world.frames import GeodeticPoint
@@ -66,393 +67,10 @@ M = mavlink2
 MAVMessage = mavlink2.MAVLink_message
 TlogHook = Callable[[int, bytes], None]
 """Called with (Unix time in microseconds, one raw MAVLink frame) for every packet sent and received."""
-
-# ---------------------------------------------------------------------------------------------------
-# Connection strings
-# ---------------------------------------------------------------------------------------------------
-
-
-class ConnectionStringError(ValueError):
-    """A connection string that cannot be used; the message names it and shows the accepted forms."""
-
-
-CONNECTION_FORMS = ("udpin:0.0.0.0:14540", "udpout:127.0.0.1:14580", "tcp:127.0.0.1:5760",
-                    "/dev/ttyACM0,57600", "/dev/ttyACM0:57600", "udpin://0.0.0.0:14540", "udp://:14540",
-                    "udpout://127.0.0.1:14580", "tcpout://127.0.0.1:5760", "serial:///dev/ttyACM0:57600")
-
-_KINDS = ("udpin", "udpout", "tcp", "serial")
-_MAX_BAUD = 10_000_000
-_HOST_RE = re.compile(r"^[A-Za-z0-9._-]+$")
-
-
-@dataclass(frozen=True)
-class ConnectionSpec:
-    """A parsed connection: UDP listen (`udpin`), UDP send (`udpout`), TCP client (`tcp`) or `serial`.
-
-    host/port for the network kinds; device/baud for serial.
-    """
-
-    kind: str
-    host: str | None = None
-    port: int | None = None
-    device: str | None = None
-    baud: int | None = None
-
-    @property
-    def pymavlink_device(self) -> str:
-        """The device string `mavutil.mavlink_connection` takes for this connection."""
-        if self.kind == "serial":
-            return str(self.device)
-        return f"{self.kind}:{self.host}:{self.port}"
-
-    def __str__(self) -> str:
-        if self.kind == "serial":
-            return f"serial {self.device} at {self.baud} baud"
-        return self.pymavlink_device
-
-
-def _bad(text: str, why: str) -> ConnectionStringError:
-    return ConnectionStringError(f"connection string {text!r}: {why}. Use one of: {', '.join(CONNECTION_FORMS)}")
-
-
-def _port(text: str, value: str) -> int:
-    if not value.isdigit():
-        raise _bad(text, f"port {value!r} is not a number")
-    port = int(value)
-    if not 1 <= port <= 65535:
-        raise _bad(text, f"port {port} is outside 1..65535")
-    return port
-
-
-def _host_port(text: str, rest: str, *, default_host: str | None) -> tuple[str, int]:
-    host, sep, port = rest.rpartition(":")
-    if not sep:
-        raise _bad(text, "expected HOST:PORT after the scheme")
-    if not host:
-        if default_host is None:
-            raise _bad(text, "the host is missing (only a listening UDP link may leave it out)")
-        host = default_host
-    if not _HOST_RE.match(host):
-        raise _bad(text, f"host {host!r} is not a host name or IPv4 address")
-    return host, _port(text, port)
-
-
-def _baud(text: str, value: str) -> int:
-    if not value.isdigit() or not 1 <= int(value) <= _MAX_BAUD:
-        raise _bad(text, f"baud rate {value!r} is not a whole number in 1..{_MAX_BAUD}")
-    return int(value)
-
-
-def _serial(text: str, body: str) -> ConnectionSpec:
-    # A device path contains no ':' or ',' on Linux/macOS; the baud follows the last one.
-    device, sep, baud = max(body.rpartition(","), body.rpartition(":"), key=lambda parts: len(parts[0]))
-    if not sep or not device:
-        raise _bad(text, "a serial port needs its baud rate, e.g. /dev/ttyACM0:57600")
-    return ConnectionSpec("serial", device=device, baud=_baud(text, baud))
-
-
-def parse_connection_string(text: str) -> ConnectionSpec:
-    """Parse a pymavlink connection string or a MAVSDK URL into a `ConnectionSpec`.
-
-    Accepted (docs/conventions.md): `udpin:HOST:PORT`, `udpout:HOST:PORT`, `udp:HOST:PORT` (listen, as
-    pymavlink), `tcp:HOST:PORT`, a serial device with baud `/dev/ttyACM0,57600` or `/dev/ttyACM0:57600`
-    (also `COM3,57600`); MAVSDK URLs `udpin://HOST:PORT`, `udp://HOST:PORT` (an empty host listens on all
-    interfaces: `udp://:14540`), `udpout://HOST:PORT`, `tcpout://HOST:PORT` (also `tcp://`),
-    `serial://DEVICE:BAUD` (`serial:///dev/ttyACM0:57600`). Raises `ConnectionStringError` otherwise.
-    """
-    if not isinstance(text, str):
-        raise ConnectionStringError(f"connection string {text!r}: must be text, e.g. udpin://0.0.0.0:14540")
-    s = text.strip()
-    if not s:
-        raise _bad(text, "it is empty")
-    if "://" in s:
-        scheme, _, rest = s.partition("://")
-        scheme = scheme.lower()
-        if scheme in ("udpin", "udp"):
-            return ConnectionSpec("udpin", *_host_port(text, rest, default_host="0.0.0.0"))
-        if scheme == "udpout":
-            return ConnectionSpec("udpout", *_host_port(text, rest, default_host=None))
-        if scheme in ("tcpout", "tcp"):
-            return ConnectionSpec("tcp", *_host_port(text, rest, default_host=None))
-        if scheme == "tcpin":
-            raise _bad(text, "the bridge connects as a TCP client; listening for TCP (tcpin) is not supported")
-        if scheme == "serial":
-            return _serial(text, rest)
-        raise _bad(text, f"unknown scheme {scheme!r}")
-    if s.startswith("/") or re.match(r"^COM\d+[,:]", s, re.IGNORECASE):
-        return _serial(text, s)
-    scheme, sep, rest = s.partition(":")
-    scheme = scheme.lower()
-    if not sep:
-        raise _bad(text, "no scheme (udpin:, udpout:, tcp:) and not a serial device path")
-    if scheme in ("udpin", "udp"):
-        return ConnectionSpec("udpin", *_host_port(text, rest, default_host=None))
-    if scheme == "udpout":
-        return ConnectionSpec("udpout", *_host_port(text, rest, default_host=None))
-    if scheme == "tcp":
-        return ConnectionSpec("tcp", *_host_port(text, rest, default_host=None))
-    if scheme == "serial":
-        return _serial(text, rest)
-    raise _bad(text, f"unknown scheme {scheme!r}")
-
-
-# ---------------------------------------------------------------------------------------------------
-# Time
-# ---------------------------------------------------------------------------------------------------
-
-# Messages that carry the vehicle's boot time, and the field and its unit.
-_TIME_FIELDS: dict[int, tuple[str, float]] = {
-    M.MAVLINK_MSG_ID_HIGHRES_IMU: ("time_usec", 1e-6),
-    M.MAVLINK_MSG_ID_GPS_RAW_INT: ("time_usec", 1e-6),
-    M.MAVLINK_MSG_ID_ATTITUDE: ("time_boot_ms", 1e-3),
-    M.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: ("time_boot_ms", 1e-3),
-    M.MAVLINK_MSG_ID_LOCAL_POSITION_NED: ("time_boot_ms", 1e-3),
-    M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: ("time_boot_ms", 1e-3),
-    M.MAVLINK_MSG_ID_SYSTEM_TIME: ("time_boot_ms", 1e-3),
-}
-# A time_usec above this is Unix time, not boot time (MAVLink allows both): 2001-09-09 in microseconds.
-_UNIX_TIME_USEC_MIN = 1_000_000_000_000_000
-
-
-def message_vehicle_time_s(msg: MAVMessage) -> float | None:
-    """The vehicle's boot time (seconds) a message is stamped with, or None if it carries none."""
-    spec = _TIME_FIELDS.get(msg.get_msgId())
-    if spec is None:
-        return None
-    name, scale = spec
-    raw = int(getattr(msg, name))
-    if scale == 1e-6 and raw >= _UNIX_TIME_USEC_MIN:
-        return None
-    return raw * scale
-
-
-class TimeSync:
-    """PX4's TIMESYNC offset estimator (src/modules/mavlink/mavlink_timesync / lib/timesync).
-
-    offset_s = vehicle boot time - local monotonic time, from request/answer round trips: a request
-    leaves at local t0 (its ts1), the vehicle stamps tc1 on receipt, the answer arrives at local t3;
-    sample = tc1 - (t0 + t3) / 2, used only if the round trip t3 - t0 is short. The first sample sets
-    the estimate; later ones go through an exponential filter whose gain falls from alpha_initial to
-    alpha_final; a run of samples far from the estimate resets it (the vehicle's clock jumped).
-
-    In the SITL's fast or lockstep mode the vehicle's clock is simulated time, which does not run at
-    the local clock's rate: there the offset is not constant and the message stamps are the clock to use.
-    """
-
-    def __init__(self, config: LinkConfig = DEFAULT_LINK_CONFIG) -> None:
-        self.config = config
-        self.resets = 0
-        """Times a run of far-off samples reset the estimate (kept across `reset()`)."""
-        self.reset()
-
-    def reset(self) -> None:
-        """Forget the estimate (after a vehicle restart)."""
-        self.offset_s: float | None = None
-        self.last_rtt_s: float | None = None
-        self.samples = 0
-        self.rejected_rtt = 0
-        self._high_deviation_count = 0
-
-    @property
-    def synced(self) -> bool:
-        """Whether an offset estimate exists."""
-        return self.offset_s is not None
-
-    def add_round_trip(self, sent_local_s: float, vehicle_s: float, received_local_s: float) -> bool:
-        """Add one TIMESYNC round trip; returns True when the sample was used."""
-        rtt = received_local_s - sent_local_s
-        self.last_rtt_s = rtt
-        cfg = self.config
-        if not (0.0 <= rtt < cfg.timesync_max_rtt_s):
-            self.rejected_rtt += 1
-            return False
-        sample = vehicle_s - 0.5 * (sent_local_s + received_local_s)
-        if self.offset_s is None:
-            self.offset_s = sample
-            self.samples = 1
-            return True
-        if abs(sample - self.offset_s) > cfg.timesync_max_deviation_s:
-            self._high_deviation_count += 1
-            if self._high_deviation_count > cfg.timesync_max_consecutive_deviations:
-                # Once is news (the vehicle's clock jumped); a SITL faster than real time drifts by design
-                # and would repeat it every few seconds, so later resets are only counted and logged at debug.
-                self.resets += 1
-                log.log(logging.WARNING if self.resets == 1 else logging.DEBUG,
-                        "TIMESYNC: %d samples in a row off by more than %.3f s: resetting the estimate (reset %d; "
-                        "repeated resets are expected when the vehicle's clock runs faster than real time, as "
-                        "a SITL at --speed above 1 does, and then the message stamps are the clock)",
-                        self._high_deviation_count, cfg.timesync_max_deviation_s, self.resets)
-                self.reset()
-                self.offset_s = sample
-                self.samples = 1
-                return True
-            return False
-        progress = min(1.0, self.samples / cfg.timesync_convergence_samples)
-        p = 1.0 if progress >= 1.0 else 1.0 - math.exp(0.5 * (1.0 - 1.0 / (1.0 - progress)))
-        alpha = p * cfg.timesync_alpha_final + (1.0 - p) * cfg.timesync_alpha_initial
-        self.offset_s = alpha * sample + (1.0 - alpha) * self.offset_s
-        self.samples += 1
-        self._high_deviation_count = 0
-        return True
-
-    def vehicle_time_s(self, local_s: float) -> float | None:
-        """The vehicle's boot time at a local monotonic time, or None before the first sample."""
-        return None if self.offset_s is None else local_s + self.offset_s
-
-
-class RestartDetector:
-    """Detects a vehicle restart from its boot-time stamps going back, per message type.
-
-    Different message types are stamped at slightly different moments, so each type is compared only
-    with itself; a step back larger than the tolerance means the vehicle's clock restarted.
-    """
-
-    def __init__(self, tolerance_s: float) -> None:
-        self.tolerance_s = tolerance_s
-        self._last_s: dict[int, float] = {}
-
-    def reset(self) -> None:
-        """Forget all stamps."""
-        self._last_s.clear()
-
-    def observe(self, msg_id: int, vehicle_time_s: float) -> bool:
-        """Record a stamp; True when it went back by more than the tolerance (a restart)."""
-        last = self._last_s.get(msg_id)
-        if last is not None and vehicle_time_s < last - self.tolerance_s:
-            self._last_s = {msg_id: vehicle_time_s}
-            return True
-        if last is None or vehicle_time_s > last:
-            self._last_s[msg_id] = vehicle_time_s
-        return False
-
-
-# ---------------------------------------------------------------------------------------------------
-# Commands
-# ---------------------------------------------------------------------------------------------------
-
-
-@dataclass
-class PendingCommand:
-    """A COMMAND_LONG in flight or finished; `done` once acknowledged or out of retries.
-
-    result: the MAV_RESULT of the final COMMAND_ACK, None if none came (`timed_out`).
-    """
-
-    command: int
-    params: tuple[float, float, float, float, float, float, float]
-    target_system: int
-    target_component: int
-    attempts: int = 0
-    sent_local_s: float = -math.inf
-    deadline_local_s: float = math.inf
-    result: int | None = None
-    progress: int | None = None
-    done: bool = False
-    timed_out: bool = False
-    on_done: Callable[[PendingCommand], None] | None = None
-
-    @property
-    def accepted(self) -> bool:
-        """Whether the vehicle answered MAV_RESULT_ACCEPTED."""
-        return self.result == M.MAV_RESULT_ACCEPTED
-
-    @property
-    def result_name(self) -> str:
-        """MAV_RESULT's name, or "TIMEOUT" / "PENDING"."""
-        if self.result is not None:
-            entry = M.enums["MAV_RESULT"].get(self.result)
-            return entry.name if entry is not None else str(self.result)
-        return "TIMEOUT" if self.timed_out else "PENDING"
-
-    def __str__(self) -> str:
-        entry = M.enums["MAV_CMD"].get(self.command)
-        name = entry.name if entry is not None else str(self.command)
-        return f"{name}: {self.result_name} after {self.attempts} attempt(s)"
-
-
-class CommandError(RuntimeError):
-    """A command that cannot be sent (no autopilot yet) or invalid arguments for a setpoint."""
-
-
 _NAN7 = (math.nan,) * 7
-
-
 # ---------------------------------------------------------------------------------------------------
 # The link
 # ---------------------------------------------------------------------------------------------------
-
-
-class LinkEventKind(Enum):
-    """What `MavlinkLink.pop_events()` reports."""
-
-    AUTOPILOT_DISCOVERED = "autopilot_discovered"
-    LINK_LOST = "link_lost"
-    LINK_REGAINED = "link_regained"
-    VEHICLE_RESTARTED = "vehicle_restarted"
-
-
-@dataclass(frozen=True)
-class LinkEvent:
-    """A change of the link's state, at a local monotonic time, with a readable detail."""
-
-    kind: LinkEventKind
-    local_time_s: float
-    detail: str
-
-
-@dataclass(frozen=True)
-class AutopilotInfo:
-    """The discovered autopilot: its MAVLink ids and what its HEARTBEAT says it is."""
-
-    system_id: int
-    component_id: int
-    mav_type: int
-    autopilot: int
-
-
-@dataclass
-class LinkCounters:
-    """What the link received and sent."""
-
-    rx_messages: int = 0
-    rx_bad_data: int = 0
-    rx_unknown: int = 0
-    rx_truncated: int = 0
-    """UDP datagrams that ended inside a frame (the rest of that frame is dropped with the datagram)."""
-    rx_unsigned_rejected: int = 0
-    """With signing: unsigned (or MAVLink 1) packets not on the allow-list."""
-    rx_bad_signature: int = 0
-    """With signing: packets signed with another key or altered after signing."""
-    rx_replay_rejected: int = 0
-    """With signing: packets whose timestamp is not newer than their stream's newest (replays)."""
-    tx_messages: int = 0
-    tx_errors: int = 0
-    heartbeats_sent: int = 0
-    timesync_requests_sent: int = 0
-    restarts: int = 0
-
-
-@dataclass
-class VehicleStatus:
-    """The vehicle's status as its messages last said (None until the message arrives)."""
-
-    base_mode: int | None = None
-    custom_mode: int | None = None
-    system_status: int | None = None
-    landed_state: int | None = None
-    home: GeodeticPoint | None = None
-    latest_vehicle_time_s: float | None = None
-    """The newest boot-time stamp of any vehicle message."""
-
-    @property
-    def armed(self) -> bool:
-        """Whether the last HEARTBEAT had the safety-armed flag."""
-        return self.base_mode is not None and bool(self.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED)
-
-    @property
-    def mode_name(self) -> str:
-        """PX4 mode of the last HEARTBEAT ("UNKNOWN" before one arrived)."""
-        return "UNKNOWN" if self.custom_mode is None else px4_mode_name(self.custom_mode)
 
 
 class MavlinkLink:

@@ -28,6 +28,11 @@ times; if the link does not come back in time, it lands as before. A crash (STAT
 unexpected disarm) stops the sequence; the vehicle leaving OFFBOARD on its own (its failsafe) stops the
 actor without fighting the vehicle. Ctrl-C holds, then lands; a second Ctrl-C leaves the vehicle holding
 or landing on its own.
+
+Why this module is longer than the others: it is one checklist, and its phases share one pump of the
+link, one EKF, one watchdog and one result; split into modules, a reader would follow a single flight
+across files. What is not the checklist lives elsewhere: the step (`bridge.step`), the guards
+(`bridge.safety`), the link (`bridge.link`), the result and progress lines (`bridge.flight_result`).
 """
 
 from __future__ import annotations
@@ -37,13 +42,13 @@ import math
 import time
 from collections import deque
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
-from typing import Any, Protocol
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike
 from pymavlink.dialects.v20 import common as mavlink2
 
+from bridge.command import PendingCommand
 from bridge.config import (
     AFTER_LINK_LOSS_RESUME,
     DEFAULT_EKF_CONFIG,
@@ -54,20 +59,28 @@ from bridge.config import (
     LinkConfig,
     SafetyConfig,
 )
+from bridge.connection import parse_connection_string
 from bridge.depth_source import DepthSource
 from bridge.ekf import PositionVelocityEkf, TelemetryFusion
-from bridge.link import (
-    LinkEventKind,
-    MavlinkLink,
-    PendingCommand,
-    message_vehicle_time_s,
-    parse_connection_string,
+from bridge.flight_result import (
+    FINAL_CRASHED,
+    FINAL_DISARMED,
+    FINAL_FAILSAFE_PREFIX,
+    FINAL_HOLDING,
+    FINAL_NO_LINK,
+    FINAL_STILL_ARMED,
+    FlightResult,
+    QuietReporter,
+    Reporter,
 )
+from bridge.link import MavlinkLink
+from bridge.link_status import LinkEventKind
 from bridge.mission_log import MissionLog, frame_source
 from bridge.realtime import request_scheduler_slice
 from bridge.runtime import PolicyRuntime
 from bridge.safety import ActionGuard, Corridor, StateTrip, VehicleMonitor, VelocityLimiter, Watchdog
 from bridge.step import PolicyStep, StepSchedule, step_record
+from bridge.vehicle_clock import message_vehicle_time_s
 from sim.errors import UserInputError
 from sim.mavlink.px4 import (
     PX4_MAIN_AUTO,
@@ -111,83 +124,6 @@ class ConnectError(UserInputError):
 
 class PreflightError(RuntimeError):
     """The vehicle could not be made ready (health, arming): nothing is armed or flying."""
-
-
-class Reporter(Protocol):
-    """Where the checklist's progress goes (the terminal, or nowhere with --json)."""
-
-    def step(self, text: str) -> None:
-        """A checklist item done."""
-        ...
-
-    def info(self, text: str) -> None:
-        """A progress line."""
-        ...
-
-    def warn(self, text: str) -> None:
-        """Something went wrong (a guard, a failsafe)."""
-        ...
-
-
-class QuietReporter:
-    """Says nothing (`--json`)."""
-
-    def step(self, text: str) -> None:
-        """Nothing."""
-
-    def info(self, text: str) -> None:
-        """Nothing."""
-
-    def warn(self, text: str) -> None:
-        """Nothing."""
-
-
-FINAL_DISARMED = "landed and disarmed"
-FINAL_CRASHED = "crashed (the vehicle disarmed itself)"
-FINAL_HOLDING = "holding in the air (land_after_abort is off)"
-FINAL_FAILSAFE_PREFIX = "link lost: in the vehicle's own offboard-loss failsafe"
-FINAL_STILL_ARMED = "STILL ARMED: did not land and disarm in time"
-FINAL_NO_LINK = "never connected"
-
-
-@dataclass
-class FlightResult:
-    """How the flight went, in the bridge's view (the truth log has the vehicle's)."""
-
-    outcome: str = "not started"
-    """'arrived', 'collision', 'failsafe', 'stopped' (a guard), 'timeout', 'interrupted', 'link lost'."""
-    reason: str = ""
-    arrived: bool = False
-    collided: bool = False
-    steps: int = 0
-    rejected_actions: int = 0
-    route_start_vehicle_s: float | None = None
-    """Vehicle time of the actor's first step: the start of the route-following segment."""
-    route_end_vehicle_s: float | None = None
-    """Vehicle time the segment ended (arrival, collision, stop)."""
-    hold_commanded_unix_us: int | None = None
-    landed: bool = False
-    disarmed: bool = False
-    final_state: str = ""
-    """How the bridge left the vehicle: FINAL_DISARMED (on the ground), FINAL_CRASHED, FINAL_HOLDING (told to
-    hold, land_after_abort off), FINAL_FAILSAFE_PREFIX... (link lost for good), FINAL_STILL_ARMED (a failure)."""
-    mode_changes: list[tuple[float | None, str]] = field(default_factory=list)
-    resumes: int = 0
-    """Times the route was resumed after a link loss (SafetyConfig.after_link_loss = "resume")."""
-    latencies_us: list[int] = field(default_factory=list)
-    """Per actor step: from reading the telemetry message that triggered it to sending its setpoint."""
-    step_cpu_us: list[int] = field(default_factory=list)
-    """Per actor step: this thread's CPU time from handling the triggering message to sending the setpoint
-    (the load-independent part of the latency)."""
-    inference_s: list[float] = field(default_factory=list)
-
-    def as_dict(self) -> dict[str, Any]:
-        """JSON-ready summary (without the per-step lists)."""
-        out = asdict(self)
-        out.pop("latencies_us")
-        out.pop("step_cpu_us")
-        out.pop("inference_s")
-        return out
 
 
 class _PhaseEnd(Exception):  # noqa: N818 -- a control-flow signal, not an error

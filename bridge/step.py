@@ -43,6 +43,7 @@ from bridge.runtime import ActorOutput, PolicyRuntime
 from bridge.safety import ActionGuard, Corridor, VelocityLimiter, Watchdog, WatchdogState
 from sim.errors import UserInputError
 from sim.world.frames import mission_to_ned, ned_to_mission
+from sim.world.trials import within_radius
 
 SETPOINT_ACTOR = "actor"
 """Setpoint kind: the actor's velocity through the limiter."""
@@ -68,13 +69,16 @@ class ArrivalRuleError(UserInputError):
 class GoalAcceptance:
     """When the route ends, judged on the estimate: PX4's acceptance radius, plus "passed the goal".
 
-    Success is judged on the truth (the goal ball of radius `route.goal_radius_m`), the bridge only has its
-    estimate, which is a few centimetres off. So the bridge accepts the goal within an acceptance radius,
-    the goal radius less `FlightConfig.arrival_margin_m` (as a PX4 waypoint within its acceptance radius,
-    NAV_ACC_RAD), and, so that a step period cannot jump over the ball, when the estimate passed the goal
-    between two steps: its progress along the route leg (start -> goal) reached the goal's, and where it did
-    it was within the acceptance radius of the route line. Pure geometry in the mission frame; the flight and
-    its replay call it alike (PolicyStep).
+    The estimate-side counterpart of the truth rule. Success is judged on the truth, by
+    `sim.world.trials` (the true position in the goal ball |p - g| <= r_g, r_g = `route.goal_radius_m`; a
+    crash in the same step wins), as the env and the full pipeline judge it; the bridge only has its
+    estimate p^, which is a few centimetres off. So the bridge accepts the goal within an acceptance radius
+    r_a = r_g - `FlightConfig.arrival_margin_m` (as a PX4 waypoint within its acceptance radius,
+    NAV_ACC_RAD): |p^ - g| <= r_a, the same ball test (`sim.world.trials.within_radius`) on a smaller
+    ball; and, so that a step period cannot jump over the ball, when the estimate passed the goal between
+    two steps: its progress along the route leg (start -> goal) reached the goal's, and where it did it was
+    within r_a of the route line. Pure geometry in the mission frame; the flight and its replay call it
+    alike (PolicyStep).
     """
 
     goal_m: NDArray[np.float64]
@@ -108,7 +112,7 @@ class GoalAcceptance:
         `speed_mps` and no faster than reaches it in one step. None outside the ball.
         """
         rel = self.goal_m - np.asarray(position_m, dtype=np.float64)
-        if float(rel @ rel) > self.goal_radius_m * self.goal_radius_m:
+        if not within_radius(rel, self.goal_radius_m):
             return None
         rel[2] = 0.0
         distance = float(np.linalg.norm(rel))
@@ -123,7 +127,7 @@ class GoalAcceptance:
         """
         rel = np.asarray(position_m, dtype=np.float64) - self.goal_m
         r = self.acceptance_radius_m
-        if float(rel @ rel) <= r * r:
+        if within_radius(rel, r):
             return ARRIVAL_ACCEPTANCE_RADIUS
         if previous_m is None:
             return None
@@ -132,7 +136,7 @@ class GoalAcceptance:
         if not s0 < 0.0 <= s1:  # only a crossing of the goal's plane forwards passes the goal
             return None
         crossing = prev + (s0 / (s0 - s1)) * (rel - prev)  # on the goal's plane: its norm is the lateral offset
-        return ARRIVAL_PASSED_GOAL if float(crossing @ crossing) <= r * r else None
+        return ARRIVAL_PASSED_GOAL if within_radius(crossing, r) else None
 
 
 class StepSchedule:

@@ -16,11 +16,13 @@ import json
 import math
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 from bridge.cli import (
     SUMMARY_NAME,
     ConsoleReporter,
+    FlightOptions,
     add_common_arguments,
     apply_realtime,
     build_flight,
@@ -33,8 +35,8 @@ from bridge.cli import (
     signing_setup,
     summarize_flight,
 )
+from bridge.flight_result import QuietReporter, Reporter
 from bridge.runtime import load_policy
-from bridge.sequence import QuietReporter, Reporter
 from lab.local_flight import SITL_OUTPUT_NAME, LocalSitlConfig, LocalSitlFlight
 from lab.truth import truth_segment
 from sim.errors import UserInputError
@@ -50,29 +52,45 @@ REPLAY_DIR_NAME = "replay"
 # ---------------------------------------------------------------------------------------------------
 
 
+@dataclass(frozen=True)
+class FlyOptions(FlightOptions):
+    """`snakefly fly`'s options: the shared flight options and the local SITL's."""
+
+    speed: float = math.inf
+    """--speed: simulated seconds per wall second of the SITL (inf: as fast as it goes)."""
+    lockstep: bool = True
+    """Not --no-lockstep: the SITL waits for the bridge every step."""
+
+    @classmethod
+    def from_args(cls, args: argparse.Namespace) -> FlyOptions:
+        """The options of a parsed `snakefly fly` command line."""
+        return cls(**cls.common_from_args(args), speed=args.speed, lockstep=not args.no_lockstep)
+
+
 def run_fly(args: argparse.Namespace) -> int:
     """`snakefly fly`: start the SITL, fly the mission with the actor, print the metrics, write logs and plot."""
-    reporter: Reporter = QuietReporter() if args.json else ConsoleReporter()
-    mission, log_dir, runtime, policy_note = prepare_inputs(args, "fly")
+    options = FlyOptions.from_args(args)
+    reporter: Reporter = QuietReporter() if options.json else ConsoleReporter()
+    mission, log_dir, runtime, policy_note = prepare_inputs(options, "fly")
     reporter.step(f"policy: {policy_note}")
-    speed = args.speed
-    signing = signing_setup(args)
+    speed = options.speed
+    signing = signing_setup(options)
     if signing is not None:
         reporter.step(f"MAVLink signing on both sides with {signing.key_path}")
-    local = LocalSitlFlight(LocalSitlConfig(mission=str(resolve_mission_path(args.mission)), log_dir=log_dir,
-                                            speed=speed, lockstep=not args.no_lockstep, seed=int(args.seed),
+    local = LocalSitlFlight(LocalSitlConfig(mission=str(resolve_mission_path(options.mission)), log_dir=log_dir,
+                                            speed=speed, lockstep=options.lockstep, seed=options.seed,
                                             signing=signing),
                             output_path=log_dir / SITL_OUTPUT_NAME)
     flight, mission_log = build_flight(local.connection, mission, runtime, log_dir, reporter, policy_note, signing,
-                                       safety_config(args))
+                                       safety_config(options))
     report_link_loss_choice(flight.safety, reporter)
     # Before the SITL starts: it is a child and keeps the normal scheduler (SCHED_RESET_ON_FORK).
-    scheduler = apply_realtime(args, reporter)
+    scheduler = apply_realtime(options, reporter)
     wall_start = time.monotonic()
 
     def started(_sitl: object) -> None:
         reporter.step(f"SITL started: mission {mission.name}, speed {'max' if math.isinf(speed) else f'{speed:g}x'}"
-                      f"{'' if args.no_lockstep else ', lockstep'}, seed {args.seed}")
+                      f"{', lockstep' if options.lockstep else ''}, seed {options.seed}")
 
     flown = local.fly(flight, started=started)
     result = flown.result
@@ -94,7 +112,7 @@ def run_fly(args: argparse.Namespace) -> int:
         "plot": None if plot is None else str(plot), "wall_time_s": time.monotonic() - wall_start,
         "after_link_loss": flight.safety.after_link_loss, "scheduler": scheduler})
     (log_dir / SUMMARY_NAME).write_text(json.dumps(summary, indent=2, default=str), encoding="utf-8")
-    print_summary(summary, args.json)
+    print_summary(summary, options.json)
     return 0 if summary["success"] else 1
 
 
@@ -116,6 +134,40 @@ def register_fly(subparsers: argparse._SubParsersAction) -> None:
 # ---------------------------------------------------------------------------------------------------
 
 
+@dataclass(frozen=True)
+class ReplayOptions:
+    """`snakefly replay`'s options, typed: a snakefly log directory, or a tlog with its mission."""
+
+    log_dir: Path | None
+    """LOG_DIR: a log directory of `snakefly fly` / `snakefly bridge`."""
+    tlog: Path | None
+    """--tlog: a .tlog recorded by another tool."""
+    mission: str | None
+    """--mission: with --tlog, the mission flown."""
+    policy: str | None
+    """--policy: the bundle that flew (LOG_DIR) or whose would-be commands to show (--tlog)."""
+    out: Path | None
+    """--out: the report folder; None: LOG_DIR/replay or FILE_replay beside the tlog."""
+
+    @classmethod
+    def from_args(cls, args: argparse.Namespace) -> ReplayOptions:
+        """The options of a parsed `snakefly replay` command line, checked for what goes together."""
+        def path(value: str | None) -> Path | None:
+            return None if value is None else Path(value)
+
+        options = cls(path(args.log_dir), path(args.tlog), args.mission, args.policy, path(args.out))
+        if (options.log_dir is None) == (options.tlog is None):
+            raise UserInputError("replay: give either a LOG_DIR of snakefly fly/bridge or --tlog FILE --mission M, "
+                                 "not both and not neither")
+        if options.tlog is not None and options.mission is None:
+            raise UserInputError(f"replay --tlog {options.tlog}: also give --mission NAME_OR_PATH (the scene the "
+                                 f"flight was flown in), e.g. --mission ts1")
+        if options.log_dir is not None and options.mission is not None:
+            raise UserInputError("replay LOG_DIR: the mission is the one the log recorded; drop --mission (it is "
+                                 "for --tlog)")
+        return options
+
+
 def run_replay(args: argparse.Namespace) -> int:
     """`snakefly replay LOG_DIR | --tlog FILE --mission M`: re-run EKF, renderer and actor; write the report.
 
@@ -126,27 +178,21 @@ def run_replay(args: argparse.Namespace) -> int:
     from lab.replay import SETPOINT_TOLERANCE_MPS, replay_log, replay_tlog
     from lab.report import write_log_report, write_tlog_report
 
-    if (args.log_dir is None) == (args.tlog is None):
-        raise UserInputError("replay: give either a LOG_DIR of snakefly fly/bridge or --tlog FILE --mission M, "
-                             "not both and not neither")
-    if args.tlog is not None:
-        if args.mission is None:
-            raise UserInputError(f"replay --tlog {args.tlog}: also give --mission NAME_OR_PATH (the scene the flight "
-                                 f"was flown in), e.g. --mission ts1")
-        mission = load_mission(args.mission)  # MissionError is a UserInputError naming the file and the field
-        bundle = load_policy(args.policy) if args.policy is not None else None
-        tlog = Path(args.tlog)
-        out = Path(args.out) if args.out is not None else tlog.with_name(f"{tlog.stem}_replay")
+    options = ReplayOptions.from_args(args)
+    if options.tlog is not None:
+        assert options.mission is not None  # from_args checked it
+        mission = load_mission(options.mission)  # MissionError is a UserInputError naming the file and the field
+        bundle = load_policy(options.policy) if options.policy is not None else None
+        tlog = options.tlog
+        out = options.out if options.out is not None else tlog.with_name(f"{tlog.stem}_replay")
         replay = replay_tlog(tlog, mission, bundle)
         report = write_tlog_report(replay, out)
         ok = replay.autopilot is not None  # nothing of a vehicle in the file: say so with exit code 1
     else:
-        if args.mission is not None:
-            raise UserInputError("replay LOG_DIR: the mission is the one the log recorded; drop --mission (it is "
-                                 "for --tlog)")
-        log_dir = Path(args.log_dir)
-        out = Path(args.out) if args.out is not None else log_dir / REPLAY_DIR_NAME
-        replay = replay_log(log_dir, args.policy)
+        assert options.log_dir is not None
+        log_dir = options.log_dir
+        out = options.out if options.out is not None else log_dir / REPLAY_DIR_NAME
+        replay = replay_log(log_dir, options.policy)
         report = write_log_report(replay, out)
         ok = replay.reproduced
         print(f"largest setpoint difference: {replay.max_setpoint_diff_mps:.3g} m/s over {len(replay.steps)} of "

@@ -6,17 +6,19 @@
 Each trial is what `snakefly fly` does (`lab.local_flight.LocalSitlFlight`), in a worker process: the
 SITL as its own child process (`python -m sim.sitl --speed max --lockstep --seed S`, truth log on) and
 the bridge (`MissionFlight`) in the worker, talking MAVLink over UDP on 127.0.0.1. Trial i of a mission
-uses seed `seed + i`:
+uses seed `seed + i` (`sim.world.trials.trial_seed`):
 
-* start jitter: `numpy.random.default_rng(seed + i).uniform(-j, j)` with j the mission's
-  `trials.start_jitter_m`, added to the route start: the point the bridge flies to (and holds at)
-  before the actor starts. The route itself (target, corridor, goal) stays the mission's, as in the
-  env (`policy.env.NavEnv.reset` draws its start with the same generator and seed, so trial i starts
+* start jitter: `sim.world.trials.trial_start(mission, seed + i)`, the route start plus a uniform draw in
+  the mission's `trials.start_jitter_m` box: the point the bridge flies to (and holds at) before the actor
+  starts. The route itself (target, corridor, goal) stays the mission's, as in the env
+  (`policy.env.NavEnv.reset` draws its start with the same function, generator and seed, so trial i starts
   at the same point in both pipelines);
 * sensor noise: the SITL's `--seed seed + i`.
 
 Metrics are `sim.world.metrics.compute_metrics` on the SITL's ground truth over the route-following segment
-(as `snakefly fly` measures). A trial that fails (an exception, the vehicle never ready) or hangs
+(as `snakefly fly` measures); arrival on the truth is `sim.world.trials`' rule, as in the env. One trial in
+a worker is `lab.full_trial`; this module is the parent's side: the trials' specs, the pool of worker
+processes, the aggregation and the outputs. A trial that fails (an exception, the vehicle never ready) or hangs
 (its wall-clock limit passes: a timer in the worker, and a harder one in the parent that kills the
 worker and its SITL) is a row with outcome `failed` / `hung`, its seed and its log directory, and
 counts in every rate's denominator as a trial that did not succeed.
@@ -37,32 +39,32 @@ import os
 import signal
 import sys
 import time
-import traceback
 from collections import deque
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import asdict, dataclass, field
-from functools import partial
+from dataclasses import asdict, dataclass
 from multiprocessing import get_context
 from multiprocessing.connection import Connection, wait
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
+from lab.full_trial import METRIC_FIELDS, TrialSpec, empty_row, run_trial, worker_main
 from sim.errors import UserInputError, run_command_line
+from sim.machine import usable_cores
+from sim.validation import require_fields_positive
 from sim.world.metrics import FlightMetrics, summarize
-from sim.world.mission import Mission, load_mission, resolve_mission_path
+from sim.world.mission import load_mission, resolve_mission_path
+from sim.world.trials import trial_seed, trial_start
+
+# Callers that build or fly single trials import them from here.
+__all__ = ["CSV_FIELDS", "CSV_NAME", "JSON_NAME", "MARKDOWN_NAME", "METRIC_FIELDS", "FullEvalConfig", "FullEvaluation",
+           "TrialSpec", "add_full_pipeline_arguments", "evaluate_full", "main", "markdown_tables", "outcome_counts",
+           "progress_bar", "row_metrics", "run_command", "run_trial", "summarize_rows", "trial_specs"]
 
 CSV_NAME = "trials.csv"
 MARKDOWN_NAME = "results.md"
 JSON_NAME = "results.json"
 TRIALS_DIR_NAME = "trials"
-SITL_STOP_TIMEOUT_S = 5.0
-"""Wall seconds a trial's SITL gets to stop after SIGINT before it is killed."""
 DEFAULT_OUT_ROOT = Path("runs") / "evaluate"
-METRIC_FIELDS = ("success", "collided", "arrival_time_s", "avg_acceleration_mps2", "avg_curvature_per_m",
-                 "cac_percent", "path_length_m", "min_clearance_m", "mean_route_deviation_m", "max_route_deviation_m",
-                 "duration_s")
 CSV_FIELDS = ("mission", "trial", "seed", "start_x_m", "start_y_m", "start_z_m", "outcome", "reason",
               *METRIC_FIELDS, "steps", "wall_s", "log_dir")
 
@@ -92,41 +94,8 @@ class FullEvalConfig:
     flight's. The trial's policy log records the safety configuration it flew with."""
 
     def __post_init__(self) -> None:
-        for name in ("trial_timeout_s", "kill_grace_s", "sitl_startup_timeout_s", "lockstep_timeout_s",
-                     "local_clock_limit_s"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not (isinstance(value, int | float) and 0.0 < value < math.inf):
-                raise ValueError(f"FullEvalConfig.{name} = {value!r}: must be a positive finite number of seconds")
-
-
-@dataclass(frozen=True)
-class TrialSpec:
-    """One trial, everything a worker needs (picklable)."""
-
-    mission: str
-    """The mission as the user named it (the CSV's label)."""
-    mission_path: str
-    index: int
-    seed: int
-    start_m: tuple[float, float, float]
-    """The jittered route start (mission frame) the bridge flies to before the actor starts."""
-    bundle_path: str
-    log_dir: str
-    timeout_s: float
-    time_limit_s: float | None = None
-    """Override of the mission's trials.time_limit_s (route timeout and the metrics' success limit)."""
-    startup_timeout_s: float = 60.0
-    fork_sitl: bool = True
-    lockstep_timeout_s: float = 5.0
-    local_clock_limit_s: float = 2.0
-
-
-def jittered_start(mission: Mission, seed: int) -> tuple[float, float, float]:
-    """The route start plus the mission's uniform start jitter, drawn as `NavEnv.reset(seed=seed)` draws it."""
-    rng = np.random.default_rng(seed)
-    jitter = np.asarray(mission.trials.start_jitter_m, dtype=np.float64)
-    start = np.asarray(mission.route.start, dtype=np.float64) + rng.uniform(-jitter, jitter)
-    return float(start[0]), float(start[1]), float(start[2])
+        require_fields_positive(self, ("trial_timeout_s", "kill_grace_s", "sitl_startup_timeout_s",
+                                       "lockstep_timeout_s", "local_clock_limit_s"), unit="seconds")
 
 
 def trial_specs(missions: Mapping[str, str], trials: int | None, seed: int, bundle_path: str | Path, out_dir: Path,
@@ -138,198 +107,15 @@ def trial_specs(missions: Mapping[str, str], trials: int | None, seed: int, bund
         path = str(resolve_mission_path(name).resolve())
         count = trials if trials is not None else mission.trials.count
         for i in range(count):
-            s = seed + i
+            s = trial_seed(seed, i)
             safe = "".join(c if c.isalnum() or c in "-_" else "_" for c in Path(label).stem)
             log_dir = out_dir / TRIALS_DIR_NAME / f"{safe}_{i:03d}_seed{s}"
-            specs.append(TrialSpec(label, path, i, s, jittered_start(mission, s), str(Path(bundle_path).resolve()),
+            specs.append(TrialSpec(label, path, i, s, trial_start(mission, s), str(Path(bundle_path).resolve()),
                                    str(log_dir.resolve()), config.trial_timeout_s, time_limit_s,
                                    config.sitl_startup_timeout_s, config.fork_sitl, config.lockstep_timeout_s,
                                    config.local_clock_limit_s))
     return specs
 
-
-# ---------------------------------------------------------------------------------------------------
-# One trial (in a worker process)
-# ---------------------------------------------------------------------------------------------------
-
-
-class TrialTimeout(BaseException):
-    """Raised in the worker by its wall-clock timer: the trial is hung.
-
-    A BaseException, so that no `except Exception` on the way (pymavlink, the flight loop) swallows it.
-    """
-
-
-def _raise_timeout(signum: int, frame: object) -> None:
-    raise TrialTimeout("wall-clock limit reached")
-
-
-def _empty_row(spec: TrialSpec, outcome: str, reason: str, wall_s: float) -> dict[str, Any]:
-    row: dict[str, Any] = {"mission": spec.mission, "trial": spec.index, "seed": spec.seed,
-                           "start_x_m": spec.start_m[0], "start_y_m": spec.start_m[1], "start_z_m": spec.start_m[2],
-                           "outcome": outcome, "reason": reason, **dict.fromkeys(METRIC_FIELDS),
-                           "steps": None, "wall_s": wall_s, "log_dir": spec.log_dir}
-    row["success"] = False
-    row["collided"] = False
-    return row
-
-
-@dataclass
-class _WorkerState:
-    """What a worker keeps between its trials: the bundles it has loaded (by path), its SITL fork server."""
-
-    bundles: dict[str, Any] = field(default_factory=dict)
-    fork_server: Any = None
-    fork_server_error: str | None = None
-    """Why the fork server could not start (the worker then starts fresh SITL processes)."""
-
-    def bundle(self, path: str) -> Any:
-        from policy.bundle import ActorBundle
-
-        if path not in self.bundles:
-            self.bundles[path] = ActorBundle.load(path)
-        return self.bundles[path]
-
-    def sitl_launcher(self, spec: TrialSpec) -> tuple[Callable[[list[str]], Any], str]:
-        """What makes the trial's SITL from its arguments, and how it is launched: 'forked' from the warm
-        server or 'process'."""
-        from sim.sitl import SitlProcess
-
-        if spec.fork_sitl and self.fork_server_error is None:
-            from lab.sitl_fork import ForkedSitl, ForkServerError, SitlForkServer
-
-            if self.fork_server is None or not self.fork_server.alive:
-                try:
-                    self.fork_server = SitlForkServer(spec.mission_path, startup_timeout_s=spec.startup_timeout_s)
-                except ForkServerError as exc:
-                    self.fork_server_error = str(exc)
-            if self.fork_server is not None and self.fork_server_error is None:
-                return partial(ForkedSitl, self.fork_server, startup_timeout_s=spec.startup_timeout_s), "forked"
-        # Not a session of its own (unlike `snakefly fly`): the SITL stays in the worker's process group,
-        # so the parent's kill of a hung worker takes its SITL with it.
-        return partial(SitlProcess, startup_timeout_s=spec.startup_timeout_s), "process"
-
-    def drop_fork_server(self) -> None:
-        """Stop the fork server (after a trial cut short: its request and answer may be out of step)."""
-        if self.fork_server is not None:
-            self.fork_server.close()
-            self.fork_server = None
-
-    def close(self) -> None:
-        """Release what the worker holds."""
-        self.drop_fork_server()
-
-
-def run_trial(spec: TrialSpec, state: _WorkerState | None = None) -> dict[str, Any]:
-    """Fly one trial (SITL child process + bridge in this process); the CSV row. Never raises (but Ctrl-C)."""
-    state = state if state is not None else _WorkerState()
-    t0 = time.monotonic()
-    log_dir = Path(spec.log_dir)
-    log_dir.mkdir(parents=True, exist_ok=True)
-    previous = signal.signal(signal.SIGALRM, _raise_timeout)
-    signal.setitimer(signal.ITIMER_REAL, spec.timeout_s)
-    try:
-        return _fly_trial(spec, state, log_dir, t0)
-    except TrialTimeout:
-        state.drop_fork_server()
-        return _empty_row(spec, "hung", f"no result within the trial's wall-clock limit of {spec.timeout_s:g} s",
-                          time.monotonic() - t0)
-    except Exception as exc:  # a failed trial is a result row, with the traceback in its log directory
-        state.drop_fork_server()
-        (log_dir / "error.txt").write_text(traceback.format_exc(), encoding="utf-8")
-        wall_s = time.monotonic() - t0
-        if wall_s >= spec.timeout_s:  # the timer fired inside code that turned it into its own error
-            return _empty_row(spec, "hung", f"no result within the trial's wall-clock limit of {spec.timeout_s:g} s "
-                                            f"(then {type(exc).__name__}: {exc})", wall_s)
-        return _empty_row(spec, "failed", f"{type(exc).__name__}: {exc}", wall_s)
-    finally:
-        signal.setitimer(signal.ITIMER_REAL, 0.0)
-        signal.signal(signal.SIGALRM, previous)
-
-
-def _disarm_timer() -> None:
-    """The trial's wall-clock timer off: the clean-up (stopping the SITL) must not be cut short."""
-    signal.setitimer(signal.ITIMER_REAL, 0.0)
-
-
-def _fly_trial(spec: TrialSpec, state: _WorkerState, log_dir: Path, t0: float) -> dict[str, Any]:
-    from dataclasses import replace
-
-    from bridge.cli import SUMMARY_NAME, flight_meta
-    from bridge.config import DEFAULT_SAFETY_CONFIG, FlightConfig
-    from bridge.depth_source import RenderedDepthSource
-    from bridge.mission_log import MissionLog
-    from bridge.runtime import PolicyRuntime, bundle_camera
-    from bridge.sequence import MissionFlight
-    from lab.local_flight import SITL_OUTPUT_NAME, LocalSitlConfig, LocalSitlFlight
-    from lab.truth import truth_segment
-    from sim.world.geometry import Scene
-    from sim.world.metrics import compute_metrics
-
-    mission = load_mission(spec.mission_path)
-    if spec.time_limit_s is not None:
-        mission = mission.model_copy(update={"trials": mission.trials.model_copy(
-            update={"time_limit_s": spec.time_limit_s})})
-    bundle = state.bundle(spec.bundle_path)
-    runtime = PolicyRuntime(bundle, mission, bundle_camera(bundle))
-    depth = RenderedDepthSource(mission, runtime.camera)
-    mission_log = MissionLog(log_dir)
-    try:
-        launcher, launch = state.sitl_launcher(spec)
-        local = LocalSitlFlight(LocalSitlConfig(mission=spec.mission_path, log_dir=log_dir, speed=math.inf,
-                                                lockstep=True, lockstep_timeout_s=spec.lockstep_timeout_s,
-                                                seed=spec.seed),
-                                launcher=launcher, stop_timeout_s=SITL_STOP_TIMEOUT_S,
-                                output_path=log_dir / SITL_OUTPUT_NAME, start_failure_is_user_error=False)
-        safety = replace(DEFAULT_SAFETY_CONFIG,
-                         max_state_age_s=max(DEFAULT_SAFETY_CONFIG.max_state_age_s, spec.local_clock_limit_s),
-                         max_inference_s=max(DEFAULT_SAFETY_CONFIG.max_inference_s, spec.local_clock_limit_s))
-        flight = MissionFlight(local.connection, mission, runtime, depth, mission_log, safety=safety,
-                               flight=FlightConfig(route_timeout_s=spec.time_limit_s), start_m=spec.start_m)
-        meta = flight_meta(mission, runtime, flight, spec.bundle_path)
-        meta["trial"] = {"mission": spec.mission, "index": spec.index, "seed": spec.seed, "start_m": spec.start_m,
-                         "sitl_launch": launch, "sitl_args": list(local.sitl.args),
-                         "fork_server_error": state.fork_server_error}
-        mission_log.start_policy_log(meta, runtime.spec.depth_shape)
-        flown = local.fly(flight, stopping=_disarm_timer)
-    finally:
-        _disarm_timer()
-        mission_log.close()
-    result = flown.result
-    if result is None:
-        return _empty_row(spec, "failed", f"the vehicle never became ready: {flown.not_ready}", time.monotonic() - t0)
-    truth_path = flown.truth_log
-    trajectory = truth_segment(truth_path, result, mission.route)[0] if truth_path is not None else None
-    row = _empty_row(spec, result.outcome, result.reason, time.monotonic() - t0)
-    row["steps"] = result.steps
-    row["collided"] = result.collided
-    if trajectory is not None:
-        row.update(compute_metrics(trajectory, mission, Scene.from_mission(mission).distance).as_dict())
-    (log_dir / SUMMARY_NAME).write_text(json.dumps({**row, "bridge": result.as_dict()}, indent=2, default=str),
-                                        encoding="utf-8")
-    return row
-
-
-def _worker_main(conn: Connection) -> None:
-    """A worker: its own process group (so the parent can kill it with its SITL), trials until told to stop."""
-    os.setpgrp()  # also keeps the terminal's Ctrl-C away from it: stopping workers is the parent's job
-    # Import the flight stack before the first trial's wall-clock timer starts: an import is not a trial's
-    # time, and onnxruntime turns a timer signal during its import into an ImportError.
-    import bridge.cli  # noqa: F401
-    import sim.sitl  # noqa: F401
-    from lab import local_flight, truth  # noqa: F401
-
-    state = _WorkerState()
-    while True:
-        try:
-            spec = conn.recv()
-        except EOFError:
-            return
-        if spec is None:
-            state.close()
-            return
-        conn.send(("started", spec.index))
-        conn.send(("done", run_trial(spec, state)))
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -355,7 +141,7 @@ class _Pool:
 
     def _start(self) -> _Worker:
         parent, child = self._ctx.Pipe()
-        process = self._ctx.Process(target=_worker_main, args=(child,), daemon=True)
+        process = self._ctx.Process(target=worker_main, args=(child,), daemon=True)
         process.start()
         child.close()
         return _Worker(process, parent)
@@ -412,7 +198,7 @@ class _Pool:
             w.spec = None
             outcome, reason = ("failed", f"the worker process died (exit code {code})") if died else \
                 ("hung", f"no result within {spec.timeout_s:g} s + {self.kill_grace_s:g} s: worker and SITL killed")
-            row = _empty_row(spec, outcome, reason, elapsed)
+            row = empty_row(spec, outcome, reason, elapsed)
             return row
         return None
 
@@ -429,7 +215,8 @@ class _Pool:
                 self._kill(w)
 
 
-def _metrics_of(row: Mapping[str, Any]) -> FlightMetrics:
+def row_metrics(row: Mapping[str, Any]) -> FlightMetrics:
+    """A trial row's metrics; a missing value (a hung or failed trial's) is NaN."""
     def num(name: str) -> float:
         value = row.get(name)
         return math.nan if value is None else float(value)
@@ -446,7 +233,7 @@ def summarize_rows(rows: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
     """
     if not rows:
         raise ValueError("summarize_rows needs at least one trial row")
-    s = summarize([_metrics_of(r) for r in rows])
+    s = summarize([row_metrics(r) for r in rows])
     report: dict[str, Any] = {"trials": s.n_trials, "success_rate": s.success.rate,
                               "success_ci95_low": s.success.ci_low, "success_ci95_high": s.success.ci_high,
                               "collision_rate": s.collision.rate}
@@ -455,13 +242,19 @@ def summarize_rows(rows: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
         report[name] = None if math.isnan(m.mean) else m.mean
         report[f"{name}_n"] = m.n
     report["mean_return"] = None
-    outcomes: dict[str, int] = {}
-    for r in rows:
-        outcomes[str(r["outcome"])] = outcomes.get(str(r["outcome"]), 0) + 1
-    report["outcomes"] = dict(sorted(outcomes.items()))
+    outcomes = outcome_counts(rows)
+    report["outcomes"] = outcomes
     report["hung"] = outcomes.get("hung", 0)
     report["failed"] = outcomes.get("failed", 0)
     return report
+
+
+def outcome_counts(rows: Sequence[Mapping[str, Any]]) -> dict[str, int]:
+    """How many trials ended with each outcome, by outcome name (sorted)."""
+    outcomes: dict[str, int] = {}
+    for r in rows:
+        outcomes[str(r["outcome"])] = outcomes.get(str(r["outcome"]), 0) + 1
+    return dict(sorted(outcomes.items()))
 
 
 @dataclass
@@ -531,8 +324,7 @@ def evaluate_full(policy: str | Path, missions: Sequence[str], trials: int | Non
 
     if trials is not None and (isinstance(trials, bool) or not isinstance(trials, int) or trials < 1):
         raise UserInputError(f"--trials {trials!r}: give a whole number of trials >= 1")
-    usable = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
-    workers = usable if workers is None else workers
+    workers = usable_cores() if workers is None else workers
     if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
         raise UserInputError(f"--workers {workers!r}: give a whole number of worker processes >= 1")
     if time_limit_s is not None and not (time_limit_s > 0 and math.isfinite(time_limit_s)):
@@ -548,7 +340,7 @@ def evaluate_full(policy: str | Path, missions: Sequence[str], trials: int | Non
     specs = trial_specs(named, trials, seed, bundle_path, out, config, time_limit_s)
     t0 = time.monotonic()
     pool = _Pool(min(workers, len(specs)), config.kill_grace_s)
-    with _progress(progress, len(specs)) as advance:
+    with progress_bar(progress, len(specs)) as advance:
         rows = pool.run(specs, advance)
     per_mission = {name: summarize_rows([r for r in rows if r["mission"] == name]) for name in named}
     evaluation = FullEvaluation(rows, per_mission, summarize_rows(rows), out, time.monotonic() - t0,
@@ -569,15 +361,16 @@ def evaluate_full(policy: str | Path, missions: Sequence[str], trials: int | Non
 
 
 @contextlib.contextmanager
-def _progress(enabled: bool, total: int) -> Any:
-    """A rich progress bar on stderr; yields the callback that advances it by one finished trial."""
+def progress_bar(enabled: bool, total: int, label: str = "") -> Any:
+    """A rich progress bar of trials on stderr ("LABEL trials"); yields the callback that advances it by one."""
     if not enabled:
         yield lambda row: None
         return
     from rich.console import Console
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-    with Progress(TextColumn("trials"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+    title = f"{label} trials" if label else "trials"
+    with Progress(TextColumn(title), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
                   TextColumn("{task.description}"), console=Console(stderr=True)) as bar:
         task = bar.add_task("", total=total)
 

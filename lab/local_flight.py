@@ -23,7 +23,8 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
-from bridge.sequence import FlightResult, MissionFlight, PreflightError
+from bridge.flight_result import FlightResult
+from bridge.sequence import MissionFlight, PreflightError
 from lab.truth import truth_log_from_output
 from sim.errors import UserInputError
 from sim.mavlink.signing import SigningSetup

@@ -99,7 +99,7 @@ def segment_trajectory(t_s: NDArray[np.float64], position_ned_m: NDArray[np.floa
 
 def log_trajectories(replay: LogReplay) -> tuple[Trajectory | None, NDArray[np.float64] | None, str]:
     """(route-following segment, whole flight in the mission frame, where they come from) of a replayed log."""
-    from bridge.sequence import FlightResult
+    from bridge.flight_result import FlightResult
     from lab.truth import truth_segment
 
     start, end = replay.route_start_vehicle_s, replay.route_end_vehicle_s

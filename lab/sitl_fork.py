@@ -8,7 +8,7 @@ evaluation worker) pays it once: it imports the SITL, builds and flies one throw
 fraction of a simulated second (so every kernel has run once), and then forks a child per trial.
 
 Each child is still a separate SITL process of its own, started from nothing the previous trial
-touched: `sim.sitl.main(args)` with the trial's arguments (mission, seed, lockstep, ports, truth log),
+touched: `sim.sitl_cli.main(args)` with the trial's arguments (mission, seed, lockstep, ports, truth log),
 its stdout and stderr on a pipe to the worker, stopped by SIGINT like `SitlProcess`. What the child
 inherits from the server is only modules and compiled code; every piece of simulation state is built
 by `main` from the arguments, as in a fresh process (tests/test_evaluate_full.py flies the same seed
@@ -223,13 +223,13 @@ def _warm_up(mission: str) -> None:
     """Build and fly one throw-away runner, so that the children find every module and kernel loaded."""
     import argparse
 
-    from sim import sitl
+    from sim import sitl, sitl_cli
 
     parser = argparse.ArgumentParser()
-    sitl.add_arguments(parser)
+    sitl_cli.add_arguments(parser)
     args = parser.parse_args(["--mission", mission, "--speed", "max", "--no-gcs", "--offboard-port", "0",
                               "--offboard-remote-port", "9", "--duration", repr(WARM_UP_SIM_S)])
-    runner = sitl.SitlRunner(sitl.config_from_args(args))
+    runner = sitl.SitlRunner(sitl_cli.config_from_args(args))
     try:
         runner.run()
     finally:
@@ -249,9 +249,9 @@ def _child(args: list[str], output_fd: int, server_sock: socket.socket) -> None:
         os.close(output_fd)
         sys.stdout = open(1, "w", encoding="utf-8", buffering=1, closefd=False)  # noqa: SIM115 -- lives until _exit
         sys.stderr = open(2, "w", encoding="utf-8", buffering=1, closefd=False)  # noqa: SIM115
-        from sim import sitl
+        from sim import sitl_cli
 
-        code = sitl.main(args)
+        code = sitl_cli.main(args)
     except KeyboardInterrupt:
         code = 130
     except BaseException:  # the child must end here, whatever happened: report it on its output

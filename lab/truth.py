@@ -12,7 +12,7 @@ from typing import Any
 
 import numpy as np
 
-from bridge.sequence import FlightResult
+from bridge.flight_result import FlightResult
 
 TRUTH_LOG_LINE = "truth log:"
 """How the SITL announces its truth log on its console ("  truth log: PATH")."""
@@ -32,11 +32,13 @@ def truth_segment(truth_path: Path, result: FlightResult, route: Any = None) -> 
 
     The segment runs from the actor's first step to the end of the route phase, extended to a
     collision recorded in the truth log. With the mission's `route`, it ends where the truth first
-    enters the goal ball (before any collision), as an env episode does: what the vehicle does after
-    arriving (braking, holding) is not route following.
+    enters the goal ball, if that is before any collision (`sim.world.trials.arrived_before_collision`,
+    the env's rule on a sampled path), as an env episode does: what the vehicle does after arriving
+    (braking, holding) is not route following.
     """
     from sim.world.frames import ned_to_mission
     from sim.world.metrics import Trajectory, arrival_time_s
+    from sim.world.trials import arrived_before_collision
     from sim.world.truth_log import read_truth_log
 
     truth = read_truth_log(truth_path)
@@ -59,7 +61,7 @@ def truth_segment(truth_path: Path, result: FlightResult, route: Any = None) -> 
         collision = min(max(collision, float(t[0])), float(t[-1]))
     trajectory = Trajectory.from_ned(t, p, collision)
     arrived_s = arrival_time_s(trajectory, route) if route is not None else None
-    if arrived_s is not None and (collision is None or arrived_s < collision):
+    if arrived_before_collision(arrived_s, collision):
         last = min(int(np.searchsorted(t, arrived_s, side="left")), len(t) - 1)  # the first sample inside
         until = np.arange(len(t)) <= last
         if np.count_nonzero(until) >= 2:

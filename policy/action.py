@@ -9,12 +9,12 @@ receives in the SITL and on a real PX4 exactly the setpoints it trained with.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from sim.validation import require_fields_positive
 from sim.world.frames import mission_to_ned, ned_to_mission, yaw_mission_to_ned
 from sim.world.route import RouteFrame
 
@@ -31,10 +31,7 @@ class ActionConfig:
     """Largest climb or sink rate the altitude hold commands."""
 
     def __post_init__(self) -> None:
-        for name in ("speed_limit_mps", "altitude_gain_per_s", "climb_rate_limit_mps"):
-            value = getattr(self, name)
-            if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
-                raise ValueError(f"ActionConfig.{name} = {value!r}: must be a positive finite number")
+        require_fields_positive(self, ("speed_limit_mps", "altitude_gain_per_s", "climb_rate_limit_mps"))
 
 
 @dataclass(frozen=True)

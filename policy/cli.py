@@ -22,7 +22,10 @@ from typing import Any
 from sim.errors import UserInputError, run_command_line
 
 PIPELINES = ("env", "full")
-_OPTION_ALIASES = {"train.steps": "--steps"}
+# Option names stay what users know: the stack size is --stack-k (the paper's k); camera and scene options are
+# prefixed, since their fields' names alone (width_px, door_probability) would not say what they set.
+_OPTION_ALIASES = {"train.steps": "--steps", "env.stack_size": "--stack-k"}
+_OPTION_PREFIXES = {"camera": "camera-", "scenes": "scene-"}
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -104,60 +107,71 @@ progress.csv, TensorBoard events (tb/), checkpoints (latest + best by evaluation
 at the end, the best actor as actor.snakefly.
 
 Settings come from, in increasing priority: the defaults, --variant (the paper model's reward switches),
---config FILE.yaml (sections train, rewards, ddpg, each a mapping of field: value) and the options below.
+--config FILE.yaml (sections train, env, camera, action, scenes, rewards, ddpg, each a mapping of
+field: value) and the options below.
 Ctrl-C or SIGTERM stops cleanly (checkpoint, export and curve are written); --resume continues.
 
   snakefly train --mission train --variant w_smooth --out runs/w_smooth --seed 1 --eval-missions ts1,ts2,ts3
 """
 
 _SECTION_TITLES = {
-    "train": "run and env (TrainConfig)",
-    "rewards": "rewards (RewardConfig; defaults shown are w_smooth's, --variant sets the switches first)",
-    "ddpg": "agent (DDPGConfig; seed, input sizes and scales follow --seed, the camera, the variant and the speed "
-            "limit)",
+    "train": "run (train: TrainConfig)",
+    "env": "env (env: EnvConfig)",
+    "camera": "depth camera (camera: CameraConfig; the network's input)",
+    "action": "action (action: ActionConfig)",
+    "scenes": "generated training scenes (scenes: TrainingScenes; with --mission generated)",
+    "rewards": "rewards (rewards: RewardConfig; defaults shown are w_smooth's, --variant sets the switches first)",
+    "ddpg": "agent (ddpg: DDPGConfig; seed, input sizes and scales follow --seed, --stack-k, the camera, the "
+            "variant and the speed limit)",
 }
 
 
 def option_name(key: str) -> str:
-    """The command-line option of a "section.field" key: --field-name (--steps for train.steps)."""
-    return _OPTION_ALIASES.get(key, "--" + key.partition(".")[2].replace("_", "-"))
+    """The command-line option of a "section.field" key: --field-name, prefixed for some sections (--camera-...)."""
+    section, _, name = key.partition(".")
+    return _OPTION_ALIASES.get(key, "--" + _OPTION_PREFIXES.get(section, "") + name.replace("_", "-"))
 
 
 def _add_train_arguments(parser: argparse.ArgumentParser) -> None:
     """Every settable field of the run's sections as an option; dest "section.field", absent unless given."""
-    from policy import train as tr
-    from policy.config import field_docs
+    from policy import run_config as rc
 
     parser.add_argument("--out", type=Path, required=True, metavar="RUN_DIR",
                         help="run directory to create (or to continue with --resume), e.g. runs/w_smooth")
     parser.add_argument("--config", type=Path, metavar="FILE.yaml",
-                        help="YAML file of settings: sections train, rewards, ddpg (options given here win)")
+                        help=f"YAML file of settings: sections {', '.join(rc.SECTIONS)} (options given here win)")
     parser.add_argument("--resume", action="store_true",
                         help="continue the run in --out from its latest checkpoint, with its config.json (only "
                              "--steps may change)")
     seen: set[str] = set()
-    for section, cls in tr.SECTIONS.items():
+    for section, spec in rc.SECTIONS.items():
         group = parser.add_argument_group(_SECTION_TITLES[section])
-        docs = field_docs(cls)
-        for f in tr.settable_fields(section):
-            key = f"{section}.{f.name}"
+        for field_name in spec.fields:
+            key = f"{section}.{field_name}"
             name = option_name(key)
             if name in seen:
                 raise RuntimeError(f"option {name} would be defined twice; rename a field or add an alias")
             seen.add(name)
-            default = f.default
-            shown = ",".join(default) if isinstance(default, tuple) else default
-            help_text = f"{docs.get(f.name, '')} (default: {shown if shown != '' else 'none'})".replace("%", "%%")
+            default = getattr(spec.defaults, field_name)
+            shown = ",".join(str(v) for v in default) if isinstance(default, tuple) else default
+            help_text = (f"{rc.field_help(section, field_name)} (default: {shown if shown != '' else 'none'})"
+                         .replace("%", "%%"))
             if isinstance(default, bool):
                 group.add_argument(name, dest=key, action=argparse.BooleanOptionalAction, default=argparse.SUPPRESS,
                                    help=help_text)
             else:
-                metavar = "A,B,..." if isinstance(default, tuple) else type(default).__name__.upper()
+                if not isinstance(default, tuple):
+                    metavar = type(default).__name__.upper()
+                elif default and not isinstance(default[0], str):  # a fixed number of numbers: X,Y,Z
+                    metavar = ",".join("XYZW"[:len(default)])
+                else:
+                    metavar = "A,B,..."
                 group.add_argument(name, dest=key, default=argparse.SUPPRESS, metavar=metavar, help=help_text)
 
 
 def _cmd_train(args: argparse.Namespace) -> int:
     """`snakefly train`."""
+    from policy import run_config as rc
     from policy import train as tr
 
     given = {key: value for key, value in vars(args).items() if "." in key}
@@ -165,14 +179,14 @@ def _cmd_train(args: argparse.Namespace) -> int:
     if args.config is not None:
         if args.resume:
             raise UserInputError(f"--config {args.config}: a resumed run keeps its own config.json; drop --config")
-        overrides.update(tr.read_config_file(args.config))
+        overrides.update(rc.read_config_file(args.config))
     for key, value in given.items():
         section, _, name = key.partition(".")
-        overrides[key] = tr.coerce_value(section, name, value, f"option {option_name(key)}")
+        overrides[key] = rc.coerce_value(section, name, value, f"option {option_name(key)}")
     if args.resume:
-        run = tr.resume_config(args.out, overrides)
+        run = rc.resume_config(args.out, overrides)
     else:
-        run = tr.RunConfig.build(overrides, source="train settings")
+        run = rc.RunConfig.build(overrides, source="train settings")
     result = tr.train(args.out, run, resume=args.resume, command=list(sys.argv))
     return 0 if not result.stopped_early else 130
 

@@ -9,18 +9,19 @@ dm_control style, the env only orchestrates; each concern lives elsewhere:
     observation  policy.observation         depth stack, route-frame velocity and target, the spaces
     task         policy.rewards             the paper's reward terms (policy.config.RewardConfig)
 
-One step: action -> `action_to_setpoint` at the ESTIMATED position -> SET_POSITION_TARGET_LOCAL_NED
-(velocity + yaw) -> the autopilot runs 1 / policy_rate_hz seconds in lockstep (stopping at a crash) ->
-depth rendered at the true pose -> observation (velocity and target from the estimate) -> reward terms from
-the TRUE trajectory. Each episode starts airborne, hovering at the jittered route start in OFFBOARD
-(`Autopilot.reset_airborne`): no take-off per episode.
+One step: action -> `action_to_setpoint` at the ESTIMATED position -> a trajectory setpoint (velocity + yaw,
+what the SITL decodes a SET_POSITION_TARGET_LOCAL_NED into) -> the autopilot runs 1 / policy_rate_hz seconds
+in lockstep (stopping at a crash) -> depth rendered at the true pose -> observation (velocity and target from
+the estimate) -> reward terms from the TRUE trajectory. Each episode starts airborne, hovering at the jittered
+route start in OFFBOARD (`Autopilot.reset_airborne`): no take-off per episode.
 
 Generated scenes (`EnvConfig.scene_generator`, or `mission="generated"`): every `reset()` draws a new
 mission from `sim.world.scenegen.generate_mission(self.np_random, ...)` and rebuilds what depends on it (route
 frame, Scene, renderer, Autopilot); the observation space is fixed by the generator's largest container.
 
 Ends: terminated on a collision (`Autopilot.crashed`: obstacle, wall, floor) or on arrival (true position
-within the route's goal_radius_m of the goal; a crash in the same step wins); truncated at the time limit,
+within the route's goal_radius_m of the goal; a crash in the same step wins: `sim.world.trials.step_outcome`,
+the rule the full pipeline judges by too); truncated at the time limit,
 on leaving the container, or when the geofence switched the vehicle out of OFFBOARD (GF_ACTION hold).
 
 Reward vectors: R_towards uses the horizontal (route-plane) way to the goal v_d and the horizontal true
@@ -53,8 +54,8 @@ from policy.observation import (
     velocity_observation,
 )
 from policy.rewards import step_reward
+from sim.autopilot.controller import TrajectorySetpoint
 from sim.autopilot.stack import Autopilot, NavState
-from sim.mavlink.px4 import VELOCITY_YAW_TYPE_MASK
 from sim.vehicle.sensors import SensorNoise
 from sim.world.frames import mission_to_ned, yaw_mission_to_ned
 from sim.world.geometry import Scene
@@ -62,8 +63,13 @@ from sim.world.mission import Mission, load_mission
 from sim.world.render import CameraConfig, DepthRenderer
 from sim.world.route import RouteFrame
 from sim.world.scenegen import GENERATED_MISSION_NAME, SceneGenConfig, generate_mission
+from sim.world.trials import ARRIVED, draw_start, step_outcome
 
-_ZERO3 = (0.0, 0.0, 0.0)
+TRAINING_CAMERA = CameraConfig(width_px=32, height_px=12, hfov_deg=120.0)
+"""The env's (and so a training run's) depth camera. 120 deg: at 90 deg the actors collided with obstacles
+beside or behind the vehicle, which had left the view; at 120 deg a passed obstacle stays in view to 60 deg
+off axis. 32x12 px: the scenes are flown at one altitude, so rows matter less than columns, and the update's
+cost follows the pixels the LSTM reads (policy.ddpg.DDPGConfig's measurements)."""
 
 
 @dataclass(frozen=True)
@@ -81,8 +87,8 @@ class EnvConfig:
     """k, the number of depth frames stacked in the observation (the paper's depth history)."""
     stack_stride: int = 1
     """Policy steps between the stacked frames (policy.observation.DepthStack); 1: consecutive frames."""
-    camera: CameraConfig = field(default_factory=lambda: CameraConfig(width_px=32, height_px=12, hfov_deg=120.0))
-    """The depth camera: 32x12, 120 deg hfov, 20 m range by default (policy.train.TrainConfig says why)."""
+    camera: CameraConfig = TRAINING_CAMERA
+    """The depth camera: TRAINING_CAMERA (32x12, 120 deg hfov, 20 m range) by default."""
     rewards: RewardConfig = field(default_factory=RewardConfig)
     """Reward constants and the paper's ablation switches (smoothness, depth mode, target encoding)."""
     sensor_noise: bool = True
@@ -236,6 +242,8 @@ class NavEnv(gym.Env[dict[str, NDArray[Any]], NDArray[np.float32]]):
             -> tuple[dict[str, NDArray[Any]], dict[str, Any]]:
         """Hover at the jittered route start (or options["start_m"]), yaw along the route, in OFFBOARD.
 
+        The start is `sim.world.trials.draw_start` from `np_random`, so reset(seed=s) starts where
+        `sim.world.trials.trial_start(mission, s)` says (and the full pipeline's trial seeded s).
         With a scene generator, a new mission is drawn from `np_random` first (`self.mission` is it).
         """
         super().reset(seed=seed)
@@ -251,7 +259,7 @@ class NavEnv(gym.Env[dict[str, NDArray[Any]], NDArray[np.float32]]):
                 raise ValueError(f"NavEnv.reset: options['start_m'] = {options['start_m']!r}: give three finite "
                                  f"numbers (mission x, y, z, metres)")
         else:
-            start_m = self.route.start_m + self.np_random.uniform(-self.start_jitter_m, self.start_jitter_m)
+            start_m = draw_start(self.route.start_m, self.start_jitter_m, self.np_random)
         sensor_seed = int(self.np_random.integers(0, 2**63 - 1))
         self.autopilot.reset_airborne(mission_to_ned(start_m), self._yaw_ned_rad, sensor_seed)
         self._t0_s = self.autopilot.time_s
@@ -273,8 +281,9 @@ class NavEnv(gym.Env[dict[str, NDArray[Any]], NDArray[np.float32]]):
         ap = self.autopilot
         est = ap.estimator
         setpoint = action_to_setpoint(action, est.pos, self.route, self.config.action)
-        if not ap.set_position_target_local_ned(VELOCITY_YAW_TYPE_MASK, _ZERO3, setpoint.velocity_ned_mps, _ZERO3,
-                                                setpoint.yaw_ned_rad, 0.0):
+        vn, ve, vd = (float(v) for v in setpoint.velocity_ned_mps)
+        if not ap.set_trajectory_setpoint(TrajectorySetpoint(velocity_ned_mps=(vn, ve, vd),
+                                                             yaw_rad=float(setpoint.yaw_ned_rad))):
             raise RuntimeError(f"NavEnv.step: the autopilot refused the setpoint {setpoint}: "
                                f"{ap.pop_status_texts()}")
         for _ in range(self._substeps):
@@ -286,8 +295,8 @@ class NavEnv(gym.Env[dict[str, NDArray[Any]], NDArray[np.float32]]):
         p_next = self._true_position_m()
         v_next = self._true_velocity_m()
         collided = ap.crashed
-        arrived = not collided and float(np.linalg.norm(p_next - self._goal_m)) <= self.mission.route.goal_radius_m
-        outcome = "collided" if collided else ("arrived" if arrived else "flying")
+        outcome = step_outcome(p_next, self._goal_m, self.mission.route.goal_radius_m, collided)
+        arrived = outcome == ARRIVED
         d_obs_m = self.scene.distance(p_next)
         to_goal_route = self.route.mission_to_route(self._goal_m - p_next)[:2]
         velocity_route = self.route.mission_to_route(v_next)[:2]

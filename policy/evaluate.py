@@ -35,6 +35,7 @@ from sim.world.metrics import FlightMetrics, MetricsSummary, Trajectory, compute
 from sim.world.mission import Mission, load_mission
 from sim.world.render import CameraConfig
 from sim.world.scenegen import GENERATED_MISSION_NAME
+from sim.world.trials import trial_seed
 
 
 class Policy(Protocol):
@@ -161,7 +162,7 @@ def evaluate(policy: Policy, mission: str | Mission, trials: int, seed: int = 0,
         else:
             raise ValueError("evaluate: give env or env_config for a policy that is not an ActorBundle")
     label = mission if isinstance(mission, str) else mission.name
-    return [run_trial(policy, env, seed + i, label, stall_window_s) for i in range(trials)]
+    return [run_trial(policy, env, trial_seed(seed, i), label, stall_window_s) for i in range(trials)]
 
 
 def _clean(value: float) -> float | None:

@@ -1,13 +1,13 @@
 """`snakefly train`: the LSTM-DDPG training loop, CleanRL style, readable top to bottom.
 
     run = RunConfig.build({"train.variant": "w_smooth", "train.steps": 300_000})
-    train(Path("runs/w_smooth"), run)                  # or resume_run(Path("runs/w_smooth"))
+    train(Path("runs/w_smooth"), run)                  # continue it later:
+    train(Path("runs/w_smooth"), resume_config(Path("runs/w_smooth"), {"train.steps": 400_000}), resume=True)
 
-Hyperparameters are three frozen dataclasses, each a section of the run: `TrainConfig` (this module:
-the run, its evaluation cadence and the env it trains in), `policy.config.RewardConfig` (the paper's
-reward constants and ablation switches, started from a `PAPER_VARIANTS` entry) and
-`policy.ddpg.DDPGConfig` (the agent). A config file and the command line override fields by
-"section.field" key; `RunConfig.build` checks every key and value.
+The settings are `policy.run_config.RunConfig`: one section per concern, each the frozen dataclass that
+owns it (train: the run; env, camera, action, rewards: the env; scenes: the generated training scenes;
+ddpg: the agent). A config file and the command line override fields by "section.field" key;
+`RunConfig.build` checks every key and value.
 
 The run directory:
 
@@ -45,279 +45,30 @@ import threading
 import time
 from collections import deque
 from collections.abc import Mapping, Sequence
-from dataclasses import asdict, dataclass, field, fields, replace
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-import yaml
 
-from policy.action import ActionConfig
-from policy.config import PAPER_VARIANTS, RewardConfig
-from policy.ddpg import DDPGAgent, DDPGConfig
-from policy.env import EnvConfig, NavEnv
+from policy.ddpg import DDPGAgent
+from policy.env import NavEnv
 from policy.evaluate import evaluate, summarize_trials
 from policy.export import deployment_spec, export_actor
 from policy.replay import ReplayBuffer
+from policy.run_config import (
+    GENERATED_MISSION,
+    RUN_CONFIG_FILE,
+    RUN_FORMAT,
+    RUN_FORMAT_VERSION,
+    RunConfig,
+    TrainConfig,
+    load_run_config,
+)
 from sim.errors import UserInputError
 from sim.machine import describe_machine
 from sim.version import snakefly_version
 from sim.world.mission import load_mission
-from sim.world.render import CameraConfig
-from sim.world.scenegen import SceneGenConfig
-
-GENERATED_MISSION = "generated"
-
-RUN_FORMAT = "snakefly-train-run"
-RUN_FORMAT_VERSION = 1
-
-
-@dataclass(frozen=True)
-class TrainConfig:
-    """The run: what to train on, for how long, how it is evaluated and logged, and the env's settings."""
-
-    mission: str = "train"
-    """Training mission: a bundled name (train, ts1, ts2, ts3), a mission YAML path, or "generated" (a new
-    procedurally generated scene every episode, for generalisation)."""
-    variant: str = "w_smooth"
-    """Paper model whose reward switches start the rewards section: w_smooth, wo_smooth, shallow_vec, ..."""
-    steps: int = 300_000
-    """Env steps to train for in total (counted across resumes; raise it with --resume to train longer)."""
-    wall_time_budget_s: float = 7200.0
-    """Training also ends (normally: checkpoint, export) once its wall clock, across resumes, reaches this; 0: none."""
-    seed: int = 1
-    """Seed of everything: network init and noise (DDPGConfig.seed), the env's episodes, the replay sampling."""
-    eval_every_steps: int = 10_000
-    """Env steps between evaluations (a multiple of log_every_steps)."""
-    eval_episodes: int = 10
-    """Seeded episodes without noise per mission at each evaluation."""
-    eval_stall_s: float = 20.0
-    """An evaluation episode ends as "stalled" (a failure) once the vehicle moved under 0.5 m in this many
-    seconds, instead of hovering to the mission's time limit; 0: off (fly every episode to its end)."""
-    eval_missions: tuple[str, ...] = ()
-    """Missions evaluated besides the training mission (comma-separated on the command line, e.g. ts1,ts2,ts3;
-    "generated": held-out generated scenes, episode i's scene drawn from seed eval_seed + i)."""
-    select_missions: tuple[str, ...] = ()
-    """Evaluation missions whose mean success (then CAC) picks the best checkpoint (e.g. generated, so that the
-    test scenes stay unseen); empty: all evaluated missions."""
-    init_from: str = ""
-    """Checkpoint (.pt) whose networks start this run, to fine-tune them (fresh optimizers, counters and
-    replay buffer; the network settings must match); empty: random initialisation."""
-    eval_seed: int = 10_000
-    """Evaluation episode i uses env seed eval_seed + i (the same episodes at every evaluation)."""
-    checkpoint_every_steps: int = 5_000
-    """Env steps between latest checkpoints (a multiple of log_every_steps)."""
-    log_every_steps: int = 1_000
-    """Env steps between rows of progress.csv (and TensorBoard scalars, and log lines)."""
-    recent_episodes: int = 20
-    """Training episodes in the moving window of the return and success shown and logged."""
-    policy_rate_hz: float = 10.0
-    """Env: actions per simulated second."""
-    speed_limit_mps: float = 2.0
-    """Env: horizontal speed of a full-scale action (the networks divide the velocity by it too)."""
-    camera_width_px: int = 32
-    """Env: depth camera width, pixels (the network's input width)."""
-    camera_height_px: int = 12
-    """Env: depth camera height, pixels (the network's input height; the scenes are flown at one altitude)."""
-    stack_stride: int = 1
-    """Env: policy steps between the k stacked depth frames (3: the stack reaches 0.9 s back at 10 Hz)."""
-    camera_hfov_deg: float = 120.0
-    """Env: depth camera horizontal field of view, degrees (wide, so an obstacle stays in view while passed)."""
-    scene_door_probability: float = SceneGenConfig().shape_probabilities[-1]
-    """Generated training scenes: chance that an obstacle drawn is a door (the other shapes share the rest in
-    their default proportions; one door per scene at most); held-out generated evaluation scenes keep 0.10."""
-    scene_screened_door_probability: float = 0.0
-    """Generated training scenes: chance that a scene starts with a door screened by a blocking solid just
-    before it (the vehicle may have to cross behind the screen to the opening); evaluation scenes: never."""
-    sensor_noise: bool = True
-    """Env: sensor noise (and so estimation error) on, as the SITL flies."""
-
-    def __post_init__(self) -> None:
-        for name in ("steps", "eval_every_steps", "eval_episodes", "checkpoint_every_steps", "log_every_steps",
-                     "recent_episodes", "camera_width_px", "camera_height_px", "stack_stride"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-                raise ValueError(f"TrainConfig.{name} = {value!r}: must be a whole number >= 1")
-        for name in ("seed", "eval_seed"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < 0:
-                raise ValueError(f"TrainConfig.{name} = {value!r}: must be a whole number >= 0")
-        if not (isinstance(self.wall_time_budget_s, int | float) and not isinstance(self.wall_time_budget_s, bool)
-                and math.isfinite(self.wall_time_budget_s) and self.wall_time_budget_s >= 0):
-            raise ValueError(f"TrainConfig.wall_time_budget_s = {self.wall_time_budget_s!r}: must be a finite number "
-                             f"of seconds >= 0 (0: no budget)")
-        for name in ("policy_rate_hz", "speed_limit_mps", "camera_hfov_deg"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int | float) or not (math.isfinite(value)
-                                                                                    and value > 0):
-                raise ValueError(f"TrainConfig.{name} = {value!r}: must be a finite number > 0")
-        if isinstance(self.eval_stall_s, bool) or not isinstance(self.eval_stall_s, int | float) \
-                or not (math.isfinite(self.eval_stall_s) and self.eval_stall_s >= 0):
-            raise ValueError(f"TrainConfig.eval_stall_s = {self.eval_stall_s!r}: must be a number of seconds >= 0 "
-                             f"(0: off)")
-        p = self.scene_door_probability
-        if isinstance(p, bool) or not isinstance(p, int | float) or not (0.0 <= p < 1.0):
-            raise ValueError(f"TrainConfig.scene_door_probability = {p!r}: must be a probability in [0, 1)")
-        p = self.scene_screened_door_probability
-        if isinstance(p, bool) or not isinstance(p, int | float) or not (0.0 <= p <= 1.0):
-            raise ValueError(f"TrainConfig.scene_screened_door_probability = {p!r}: must be a probability in [0, 1]")
-        if self.variant not in PAPER_VARIANTS:
-            raise ValueError(f"TrainConfig.variant = {self.variant!r}: use one of {', '.join(PAPER_VARIANTS)}")
-        for name in ("eval_every_steps", "checkpoint_every_steps"):
-            if getattr(self, name) % self.log_every_steps:
-                raise ValueError(f"TrainConfig.{name} = {getattr(self, name)} must be a multiple of "
-                                 f"log_every_steps = {self.log_every_steps}")
-        if not all(isinstance(m, str) and m for m in self.eval_missions):
-            raise ValueError(f"TrainConfig.eval_missions = {self.eval_missions!r}: give mission names or paths")
-        unknown = [m for m in self.select_missions if m not in self.eval_missions]
-        if unknown:
-            raise ValueError(f"TrainConfig.select_missions = {self.select_missions!r}: {', '.join(unknown)} not in "
-                             f"eval_missions {self.eval_missions!r}; select on evaluated missions")
-        if self.mission == GENERATED_MISSION and not self.eval_missions:
-            raise ValueError("TrainConfig.mission = 'generated' needs eval_missions (e.g. --eval-missions "
-                             "train,ts1,ts2,ts3): the best actor is chosen on them")
-
-
-SECTIONS: dict[str, type] = {"train": TrainConfig, "rewards": RewardConfig, "ddpg": DDPGConfig}
-"""The run's config sections, by the name used in config files and in "section.field" keys."""
-
-DERIVED_DDPG_FIELDS: tuple[str, ...] = ("seed", "depth_height_px", "depth_width_px", "velocity_dim", "target_dim",
-                                        "target_scale", "velocity_scale_mps")
-"""DDPGConfig fields set from the other sections (seed, camera, variant, speed limit), never given directly."""
-
-
-def settable_fields(section: str) -> list[Any]:
-    """The dataclass fields of a section that a config file or an option may set."""
-    skip = DERIVED_DDPG_FIELDS if section == "ddpg" else ()
-    return [f for f in fields(SECTIONS[section]) if f.name not in skip]
-
-
-def coerce_value(section: str, name: str, value: Any, source: str) -> Any:
-    """A config value converted to the field's type (judged by its default), or UserInputError naming it."""
-    cls = SECTIONS[section]
-    default = cls.__dataclass_fields__[name].default
-    key = f"{section}.{name}"
-    try:
-        if isinstance(default, bool):
-            if isinstance(value, str) and value.lower() in ("true", "false", "yes", "no", "1", "0", "on", "off"):
-                return value.lower() in ("true", "yes", "1", "on")
-            if not isinstance(value, bool):
-                raise ValueError("expected true or false")
-            return value
-        if isinstance(default, int):
-            if isinstance(value, bool) or (isinstance(value, float) and not value.is_integer()):
-                raise ValueError("expected a whole number")
-            return int(value)
-        if isinstance(default, float):
-            if isinstance(value, bool):
-                raise ValueError("expected a number")
-            return float(value)
-        if isinstance(default, tuple):
-            items = value.split(",") if isinstance(value, str) else value
-            if not isinstance(items, list | tuple):
-                raise ValueError("expected a list (or comma-separated names)")
-            return tuple(str(v).strip() for v in items if str(v).strip())
-        if not isinstance(value, str):
-            raise ValueError("expected a name")
-        return value
-    except (TypeError, ValueError) as exc:
-        raise UserInputError(f"{source}: {key} = {value!r}: {exc}") from None
-
-
-def read_config_file(path: Path) -> dict[str, Any]:
-    """A YAML config file as "section.field" overrides: sections train, rewards, ddpg, each a mapping."""
-    source = str(path)
-    try:
-        data = yaml.safe_load(path.read_text(encoding="utf-8"))
-    except OSError as exc:
-        raise UserInputError(f"config file {source}: cannot read it ({exc.strerror or exc})") from None
-    except yaml.YAMLError as exc:
-        raise UserInputError(f"config file {source}: not valid YAML ({exc})") from None
-    if data is None:
-        return {}
-    if not isinstance(data, dict):
-        raise UserInputError(f"config file {source}: must hold a mapping with sections {', '.join(SECTIONS)}, got "
-                             f"{type(data).__name__}")
-    overrides: dict[str, Any] = {}
-    for section, values in data.items():
-        if section not in SECTIONS:
-            raise UserInputError(f"config file {source}: unknown section {section!r}; use {', '.join(SECTIONS)}")
-        if not isinstance(values, dict):
-            raise UserInputError(f"config file {source}: section {section!r} must be a mapping of field: value")
-        names = {f.name for f in settable_fields(section)}
-        for name, value in values.items():
-            if name not in names:
-                derived = " (derived from the other sections)" if name in DERIVED_DDPG_FIELDS else ""
-                raise UserInputError(f"config file {source}: unknown field {section}.{name}{derived}; fields of "
-                                     f"{section}: {', '.join(sorted(names))}")
-            overrides[f"{section}.{name}"] = coerce_value(section, name, value, f"config file {source}")
-    return overrides
-
-
-@dataclass(frozen=True)
-class RunConfig:
-    """The three sections of one run; `env_config` and `deployment` follow from them."""
-
-    train: TrainConfig
-    rewards: RewardConfig
-    ddpg: DDPGConfig
-
-    @classmethod
-    def build(cls, overrides: Mapping[str, Any], source: str = "options") -> RunConfig:
-        """Defaults, then the variant's rewards, then the "section.field" overrides; UserInputError if bad."""
-        by_section: dict[str, dict[str, Any]] = {s: {} for s in SECTIONS}
-        for key, value in overrides.items():
-            section, _, name = key.partition(".")
-            if section not in SECTIONS or name not in {f.name for f in settable_fields(section)}:
-                raise UserInputError(f"{source}: unknown setting {key!r}")
-            by_section[section][name] = value
-        try:
-            train = TrainConfig(**by_section["train"])
-            rewards = replace(PAPER_VARIANTS[train.variant], **by_section["rewards"])
-            ddpg = DDPGConfig.for_rewards(rewards, seed=train.seed, depth_height_px=train.camera_height_px,
-                                          depth_width_px=train.camera_width_px,
-                                          velocity_scale_mps=train.speed_limit_mps, **by_section["ddpg"])
-        except ValueError as exc:
-            raise UserInputError(f"{source}: {exc}") from None
-        return cls(train, rewards, ddpg)
-
-    @classmethod
-    def from_dict(cls, sections: Mapping[str, Mapping[str, Any]], source: str) -> RunConfig:
-        """The inverse of `as_dict` (config.json's "sections")."""
-        try:
-            train = dict(sections["train"])
-            train["eval_missions"] = tuple(train.get("eval_missions", ()))
-            return cls(TrainConfig(**train), RewardConfig(**sections["rewards"]), DDPGConfig(**sections["ddpg"]))
-        except (KeyError, TypeError, ValueError) as exc:
-            raise UserInputError(f"{source}: the run's config does not load ({exc}); it was written by another "
-                                 f"snakefly version or edited") from None
-
-    def as_dict(self) -> dict[str, dict[str, Any]]:
-        """The sections as plain dicts."""
-        return {"train": asdict(self.train), "rewards": asdict(self.rewards), "ddpg": asdict(self.ddpg)}
-
-    def env_config(self, mission: str | None = None) -> EnvConfig:
-        """The env of this run (on its training mission, or on another for evaluation)."""
-        t = self.train
-        generator = None
-        if mission is None and t.mission == GENERATED_MISSION:  # the training scenes; evaluation's keep the defaults
-            generator = replace(scene_generator_with_doors(t.scene_door_probability),
-                                screened_door_probability=t.scene_screened_door_probability)
-        return EnvConfig(mission=mission if mission is not None else t.mission, policy_rate_hz=t.policy_rate_hz,
-                         action=ActionConfig(speed_limit_mps=t.speed_limit_mps), stack_size=self.ddpg.stack_k,
-                         stack_stride=t.stack_stride,
-                         camera=CameraConfig(width_px=t.camera_width_px, height_px=t.camera_height_px,
-                                             hfov_deg=t.camera_hfov_deg),
-                         rewards=self.rewards, sensor_noise=t.sensor_noise, scene_generator=generator)
-
-
-def scene_generator_with_doors(door_probability: float) -> SceneGenConfig:
-    """The default scene generator with another door probability; the other shapes keep their proportions."""
-    base = SceneGenConfig()
-    others = base.shape_probabilities[:-1]
-    scale = (1.0 - door_probability) / sum(others)
-    return replace(base, shape_probabilities=(*(p * scale for p in others), door_probability))
-
 
 # ---- the run directory ------------------------------------------------------------------------------
 
@@ -330,7 +81,7 @@ class RunPaths:
 
     @property
     def config(self) -> Path:
-        return self.root / "config.json"
+        return self.root / RUN_CONFIG_FILE
 
     @property
     def progress(self) -> Path:
@@ -375,25 +126,6 @@ def _json_default(value: Any) -> Any:
     if isinstance(value, tuple):
         return list(value)
     raise TypeError(f"not JSON-serialisable: {type(value).__name__}")
-
-
-def load_run_config(run_dir: Path) -> RunConfig:
-    """The RunConfig of an existing run directory; UserInputError if it is not one."""
-    paths = RunPaths(run_dir)
-    if not run_dir.is_dir():
-        raise UserInputError(f"run directory {run_dir}: no such directory; give the --out of a `snakefly train` run")
-    if not paths.config.is_file():
-        raise UserInputError(f"run directory {run_dir}: has no config.json, so it is not a `snakefly train` run "
-                             f"directory")
-    source = str(paths.config)
-    try:
-        data = json.loads(paths.config.read_text(encoding="utf-8"))
-    except (OSError, json.JSONDecodeError) as exc:
-        raise UserInputError(f"{source}: cannot be read as JSON ({exc})") from None
-    if not isinstance(data, dict) or data.get("format") != RUN_FORMAT:
-        raise UserInputError(f"{source}: not a snakefly training run's config (format {data.get('format')!r})"
-                             if isinstance(data, dict) else f"{source}: not a snakefly training run's config")
-    return RunConfig.from_dict(data.get("sections", {}), source)
 
 
 def _versions() -> dict[str, str]:
@@ -776,33 +508,6 @@ def train(run_dir: Path, run: RunConfig, resume: bool = False, command: Sequence
                        stopped_early=stopped_early)
 
 
-RESUMABLE_FIELDS: tuple[str, ...] = ("train.steps", "train.wall_time_budget_s")
-"""Settings a resume may change: how long to train (both raise the run's end)."""
-
-
-def resume_config(run_dir: Path, overrides: Mapping[str, Any]) -> RunConfig:
-    """The config of a run to resume; settings given again must equal the run's, except RESUMABLE_FIELDS."""
-    run = load_run_config(run_dir)
-    current = run.as_dict()
-    changed = []
-    for key, value in overrides.items():
-        section, _, name = key.partition(".")
-        have = current.get(section, {}).get(name)
-        if key not in RESUMABLE_FIELDS and (tuple(have) if isinstance(have, list) else have) != value:
-            changed.append(f"{key} = {value!r} (the run has {have!r})")
-    if changed:
-        raise UserInputError(f"--resume continues {run_dir} with its own config.json; these settings cannot change "
-                             f"on resume: {'; '.join(changed)}; only --steps and --wall-time-budget-s can: start a "
-                             f"new run to change them")
-    longer = {key.partition(".")[2]: overrides[key] for key in RESUMABLE_FIELDS if key in overrides}
-    if longer:
-        try:
-            run = replace(run, train=replace(run.train, **longer))
-        except ValueError as exc:
-            raise UserInputError(f"options: {exc}") from None
-    return run
-
-
 def _eval_missions(cfg: TrainConfig) -> dict[str, str]:
     """The missions a run evaluates, {report label: mission as given}: the training mission, then eval_missions.
 
@@ -835,8 +540,8 @@ def export_run(run_dir: Path, out: Path, which: str = "auto", run: RunConfig | N
     if not checkpoint.is_file():
         raise UserInputError(f"run directory {run_dir}: has no checkpoints/{which}.pt (the run has not "
                              f"{'evaluated' if which == 'best' else 'checkpointed'} yet)")
-    t = run.train
-    spec = deployment_spec(run.rewards, run.env_config().camera, t.speed_limit_mps, t.policy_rate_hz, t.stack_stride)
+    t, env = run.train, run.env_config()
+    spec = deployment_spec(env.rewards, env.camera, env.action.speed_limit_mps, env.policy_rate_hz, env.stack_stride)
     training: dict[str, Any] = {"run_dir": str(run_dir), "checkpoint": which, "mission": t.mission,
                                 "variant": t.variant, "command": list(command) or None}
     if paths.state(which).is_file():

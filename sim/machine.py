@@ -22,9 +22,14 @@ def describe_machine() -> str:
                 break
     except OSError:
         pass  # not Linux: platform.processor() is the best there is
-    usable = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    usable = usable_cores()
     load = ""
     if hasattr(os, "getloadavg"):
         load = f", load average {os.getloadavg()[0]:.1f}"
     return (f"{cpu}; {os.cpu_count()} logical cores ({usable} usable){memory}; {platform.system()} "
             f"{platform.machine()}; Python {platform.python_version()}{load}")
+
+
+def usable_cores() -> int:
+    """The cores this process may run on (its CPU affinity where the OS has one)."""
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)

@@ -1,5 +1,5 @@
 """The SITL runner: an `Autopilot` behind a `MavlinkEndpoint`, stepped in real time, N times faster,
-or as fast as the machine allows, optionally in lockstep with one client; and `snakefly sitl`.
+or as fast as the machine allows, optionally in lockstep with one client.
 
 The loop wakes on incoming traffic (select on the link sockets) with a timeout until the next physics
 step is due, so a command is handled the moment it arrives, never a tick later. All timestamps on the
@@ -9,12 +9,11 @@ is repeatable.
 
 Start it from Python with `SitlServer` (a thread in this process) or `SitlProcess` (the real command
 line in a child process), or from a shell with `snakefly sitl --mission NAME_OR_PATH` or
-`python -m sim.sitl --mission NAME_OR_PATH`.
+`python -m sim.sitl --mission NAME_OR_PATH`; that command line and its console are `sim.sitl_cli`'s.
 """
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import logging
 import math
@@ -31,21 +30,21 @@ from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 from typing import IO, Any
 
-from sim.errors import UserInputError, run_command_line
-from sim.mavlink.endpoint import (
-    MAVLINK_MSG_ID_HEARTBEAT,
-    MAVLINK_MSG_ID_TIMESYNC,
+from sim.errors import UserInputError
+from sim.mavlink.endpoint import MavlinkEndpoint
+from sim.mavlink.instance import (
     PX4_GCS_LOCAL_PORT,
     PX4_GCS_REMOTE_PORT,
     PX4_OFFBOARD_LOCAL_PORT,
     PX4_OFFBOARD_REMOTE_PORT,
-    MavlinkEndpoint,
-    MavlinkLink,
+    MavlinkInstance,
     px4_sitl_links,
+    require_udp_port,
 )
 from sim.mavlink.signing import SigningSetup
-from sim.timebase import parse_speed
-from sim.vehicle.faults import Fault, FaultSchedule, parse_fault
+from sim.mavlink.streams import MAVLINK_MSG_ID_HEARTBEAT, MAVLINK_MSG_ID_TIMESYNC
+from sim.validation import is_finite_number, require_fields_positive, require_positive
+from sim.vehicle.faults import Fault, FaultSchedule
 from sim.warmup import warm_up_flight_kernels
 
 log = logging.getLogger(__name__)
@@ -58,7 +57,8 @@ SIGNING_REFRESH_PERIOD_S = 1.0
 FAST_MODE_POLL_EVERY_STEPS = 5
 
 READY_LINE = "snakefly sitl: ready"
-"""Printed (and flushed) once the sockets are bound; `SitlProcess` waits for it."""
+"""Printed (and flushed) by the command line (`sim.sitl_cli`) once the sockets are bound; `SitlProcess` waits
+for it."""
 
 
 @dataclass(frozen=True)
@@ -79,12 +79,7 @@ class LockstepConfig:
     """Wall-clock seconds between repeats of the boundary TIMESYNC while waiting."""
 
     def __post_init__(self) -> None:
-        if not (self.period_s > 0.0 and math.isfinite(self.period_s)):
-            raise UserInputError(f"lockstep period {self.period_s!r} s must be a positive number of seconds "
-                                 f"(e.g. --lockstep-period 0.05)")
-        if not (self.timeout_s > 0.0 and math.isfinite(self.timeout_s)):
-            raise UserInputError(f"lockstep timeout {self.timeout_s!r} s must be a positive number of seconds "
-                                 f"(e.g. --lockstep-timeout 0.5)")
+        require_fields_positive(self, ("period_s", "timeout_s", "resend_s"), unit="seconds")
 
 
 @dataclass(frozen=True)
@@ -123,15 +118,19 @@ class SitlConfig:
     """Sensor faults to inject (`--fault`, sim/vehicle/faults.py); none by default."""
 
     def __post_init__(self) -> None:
-        if not (self.speed > 0.0) or math.isnan(self.speed):
-            raise UserInputError(f"--speed {self.speed!r}: give a positive factor (1 = real time) or 'max'")
-        if not (self.noise_scale >= 0.0 and math.isfinite(self.noise_scale)):
-            raise UserInputError(f"--noise {self.noise_scale!r}: give a scale >= 0 (1 = default noise) or 'none'")
-        for name, port in (("--offboard-port", self.offboard_local_port),
-                           ("--offboard-remote-port", self.offboard_remote_port),
-                           ("--gcs-port", self.gcs_local_port), ("--gcs-remote-port", self.gcs_remote_port)):
-            if port is not None and not 0 <= int(port) <= 65535:
-                raise UserInputError(f"{name} {port}: a UDP port is 0..65535 (0 = any free port)")
+        # math.inf is a speed (as fast as possible), so the speed is not one of the finite numbers.
+        if not (self.speed == math.inf or (is_finite_number(self.speed) and self.speed > 0)):
+            raise ValueError(f"SitlConfig.speed = {self.speed!r}: must be a positive factor (1 = real time) "
+                             f"or math.inf (as fast as possible; --speed max)")
+        if not (is_finite_number(self.noise_scale) and self.noise_scale >= 0):
+            raise ValueError(f"SitlConfig.noise_scale = {self.noise_scale!r}: must be a finite number >= 0 "
+                             f"(1 = default noise, 0 = perfect sensors)")
+        for name in ("offboard_local_port", "offboard_remote_port", "gcs_local_port", "gcs_remote_port"):
+            if not (name == "gcs_local_port" and self.gcs_local_port is None):  # None: no ground-station link
+                require_udp_port("SitlConfig", name, getattr(self, name))
+        require_positive("SitlConfig", "duration_s", self.duration_s, unit="simulated seconds", allow_none=True,
+                         none_means="run until stopped")
+        require_positive("SitlConfig", "max_lag_s", self.max_lag_s, unit="seconds")
 
 
 @dataclass
@@ -251,7 +250,7 @@ class SitlRunner:
         self._wake_r.setblocking(False)
         self._wake_w.setblocking(False)
         self._fds: list[Any] = [*self.endpoint.links, self._wake_r]
-        self._lockstep_link: MavlinkLink = self.endpoint.link("offboard")
+        self._lockstep_link: MavlinkInstance = self.endpoint.link("offboard")
         self._closed = False
         if config.lockstep is not None:
             # The boundary TIMESYNCs replace PX4's periodic 10 Hz TIMESYNC on the lockstep link, so that
@@ -538,195 +537,9 @@ class SitlProcess:
         self.stop()
 
 
-# ---------------------------------------------------------------------------------------------------
-# Command line
-# ---------------------------------------------------------------------------------------------------
-
-
-def _noise(text: str) -> float:
-    if text.strip().lower() in ("none", "off", "0"):
-        return 0.0
-    try:
-        value = float(text)
-    except ValueError:
-        value = math.nan
-    if not (value >= 0.0 and math.isfinite(value)):
-        raise argparse.ArgumentTypeError(f"expected a scale >= 0 (1 = default noise) or 'none', got {text!r}")
-    return value
-
-
-def _fault(text: str) -> Fault:
-    try:
-        return parse_fault(text)
-    except UserInputError as exc:
-        raise argparse.ArgumentTypeError(str(exc)) from None
-
-
-def _port(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        value = -1
-    if not 0 <= value <= 65535:
-        raise argparse.ArgumentTypeError(f"expected a UDP port 0..65535 (0 = any free port), got {text!r}")
-    return value
-
-
-def _param(text: str) -> tuple[str, float]:
-    name, sep, value = text.partition("=")
-    try:
-        number = float(value)
-    except ValueError:
-        number = math.nan
-    if not sep or not name or not math.isfinite(number):
-        raise argparse.ArgumentTypeError(f"expected NAME=VALUE with a PX4 parameter name and a number, "
-                                         f"e.g. COM_OF_LOSS_T=0.5; got {text!r}")
-    return name.strip().upper(), number
-
-
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    """The options of `snakefly sitl` (shared with `python -m sim.sitl`)."""
-    p.add_argument("--mission", default="train", metavar="NAME_OR_PATH",
-                   help="bundled mission name (train, ts1, ...) or mission YAML file (default train)")
-    p.add_argument("--speed", type=parse_speed, default=1.0, metavar="N|max",
-                   help="simulated seconds per wall second: 1 = real time (default), N = N times, "
-                        "max = as fast as possible")
-    p.add_argument("--seed", type=int, default=0, help="seed of the sensor noise (default 0)")
-    p.add_argument("--noise", type=_noise, default=1.0, metavar="SCALE|none",
-                   help="scale of sensor noise and biases, 1 = default, none = perfect sensors")
-    p.add_argument("--param", type=_param, action="append", default=[], metavar="NAME=VALUE",
-                   help="set a PX4 parameter at boot (repeatable), e.g. --param COM_OF_LOSS_T=0.5")
-    p.add_argument("--log", type=Path, default=None, metavar="DIR",
-                   help="write the ground-truth log of the flight into DIR")
-    p.add_argument("--lockstep", action="store_true",
-                   help="hold the simulation at every lockstep period until the offboard client answers "
-                        "(see docs/sitl.md); makes seeded flights repeatable")
-    p.add_argument("--lockstep-period", type=float, default=LockstepConfig.period_s, metavar="S",
-                   help=f"lockstep period in simulated seconds (default {LockstepConfig.period_s})")
-    p.add_argument("--lockstep-timeout", type=float, default=LockstepConfig.timeout_s, metavar="S",
-                   help="wall seconds without an answer after which the client counts as gone and "
-                        f"simulated time runs on (default {LockstepConfig.timeout_s})")
-    p.add_argument("--offboard-port", type=_port, default=PX4_OFFBOARD_LOCAL_PORT, metavar="PORT",
-                   help=f"local UDP port of the offboard-API link (default {PX4_OFFBOARD_LOCAL_PORT})")
-    p.add_argument("--offboard-remote-port", type=_port, default=PX4_OFFBOARD_REMOTE_PORT, metavar="PORT",
-                   help=f"where the offboard link sends until a client speaks (default {PX4_OFFBOARD_REMOTE_PORT})")
-    p.add_argument("--gcs-port", type=_port, default=PX4_GCS_LOCAL_PORT, metavar="PORT",
-                   help=f"local UDP port of the ground-station link (default {PX4_GCS_LOCAL_PORT})")
-    p.add_argument("--gcs-remote-port", type=_port, default=PX4_GCS_REMOTE_PORT, metavar="PORT",
-                   help=f"where the ground-station link sends until a client speaks (default {PX4_GCS_REMOTE_PORT})")
-    p.add_argument("--no-gcs", action="store_true", help="open the offboard link only")
-    p.add_argument("--bind", default="127.0.0.1", metavar="HOST",
-                   help="address to bind the links to (default 127.0.0.1; 0.0.0.0 for other machines)")
-    p.add_argument("--remote-host", default="127.0.0.1", metavar="HOST",
-                   help="host the links send to until a client speaks (default 127.0.0.1)")
-    p.add_argument("--duration", type=float, default=None, metavar="S",
-                   help="stop after this many simulated seconds (default: run until Ctrl-C)")
-    p.add_argument("--signing-key", type=Path, default=None, metavar="FILE",
-                   help="MAVLink 2 signing key (make one with `snakefly keygen FILE`): every link signs what it "
-                        "sends and rejects unsigned and wrongly signed packets (docs/reliability.md)")
-    p.add_argument("--signing-state-dir", type=Path, default=None, metavar="DIR",
-                   help="folder of the signing timestamp files, one per link (default: the key's folder)")
-    p.add_argument("--fault", type=_fault, action="append", default=[], metavar="KIND@START[+DUR][:MAG[:AXIS]]",
-                   help="inject a sensor fault at a simulated time (repeatable): gps_jump@20s:50m, "
-                        "gps_jump@20s+3s:50m:e, gps_loss@20s+5s, imu_bias@20s:0.5mps2:x (docs/reliability.md)")
-
-
-def config_from_args(args: argparse.Namespace) -> SitlConfig:
-    """A SitlConfig of parsed `snakefly sitl` arguments."""
-    lockstep = LockstepConfig(args.lockstep_period, args.lockstep_timeout) if args.lockstep else None
-    if args.duration is not None and not (args.duration > 0 and math.isfinite(args.duration)):
-        raise UserInputError(f"--duration {args.duration}: give a positive number of simulated seconds")
-    return SitlConfig(
-        mission=args.mission, speed=args.speed, seed=args.seed, noise_scale=args.noise,
-        params=dict(args.param), log_dir=args.log, lockstep=lockstep,
-        offboard_local_port=args.offboard_port, offboard_remote_port=args.offboard_remote_port,
-        gcs_local_port=None if args.no_gcs else args.gcs_port, gcs_remote_port=args.gcs_remote_port,
-        bind_host=args.bind, remote_host=args.remote_host, duration_s=args.duration,
-        signing_key=args.signing_key, signing_state_dir=args.signing_state_dir, faults=tuple(args.fault))
-
-
-CLI_DESCRIPTION = ("Run the JSBSim quadrotor with its PX4-like autopilot behind PX4 SITL's two MAVLink links "
-                   "(offboard API 14580 -> 14540, ground station 18570 -> 14550). Stop with Ctrl-C. "
-                   "See docs/sitl.md.")
-
-
-def register(subparsers: argparse._SubParsersAction) -> None:
-    """Add `sitl` to the `snakefly` command line."""
-    p = subparsers.add_parser("sitl", help="run the simulated PX4 quadrotor on PX4 SITL's MAVLink ports",
-                              description=CLI_DESCRIPTION)
-    add_arguments(p)
-    p.set_defaults(func=run_command)
-
-
-def console_line(time_s: float, severity: int, text: str) -> str:
-    """A status text as one line of the SITL's console: `[  12.340 s] CRITICAL Crash detected: ...`, with the
-    simulated time and the MAV_SEVERITY's name (docs/sitl.md, "Console")."""
-    from sim.autopilot.stack import Severity
-
-    name = Severity(severity).name if 0 <= severity <= 7 else str(severity)
-    return f"[{time_s:8.3f} s] {name:<8} {text}"
-
-
-def _print_console_line(time_s: float, severity: int, text: str) -> None:
-    """The console's status listener: print and flush at once; a closed stdout (its reader gone) never stops
-    the flight."""
-    with contextlib.suppress(OSError, ValueError):
-        print(console_line(time_s, severity, text), flush=True)
-
-
-def run_command(args: argparse.Namespace) -> int:
-    """`snakefly sitl`: build, print where it listens, run until Ctrl-C / SIGTERM, close the truth log.
-
-    The console: every status text of the autopilot (arming, disarming and why, modes, failsafes, the
-    geofence, crashes and what was hit, take-off, landing) is printed as it is said, one flushed line each
-    (a parent such as `SitlProcess` reads them through a pipe).
-    """
-    config = config_from_args(args)
-    runner = SitlRunner(config)
-    runner.autopilot.status_listener = _print_console_line
-    previous = {}
-
-    def _on_signal(signum: int, frame: object) -> None:
-        runner.request_stop()
-
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        previous[sig] = signal.signal(sig, _on_signal)
-    try:
-        speed = "max" if math.isinf(config.speed) else f"{config.speed:g}x"
-        lock = (f", lockstep every {config.lockstep.period_s:g} s (timeout {config.lockstep.timeout_s:g} s)"
-                if config.lockstep else "")
-        signing = f", MAVLink signing with {config.signing_key}" if config.signing_key is not None else ""
-        print(f"snakefly sitl: mission {config.mission}, speed {speed}, seed {config.seed}, "
-              f"noise {config.noise_scale:g}{lock}{signing}")
-        for fault in config.faults:
-            print(f"  fault: {fault.describe()}")
-        for line in runner.describe():
-            print(line)
-        if runner.truth_log_path is not None:
-            print(f"  truth log: {runner.truth_log_path}")
-        print(f"  flight code ready in {runner.warm_up_s:.2f} s (numba kernels compiled, or loaded from their cache)")
-        print(READY_LINE, flush=True)
-        stats = runner.run()
-    finally:
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
-        runner.close()
-    counters = runner.endpoint.counters()
-    print(f"snakefly sitl: stopped at t = {stats.sim_time_s:.2f} s simulated after {stats.wall_time_s:.2f} s "
-          f"({stats.realtime_factor:.1f}x), overruns {stats.overruns}, lockstep timeouts {stats.lockstep_timeouts}")
-    print("  link counters: " + ", ".join(f"{k} {v}" for k, v in counters.items() if v), flush=True)
-    log.info("SITL stopped: %s; counters %s", stats, counters)
-    return 0
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    """`python -m sim.sitl`: the same options as `snakefly sitl`."""
-    parser = argparse.ArgumentParser(prog="python -m sim.sitl", description=CLI_DESCRIPTION)
-    add_arguments(parser)
-    args = parser.parse_args(argv)
-    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
-    return run_command_line(lambda: run_command(args), prog="snakefly sitl")
-
-
 if __name__ == "__main__":
-    sys.exit(main())
+    # `python -m sim.sitl` is the SITL's command line, which lives above this module in `sim.sitl_cli` (it
+    # imports the runner, never the other way): run that module as the program.
+    import runpy
+
+    runpy.run_module("sim.sitl_cli", run_name="__main__", alter_sys=True)

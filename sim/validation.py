@@ -11,7 +11,8 @@ from __future__ import annotations
 import math
 from collections.abc import Iterable
 
-__all__ = ["is_finite_number", "require_fields_positive", "require_positive", "require_whole_number"]
+__all__ = ["is_finite_number", "require_fields_positive", "require_non_negative", "require_positive",
+           "require_whole_number"]
 
 
 def is_finite_number(value: object) -> bool:
@@ -43,6 +44,14 @@ def require_fields_positive(config: object, names: Iterable[str], *, unit: str =
     for name in names:
         require_positive(owner, name, getattr(config, name), unit=unit, allow_none=allow_none,
                          none_means=none_means)
+
+
+def require_non_negative(owner: str, name: str, value: object, *, unit: str = "", zero_means: str = "") -> None:
+    """Raise unless `value` is a finite number >= 0 (`zero_means` says what 0 does, for the message)."""
+    if is_finite_number(value) and value >= 0:  # type: ignore[operator]
+        return
+    what = "a finite number" + (f" of {unit}" if unit else "") + " >= 0" + (f" (0: {zero_means})" if zero_means else "")
+    raise ValueError(f"{owner}.{name} = {value!r}: must be {what}")
 
 
 def require_whole_number(owner: str, name: str, value: object, *, minimum: int = 0, unit: str = "") -> None:

@@ -21,10 +21,7 @@ are specialised on argument types, not on scenes, and that scene is known to be 
 
 from __future__ import annotations
 
-import math
 import time
-
-from sim.mavlink.px4 import ATTITUDE_THRUST_TYPE_MASK, POSITION_YAW_TYPE_MASK, VELOCITY_YAW_TYPE_MASK
 
 WARM_UP_MISSION = "train"
 """The bundled mission the throw-away vehicle flies."""
@@ -34,6 +31,7 @@ PHASE_S = 0.05
 
 def warm_up_flight_kernels() -> float:
     """Fly a throw-away vehicle through every phase so each flight kernel is ready; wall seconds it took."""
+    from sim.autopilot.controller import AttitudeSetpoint, TrajectorySetpoint
     from sim.autopilot.stack import Autopilot
     from sim.world.frames import mission_to_ned
     from sim.world.mission import load_mission
@@ -47,12 +45,12 @@ def warm_up_flight_kernels() -> float:
     start_ned = mission_to_ned(mission.route.start)
     ap.reset_airborne(start_ned, 0.0, seed=0)  # airborne in OFFBOARD, estimate converged (the env's reset)
     ap.run_for(PHASE_S)
-    nan3 = (math.nan, math.nan, math.nan)
-    ap.set_position_target_local_ned(VELOCITY_YAW_TYPE_MASK, nan3, (0.5, 0.2, -0.1), nan3, 0.1, math.nan)
+    ap.set_trajectory_setpoint(TrajectorySetpoint(velocity_ned_mps=(0.5, 0.2, -0.1), yaw_rad=0.1))
     ap.run_for(PHASE_S)
-    ap.set_position_target_local_ned(POSITION_YAW_TYPE_MASK, tuple(start_ned), nan3, nan3, 0.0, math.nan)
+    north, east, down = (float(c) for c in start_ned)
+    ap.set_trajectory_setpoint(TrajectorySetpoint(position_ned_m=(north, east, down), yaw_rad=0.0))
     ap.run_for(PHASE_S)
-    ap.set_attitude_target(ATTITUDE_THRUST_TYPE_MASK, (1.0, 0.0, 0.0, 0.0), (0.0, 0.0, 0.0), 0.5)
+    ap.set_attitude_setpoint(AttitudeSetpoint((1.0, 0.0, 0.0, 0.0), 0.5))
     ap.run_for(PHASE_S)
     ap.hold()
     ap.run_for(PHASE_S)

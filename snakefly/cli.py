@@ -1,6 +1,6 @@
 """`snakefly`: one command line for the whole project.
 
-Each layer registers its own sub-commands (`sim.world.cli`, `sim.mavlink.cli`, `sim.sitl`, `policy.cli`,
+Each layer registers its own sub-commands (`sim.world.cli`, `sim.mavlink.cli`, `sim.sitl_cli`, `policy.cli`,
 `bridge.cli`, `harness.cli` and the workstation's `lab.cli`), so the companion-computer path never imports
 the training stack. A user's mistake (`UserInputError`) is printed without a traceback and exits with
 code 2, and so is a command run without the optional extra it needs (`pip install .` leaves out `[sim]` and
@@ -32,11 +32,11 @@ def build_parser() -> argparse.ArgumentParser:
     from bridge import cli as bridge_cli
     from harness import cli as harness_cli
     from lab import cli as lab_cli
+    from lab.reproduce import cli as reproduce_cli
     from policy import cli as policy_cli
-    from sim import sitl
+    from sim import sitl_cli
     from sim.mavlink import cli as mavlink_cli
     from sim.world import cli as scene_cli
-    from snakefly import reproduce
 
     parser = argparse.ArgumentParser(
         prog="snakefly",
@@ -47,7 +47,7 @@ def build_parser() -> argparse.ArgumentParser:
     scene_cli.register(sub)
     mavlink_cli.register(sub)
     harness_cli.register(sub)
-    sitl.register(sub)
+    sitl_cli.register(sub)
     policy_cli.register(sub)
     # The lab's `fly` and `replay` around the companion computer's `bridge`: the order `snakefly --help` lists.
     lab_cli.register_fly(sub)
@@ -60,8 +60,8 @@ def build_parser() -> argparse.ArgumentParser:
     env_evaluate = evaluate.get_default("func")
     evaluate.set_defaults(func=lambda args: lab_cli.evaluate_full_command(args)
                           if args.pipeline == "full" else env_evaluate(args))
-    # `reproduce` trains (policy) and evaluates through the bridge: it lives at this top level too.
-    reproduce.register(sub)
+    # `reproduce` trains (policy) and evaluates through the bridge: the lab's, registered last.
+    reproduce_cli.register(sub)
     return parser
 
 

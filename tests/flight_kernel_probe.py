@@ -24,7 +24,8 @@ sys.path.insert(0, str(ROOT))
 def _dispatchers() -> dict[str, object]:
     from numba.core.registry import CPUDispatcher
 
-    from sim import _fcu_kernels, _raycast
+    from sim import _fcu_kernels
+    from sim.world import _raycast
 
     out = {}
     for module in (_fcu_kernels, _raycast):

@@ -18,6 +18,8 @@ os.environ.setdefault("MAVLINK20", "1")  # mavutil picks MAVLink 2 when it loads
 from pymavlink import mavutil  # after MAVLINK20 is set
 from pymavlink.dialects.v20 import common as mavlink2
 
+from sim.mavlink.px4 import PX4_MAIN_AUTO, PX4_MAIN_OFFBOARD, PX4_SUB_AUTO_LOITER, VELOCITY_YAW_TYPE_MASK
+
 # A box with nothing in it, big enough for every test flight (mission frame: x along, z up).
 EMPTY_MISSION_YAML = """\
 name: sitl_test_empty
@@ -28,9 +30,9 @@ obstacles: []
 """
 
 
-# SET_POSITION_TARGET_LOCAL_NED type_mask that MAVSDK sends for a velocity + yaw setpoint: position,
-# acceleration and yaw rate ignored.
-VELOCITY_YAW_TYPE_MASK = 2503
+# PX4 modes as (main, sub), as `SitlClient.px4_mode` reads them from HEARTBEAT.custom_mode.
+HOLD_MODE = (PX4_MAIN_AUTO, PX4_SUB_AUTO_LOITER)
+OFFBOARD_MODE = (PX4_MAIN_OFFBOARD, 0)
 
 
 def free_udp_port() -> int:
@@ -147,7 +149,7 @@ class WireClient:
 
     def send_velocity_ned(self, vn: float, ve: float, vd: float, yaw_rad: float = 0.0,
                           time_boot_ms: int | None = None, target_system: int = 1) -> None:
-        """SET_POSITION_TARGET_LOCAL_NED: velocity and yaw, as MAVSDK's set_velocity_ned (type_mask 2503)."""
+        """SET_POSITION_TARGET_LOCAL_NED: velocity and yaw, as MAVSDK's set_velocity_ned sends it."""
         stamp = round(self.sim_time_s * 1000) if time_boot_ms is None else time_boot_ms
         self.mav.set_position_target_local_ned_send(stamp, target_system, 1, mavlink2.MAV_FRAME_LOCAL_NED,
                                                     VELOCITY_YAW_TYPE_MASK, 0.0, 0.0, 0.0, vn, ve, vd,

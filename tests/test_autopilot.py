@@ -7,7 +7,9 @@ import math
 import numpy as np
 import pytest
 
+from sim.autopilot.controller import AttitudeSetpoint, TrajectorySetpoint
 from sim.autopilot.stack import Autopilot, CommandResult, LandedState, NavState, Severity
+from sim.mavlink.setpoints import receive_attitude_target, receive_position_target
 from sim.vehicle.sensors import SensorNoise
 from sim.world.frames import ned_to_mission
 from sim.world.mission import parse_mission
@@ -43,7 +45,7 @@ obstacles: []
 def _send_velocity(ap: Autopilot, v_ned, duration_s: float, mask: int = VELOCITY_ONLY, every: int = 5) -> None:
     for k in range(round(duration_s / ap.dt_s)):
         if k % every == 0:
-            assert ap.set_position_target_local_ned(mask, (0, 0, 0), v_ned, (0, 0, 0), 0.0, 0.0)
+            assert receive_position_target(ap, mask, (0, 0, 0), v_ned, (0, 0, 0), 0.0, 0.0)
         ap.step()
 
 
@@ -58,7 +60,7 @@ def _airborne(mission=OPEN, seed: int = 0, noise: SensorNoise | None = None, **k
 
 
 def _start_offboard(ap: Autopilot, v_ned=(0.0, 0.0, 0.0)) -> None:
-    assert ap.set_position_target_local_ned(VELOCITY_ONLY, (0, 0, 0), v_ned, (0, 0, 0), 0.0, 0.0)
+    assert receive_position_target(ap, VELOCITY_ONLY, (0, 0, 0), v_ned, (0, 0, 0), 0.0, 0.0)
     assert ap.set_px4_mode(6) == CommandResult.ACCEPTED
     assert ap.nav_state == NavState.OFFBOARD
 
@@ -110,7 +112,7 @@ def test_offboard_position_setpoint_flies_there():
     target = ap.estimate.position_ned_m + np.array([3.0, -2.0, -1.0])
     for k in range(round(10.0 / ap.dt_s)):
         if k % 5 == 0:
-            assert ap.set_position_target_local_ned(POSITION_ONLY, target, (0, 0, 0), (0, 0, 0), 0.0, 0.0)
+            assert receive_position_target(ap, POSITION_ONLY, target, (0, 0, 0), (0, 0, 0), 0.0, 0.0)
         if k == 0:
             assert ap.set_px4_mode(6) == CommandResult.ACCEPTED
         ap.step()
@@ -120,12 +122,12 @@ def test_offboard_position_setpoint_flies_there():
 def test_offboard_entry_needs_a_fresh_setpoint():
     ap = _airborne(seed=4)
     assert ap.set_px4_mode(6) == CommandResult.TEMPORARILY_REJECTED  # never sent one
-    assert ap.set_position_target_local_ned(VELOCITY_ONLY, (0, 0, 0), (0, 0, 0), (0, 0, 0), 0.0, 0.0)
+    assert receive_position_target(ap, VELOCITY_ONLY, (0, 0, 0), (0, 0, 0), (0, 0, 0), 0.0, 0.0)
     ap.run_for(ap.params.get("COM_OF_LOSS_T") + 0.1)
     assert ap.set_px4_mode(6) == CommandResult.TEMPORARILY_REJECTED  # too old
     assert ap.nav_state == NavState.AUTO_LOITER
     # A single fresh setpoint is enough (MAVSDK sends one before start()).
-    assert ap.set_position_target_local_ned(VELOCITY_ONLY, (0, 0, 0), (0, 0, 0), (0, 0, 0), 0.0, 0.0)
+    assert receive_position_target(ap, VELOCITY_ONLY, (0, 0, 0), (0, 0, 0), (0, 0, 0), 0.0, 0.0)
     assert ap.set_px4_mode(6) == CommandResult.ACCEPTED
 
 
@@ -221,7 +223,7 @@ def test_geofence_exit_triggers_hold():
         if ap.nav_state != NavState.OFFBOARD:
             break
         if k % 5 == 0:
-            ap.set_position_target_local_ned(VELOCITY_ONLY, (0, 0, 0), (2.0, 0, 0), (0, 0, 0), 0.0, 0.0)
+            receive_position_target(ap, VELOCITY_ONLY, (0, 0, 0), (2.0, 0, 0), (0, 0, 0), 0.0, 0.0)
         ap.step()
     assert ap.nav_state == NavState.AUTO_LOITER
     assert "Geofence violated" in [t for _, t in ap.pop_status_texts()]
@@ -240,7 +242,7 @@ def test_flying_into_an_obstacle_crashes_disarms_and_logs(tmp_path):
             if ap.crashed:
                 break
             if k % 5 == 0:
-                ap.set_position_target_local_ned(VELOCITY_ONLY, (0, 0, 0), (2.0, 0, 0), (0, 0, 0), 0.0, 0.0)
+                receive_position_target(ap, VELOCITY_ONLY, (0, 0, 0), (2.0, 0, 0), (0, 0, 0), 0.0, 0.0)
             ap.step()
         assert ap.crashed and not ap.armed
         assert (int(Severity.CRITICAL), "Crash detected") in ap.pop_status_texts()
@@ -260,14 +262,13 @@ def test_nan_and_out_of_range_setpoints_are_rejected_counted_and_not_applied():
     _send_velocity(ap, (0.0, 0.0, 0.0), 1.0)
     before = ap.rejected_setpoints
     nan = math.nan
-    assert not ap.set_position_target_local_ned(VELOCITY_ONLY, (0, 0, 0), (nan, 0, 0), (0, 0, 0), 0.0, 0.0)
-    assert not ap.set_position_target_local_ned(VELOCITY_ONLY, (0, 0, 0), (1e6, 0, 0), (0, 0, 0), 0.0, 0.0)
-    assert not ap.set_position_target_local_ned(POSITION_ONLY, (nan, 0, -3), (0, 0, 0), (0, 0, 0), 0.0, 0.0)
-    assert not ap.set_position_target_local_ned(0xFFF, (0, 0, 0), (0, 0, 0), (0, 0, 0), 0.0, 0.0)  # all ignored
-    assert not ap.set_position_target_local_ned(VELOCITY_ONLY, (0, 0, 0), (1, 0, 0), (0, 0, 0), 0.0, 0.0,
-                                                frame=3)
-    assert not ap.set_attitude_target(0, (nan, 0, 0, 0), (0, 0, 0), 0.5)
-    assert not ap.set_attitude_target(0, (1, 0, 0, 0), (0, 0, 0), 2.0)
+    assert not receive_position_target(ap, VELOCITY_ONLY, (0, 0, 0), (nan, 0, 0), (0, 0, 0), 0.0, 0.0)
+    assert not receive_position_target(ap, VELOCITY_ONLY, (0, 0, 0), (1e6, 0, 0), (0, 0, 0), 0.0, 0.0)
+    assert not receive_position_target(ap, POSITION_ONLY, (nan, 0, -3), (0, 0, 0), (0, 0, 0), 0.0, 0.0)
+    assert not receive_position_target(ap, 0xFFF, (0, 0, 0), (0, 0, 0), (0, 0, 0), 0.0, 0.0)  # all ignored
+    assert not receive_position_target(ap, VELOCITY_ONLY, (0, 0, 0), (1, 0, 0), (0, 0, 0), 0.0, 0.0, frame=3)
+    assert not receive_attitude_target(ap, 0, (nan, 0, 0, 0), (0, 0, 0), 0.5)
+    assert not receive_attitude_target(ap, 0, (1, 0, 0, 0), (0, 0, 0), 2.0)
     assert ap.rejected_setpoints == before + 7
     # The last good setpoint (hover) stays in force; the stream has not been refreshed by the bad ones.
     p0 = ap.truth.position_ned_m.copy()
@@ -277,16 +278,43 @@ def test_nan_and_out_of_range_setpoints_are_rejected_counted_and_not_applied():
     assert ap.nav_state == NavState.AUTO_LOITER
 
 
+def test_typed_setpoints_are_checked_counted_and_flown():
+    """The autopilot's own input is typed (NaN = not controlled, as PX4's trajectory_setpoint): an infinite or
+    out-of-range component, or a setpoint that controls nothing, is refused and counted like a MAVLink one."""
+    ap = _airborne(seed=13)
+    ap.pop_status_texts()
+    before = ap.rejected_setpoints
+    nan, inf = math.nan, math.inf
+    assert not ap.set_trajectory_setpoint(TrajectorySetpoint())  # nothing controlled
+    assert not ap.set_trajectory_setpoint(TrajectorySetpoint(velocity_ned_mps=(inf, 0.0, 0.0)))
+    assert not ap.set_trajectory_setpoint(TrajectorySetpoint(position_ned_m=(1e6, nan, nan)))
+    assert not ap.set_trajectory_setpoint(TrajectorySetpoint(velocity_ned_mps=(0.0, 0.0, 0.0), yaw_rad=100.0))
+    assert not ap.set_attitude_setpoint(AttitudeSetpoint((1.0, 0.0, 0.0, 0.0), 1.5))
+    assert not ap.set_attitude_setpoint(AttitudeSetpoint((2.0, 0.0, 0.0, 0.0), 0.5))
+    assert ap.rejected_setpoints == before + 6
+    texts = [t for _, t in ap.pop_status_texts()]
+    assert texts[1] == "Offboard setpoint rejected (2): velocity component inf is NaN or beyond 50.0", texts
+    assert ap.set_px4_mode(6) == CommandResult.TEMPORARILY_REJECTED  # none of them was taken
+    # A velocity setpoint with the position free flies as the MAVLink one does.
+    for k in range(round(4.0 / ap.dt_s)):
+        if k % 5 == 0:
+            assert ap.set_trajectory_setpoint(TrajectorySetpoint(velocity_ned_mps=(1.0, 0.0, 0.0), yaw_rad=0.0))
+        if k == 0:
+            assert ap.set_px4_mode(6) == CommandResult.ACCEPTED
+        ap.step()
+    assert ap.truth.velocity_ned_mps == pytest.approx([1.0, 0.0, 0.0], abs=0.15)
+
+
 def test_attitude_target_in_offboard_tilts_the_vehicle():
     ap = _airborne(seed=11)
     roll = 0.15
     q = (math.cos(roll / 2), math.sin(roll / 2), 0.0, 0.0)
     thrust = ap.params.get("MPC_THR_HOVER") / math.cos(roll)
-    assert ap.set_attitude_target(0b111, q, (0, 0, 0), thrust)
+    assert receive_attitude_target(ap, 0b111, q, (0, 0, 0), thrust)
     assert ap.set_px4_mode(6) == CommandResult.ACCEPTED
     for k in range(round(1.0 / ap.dt_s)):
         if k % 5 == 0:
-            ap.set_attitude_target(0b111, q, (0, 0, 0), thrust)
+            receive_attitude_target(ap, 0b111, q, (0, 0, 0), thrust)
         ap.step()
     assert ap.truth.euler_rad[0] == pytest.approx(roll, abs=0.03)
     assert ap.truth.velocity_ned_mps[1] > 0.5  # rolled right -> accelerating east

@@ -1,6 +1,8 @@
 """The bridge's arrival rule (bridge.step.GoalAcceptance): acceptance radius and "passed the goal".
 
-Pure geometry, no vehicle: the flight and its replay call the same rule from PolicyStep.
+Pure geometry, no vehicle: the flight and its replay call the same rule from PolicyStep. It is the
+estimate-side counterpart of the truth rule (sim.world.trials, tests/test_trials.py): the same ball test on
+the acceptance radius, and the truth's own goal ball for the capture.
 """
 
 from __future__ import annotations
@@ -13,6 +15,7 @@ import pytest
 from bridge.config import FlightConfig
 from bridge.step import ARRIVAL_ACCEPTANCE_RADIUS, ARRIVAL_PASSED_GOAL, ArrivalRuleError, GoalAcceptance
 from sim.errors import UserInputError
+from sim.world.trials import in_goal_ball
 
 START = (2.0, 0.0, 5.0)
 GOAL = (18.0, 0.0, 5.0)  # ts1's route, goal radius 1 m
@@ -111,3 +114,16 @@ def test_capture_goes_straight_at_the_goal_inside_the_ball_only() -> None:
     np.testing.assert_allclose(v, [0.5 / math.sqrt(2), 0.5 / math.sqrt(2), 0.0])  # horizontal, at the goal
     near = rule.capture_velocity_mps(at(0.0, 0.02, 0.9), 0.5, 0.1)  # right above it: no faster than one step
     assert near is not None and np.allclose(near, [0.0, -0.2, 0.0])
+
+
+def test_the_ball_tests_are_the_truth_rules_on_the_acceptance_radius_and_the_goal_ball() -> None:
+    """Same ball test as sim.world.trials: acceptance = |p^ - g| <= r_a, capture zone = the truth's goal ball."""
+    rule = GoalAcceptance.for_route(START, GOAL, 1.0, FlightConfig(arrival_margin_m=0.3))
+    rng = np.random.default_rng(0)
+    points = np.asarray(GOAL) + rng.uniform(-1.2, 1.2, size=(2000, 3))
+    points[:10] = [at(-0.7, 0.0), at(0.0, 0.7), at(0.0, 0.0, -0.7), at(-1.0, 0.0), at(0.0, -1.0),  # on the radii
+                   at(0.0, 0.0, 1.0), at(-0.7000001, 0.0), at(-1.0000001, 0.0), at(0.6, 0.0, 0.8), at(0.0, 0.0)]
+    for p in points:
+        assert (rule.check(p) == ARRIVAL_ACCEPTANCE_RADIUS) == in_goal_ball(p, GOAL, rule.acceptance_radius_m)
+        assert (rule.capture_velocity_mps(p, 0.5, 0.1) is not None) == in_goal_ball(p, GOAL, 1.0)
+    assert rule.check(at(-0.7, 0.0)) == ARRIVAL_ACCEPTANCE_RADIUS  # on the acceptance radius: accepted

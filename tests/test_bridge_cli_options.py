@@ -31,9 +31,9 @@ from bundles import write_constant_bundle, write_open_mission
 
 from bridge import cli
 from bridge.config import AFTER_LINK_LOSS_RESUME, DEFAULT_SAFETY_CONFIG
+from bridge.flight_result import QuietReporter
 from bridge.mission_log import read_policy_log
 from bridge.realtime import DEFAULT_REALTIME_PRIORITY
-from bridge.sequence import QuietReporter
 from lab import cli as lab_cli
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -67,7 +67,8 @@ def test_options_parse_with_their_defaults(command: str) -> None:
     # --realtime takes an optional value; an option after it is not taken for one.
     args = _parser().parse_args([*base, "--realtime", "42", "--after-link-loss", "land"])
     assert args.realtime == 42 and args.after_link_loss == "land"
-    assert cli.safety_config(args) == DEFAULT_SAFETY_CONFIG
+    options = (lab_cli.FlyOptions if command == "fly" else cli.BridgeOptions).from_args(args)
+    assert options.realtime == 42 and cli.safety_config(options) == DEFAULT_SAFETY_CONFIG
 
 
 @pytest.mark.parametrize(("extra", "expected"), [
@@ -98,9 +99,10 @@ def _build(tmp_path: Path, *extra: str) -> cli.MissionFlight:
     log_dir = tmp_path / "log"
     args = _parser().parse_args(["bridge", "--connect", "udpin:127.0.0.1:14540", "--mission", str(mission),
                                  "--policy", str(bundle), "--log-dir", str(log_dir), *extra])
-    mission_obj, log_dir, runtime, note = cli.prepare_inputs(args, "bridge")
-    flight, mission_log = cli.build_flight(args.connect, mission_obj, runtime, log_dir, QuietReporter(), note, None,
-                                           cli.safety_config(args))
+    options = cli.BridgeOptions.from_args(args)
+    mission_obj, log_dir, runtime, note = cli.prepare_inputs(options, "bridge")
+    flight, mission_log = cli.build_flight(options.connect, mission_obj, runtime, log_dir, QuietReporter(), note,
+                                           None, cli.safety_config(options))
     mission_log.close()
     assert flight.link is None  # nothing was opened
     return flight
@@ -135,7 +137,7 @@ parser = argparse.ArgumentParser()
 lab_cli.register_fly(parser.add_subparsers(dest="command", required=True))
 args = parser.parse_args(["fly", "--mission", "ts1", "--realtime", "10"])
 rec = Recorder()
-line = cli.apply_realtime(args, rec)
+line = cli.apply_realtime(lab_cli.FlyOptions.from_args(args), rec)
 child = subprocess.run([sys.executable, "-c", "from bridge.realtime import scheduler_name; print(scheduler_name())"],
                        capture_output=True, text=True, check=True).stdout.strip()
 print(json.dumps({"line": line, "steps": rec.steps, "warnings": rec.warnings, "scheduler": scheduler_name(),

@@ -25,7 +25,7 @@ from bridge.ekf import (
     euler_to_quaternion,
     quaternion_to_rotation,
 )
-from bridge.link import message_vehicle_time_s
+from bridge.vehicle_clock import message_vehicle_time_s
 from sim.world.frames import PX4_SITL_HOME, ned_to_geodetic
 
 G_NED = np.array([0.0, 0.0, STANDARD_GRAVITY_MPS2])

@@ -24,6 +24,7 @@ from bundles import write_constant_bundle
 from bridge import cli
 from bridge.mission_log import frame_source, read_policy_log, read_tlog
 from harness.faultproxy import Direction, FaultProxy, FaultProxyConfig
+from sim.mavlink.px4 import VELOCITY_YAW_TYPE_MASK
 from sim.world.truth_log import read_truth_log
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -193,7 +194,7 @@ def test_tlog_reads_with_mavlogdump(success_flight: tuple[int, dict, Path]) -> N
     assert setpoints.returncode == 0, setpoints.stderr
     lines = [ln for ln in setpoints.stdout.splitlines() if "SET_POSITION_TARGET_LOCAL_NED" in ln]
     assert len(lines) >= summary["bridge"]["steps"]
-    assert any("type_mask : 2503" in ln for ln in lines)  # velocity + yaw, as MAVSDK sends them
+    assert any(f"type_mask : {VELOCITY_YAW_TYPE_MASK}" in ln for ln in lines)  # as MAVSDK sends them
 
 
 def _mavlogdump() -> str:
@@ -382,7 +383,7 @@ def test_telemetry_blackout_commands_hold_within_half_a_second(tmp_path: Path, o
                       if src == (1, 191) and m.get_type() == "COMMAND_LONG" and m.command == 176
                       and int(m.param2) == 4 and int(m.param3) == 3 and i > 0
                       and any(s[1] == (1, 191) and s[2].get_type() == "SET_POSITION_TARGET_LOCAL_NED"
-                              and s[2].type_mask == 2503 for s in records[:i]))
+                              and s[2].type_mask == VELOCITY_YAW_TYPE_MASK for s in records[:i]))
     last_rx_us = max(t for t, src, _ in records[:hold_index] if src != (1, 191))
     hold_us = records[hold_index][0]
     assert 0.0 < (hold_us - last_rx_us) / 1e6 <= 0.5, (hold_us - last_rx_us) / 1e6

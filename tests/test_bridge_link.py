@@ -22,23 +22,16 @@ import pytest
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink2
 
+from bridge.command import CommandError
 from bridge.config import LinkConfig
-from bridge.link import (
-    CommandError,
-    ConnectionSpec,
-    ConnectionStringError,
-    LinkEventKind,
-    MavlinkLink,
-    RestartDetector,
-    TimeSync,
-    parse_connection_string,
-)
+from bridge.connection import ConnectionSpec, ConnectionStringError, parse_connection_string
+from bridge.link import MavlinkLink
+from bridge.link_status import LinkEventKind
+from bridge.vehicle_clock import RestartDetector, TimeSync
 from sim.mavlink.px4 import (
-    POSITION_YAW_TYPE_MASK,
-    VELOCITY_YAW_RATE_TYPE_MASK,
-    VELOCITY_YAW_TYPE_MASK,
+    PX4_MAIN_AUTO,
+    PX4_SUB_AUTO_LOITER,
     px4_custom_mode,
-    px4_mode_name,
 )
 
 M = mavlink2
@@ -100,25 +93,6 @@ def test_bad_connection_strings_say_why(text: str, why: str) -> None:
     assert "udpin://0.0.0.0:14540" in str(info.value)  # the accepted forms are listed
 
 
-# -- PX4 modes, type masks ----------------------------------------------------------------------------
-
-
-def test_px4_mode_names() -> None:
-    assert px4_mode_name(px4_custom_mode(6)) == "OFFBOARD"
-    assert px4_mode_name(px4_custom_mode(4, 3)) == "AUTO.LOITER"
-    assert px4_mode_name(px4_custom_mode(4, 2)) == "AUTO.TAKEOFF"
-    assert px4_mode_name(px4_custom_mode(4, 6)) == "AUTO.LAND"
-    assert px4_mode_name(px4_custom_mode(3)) == "POSCTL"
-    assert px4_mode_name(4 << 16 | 3 << 24) == "AUTO.LOITER"
-    assert px4_mode_name(px4_custom_mode(42, 1)) == "UNKNOWN(main=42, sub=1)"
-
-
-def test_type_masks_are_the_ones_px4_and_mavsdk_use() -> None:
-    assert VELOCITY_YAW_TYPE_MASK == 2503  # MAVSDK's set_velocity_ned
-    assert VELOCITY_YAW_RATE_TYPE_MASK == 1479
-    assert POSITION_YAW_TYPE_MASK == 2552  # MAVSDK's set_position_ned
-
-
 # -- TIMESYNC and restart maths -----------------------------------------------------------------------
 
 
@@ -151,7 +125,7 @@ def test_timesync_warns_once_on_a_drifting_clock(caplog: pytest.LogCaptureFixtur
     """A vehicle clock at 5x real time (SITL --speed 5) resets the estimate again and again: one warning."""
     cfg = LinkConfig()
     sync = TimeSync(cfg)
-    with caplog.at_level(logging.DEBUG, logger="bridge.link"):
+    with caplog.at_level(logging.DEBUG, logger="bridge.vehicle_clock"):
         for k in range(200):
             t0 = 10.0 + 0.1 * k
             sync.add_round_trip(t0, 5.0 * (t0 + 0.001), t0 + 0.002)
@@ -356,7 +330,8 @@ def test_unacknowledged_command_is_resent_with_a_confirmation_count() -> None:
     cfg = LinkConfig(command_timeout_s=0.1, command_retries=3)
     link = MavlinkLink(f"udpout:127.0.0.1:{vehicle.getsockname()[1]}", cfg)
     try:
-        heartbeat = enc.heartbeat_encode(M.MAV_TYPE_QUADROTOR, M.MAV_AUTOPILOT_PX4, 0, px4_custom_mode(4, 3), 3)
+        hold = px4_custom_mode(PX4_MAIN_AUTO, PX4_SUB_AUTO_LOITER)
+        heartbeat = enc.heartbeat_encode(M.MAV_TYPE_QUADROTOR, M.MAV_AUTOPILOT_PX4, 0, hold, 3)
         link.poll(0.0)  # our heartbeat tells the peer where we are
         data, bridge_addr = vehicle.recvfrom(1024)
         vehicle.sendto(heartbeat.pack(enc), bridge_addr)

@@ -28,6 +28,7 @@ from bridge.mission_log import (
     read_policy_log,
     read_tlog,
 )
+from sim.mavlink.px4 import VELOCITY_YAW_TYPE_MASK
 
 VEHICLE = mavlink2.MAVLink(None, 1, 1)
 BRIDGE = mavlink2.MAVLink(None, 1, 191)
@@ -36,8 +37,8 @@ BRIDGE = mavlink2.MAVLink(None, 1, 191)
 def _frames() -> list[bytes]:
     return [
         VEHICLE.heartbeat_encode(2, 12, 157, 6 << 16, 4).pack(VEHICLE),
-        BRIDGE.set_position_target_local_ned_encode(1234, 1, 1, 1, 2503, 0, 0, 0, 1.5, -0.25, 0.1, 0, 0, 0,
-                                                    0.5, 0).pack(BRIDGE),
+        BRIDGE.set_position_target_local_ned_encode(1234, 1, 1, 1, VELOCITY_YAW_TYPE_MASK, 0, 0, 0, 1.5, -0.25, 0.1,
+                                                    0, 0, 0, 0.5, 0).pack(BRIDGE),
         VEHICLE.statustext_encode(2, b"Crash detected").pack(VEHICLE),
     ]
 
@@ -58,7 +59,7 @@ def test_tlog_round_trip_and_pymavlink_reads_it(tmp_path: Path) -> None:
     while (msg := mlog.recv_match()) is not None:
         types.append(msg.get_type())
         if msg.get_type() == "SET_POSITION_TARGET_LOCAL_NED":
-            assert (msg.vx, msg.type_mask) == (1.5, 2503)
+            assert (msg.vx, msg.type_mask) == (1.5, VELOCITY_YAW_TYPE_MASK)
             assert msg._timestamp == pytest.approx(1_700_000_000.001)
     assert types == ["HEARTBEAT", "SET_POSITION_TARGET_LOCAL_NED", "STATUSTEXT"]
 

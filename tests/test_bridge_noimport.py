@@ -15,9 +15,20 @@ from pathlib import Path
 from test_bridge_flight import write_constant_bundle
 
 ROOT = Path(__file__).resolve().parent.parent
-FORBIDDEN_PACKAGES = ("torch", "jsbsim", "gymnasium", "lab")
-FORBIDDEN_MODULES = ("sim.sitl", "sim.autopilot.stack", "sim.vehicle.quadrotor", "sim.mavlink.endpoint", "policy.env",
-                     "policy.export", "policy.ddpg", "policy.networks")
+FORBIDDEN_PACKAGES = ("torch", "jsbsim", "gymnasium", "lab", "harness")
+# The simulated vehicle and its firmware, the SITL and its MAVLink side, and the trainer: with each its
+# sub-modules. Of sim.mavlink the companion computer may use the PX4 vocabulary and signing only.
+FORBIDDEN_MODULES = ("sim.vehicle", "sim.autopilot", "sim.sitl", "sim.sitl_cli", "sim.warmup", "policy.env",
+                     "policy.export", "policy.ddpg", "policy.networks", "policy.train", "policy.run_config")
+ALLOWED_MAVLINK = ("sim.mavlink", "sim.mavlink.px4", "sim.mavlink.signing")
+
+
+def _forbidden(module: str) -> bool:
+    if module.split(".")[0] in FORBIDDEN_PACKAGES:
+        return True
+    if module.startswith("sim.mavlink") and module not in ALLOWED_MAVLINK:
+        return True
+    return any(module == f or module.startswith(f + ".") for f in FORBIDDEN_MODULES)
 
 _PROGRAM = """
 import importlib, json, pkgutil, sys
@@ -60,5 +71,5 @@ def test_bridge_path_imports_neither_torch_nor_jsbsim(tmp_path: Path) -> None:
     bridge_modules = sorted(f"bridge.{p.stem}" for p in (ROOT / "bridge").glob("*.py") if p.stem != "__init__")
     assert result["imported"] == bridge_modules  # every module of bridge/, the command line included
     assert "bridge.cli" in bridge_modules
-    leaked = sorted(m for m in modules if m.split(".")[0] in FORBIDDEN_PACKAGES or m in FORBIDDEN_MODULES)
+    leaked = sorted(m for m in modules if _forbidden(m))
     assert leaked == [], f"the bridge path imported {leaked}"

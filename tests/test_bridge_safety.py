@@ -15,7 +15,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 from bridge.config import SafetyConfig
 from bridge.ekf import EkfHealth
 from bridge.safety import ActionGuard, Corridor, VehicleMonitor, VelocityLimiter, Watchdog
-from sim.mavlink.px4 import px4_custom_mode
+from sim.mavlink.px4 import PX4_MAIN_AUTO, PX4_MAIN_OFFBOARD, PX4_SUB_AUTO_LAND, PX4_SUB_AUTO_LOITER, px4_custom_mode
 from sim.world.frames import mission_to_ned
 from sim.world.mission import Route
 from sim.world.route import RouteFrame
@@ -99,13 +99,13 @@ def test_corridor() -> None:
 
 def test_vehicle_monitor_failsafe_only_when_not_commanded() -> None:
     mon = VehicleMonitor()
-    mon.handle(_heartbeat(6))
+    mon.handle(_heartbeat(PX4_MAIN_OFFBOARD))
     assert mon.in_offboard and mon.failsafe_reason is None
-    mon.handle(_heartbeat(4, 3))  # not expecting OFFBOARD yet: a mode change of the checklist
+    mon.handle(_heartbeat(PX4_MAIN_AUTO, PX4_SUB_AUTO_LOITER))  # OFFBOARD not expected yet: the checklist changed it
     assert mon.failsafe_reason is None
-    mon.handle(_heartbeat(6))
+    mon.handle(_heartbeat(PX4_MAIN_OFFBOARD))
     mon.expect_offboard(True)
-    mon.handle(_heartbeat(4, 3))
+    mon.handle(_heartbeat(PX4_MAIN_AUTO, PX4_SUB_AUTO_LOITER))
     assert mon.failsafe_reason is not None and "AUTO.LOITER" in mon.failsafe_reason
     assert [m for _, m in mon.mode_changes] == ["OFFBOARD", "AUTO.LOITER", "OFFBOARD", "AUTO.LOITER"]
 
@@ -117,13 +117,13 @@ def test_vehicle_monitor_crash_from_statustext_and_from_disarm() -> None:
     mon.handle(_decode(ENCODER.statustext_encode(mavlink2.MAV_SEVERITY_CRITICAL, b"Crash detected")))
     assert "Crash detected" in mon.crash_reason
     mon = VehicleMonitor()
-    mon.handle(_heartbeat(6, armed=True))
-    mon.handle(_heartbeat(6, armed=False))
+    mon.handle(_heartbeat(PX4_MAIN_OFFBOARD, armed=True))
+    mon.handle(_heartbeat(PX4_MAIN_OFFBOARD, armed=False))
     assert mon.crash_reason == "the vehicle disarmed in flight"
     mon = VehicleMonitor()
-    mon.handle(_heartbeat(4, 6, armed=True))
+    mon.handle(_heartbeat(PX4_MAIN_AUTO, PX4_SUB_AUTO_LAND, armed=True))
     mon.expect_disarm()
-    mon.handle(_heartbeat(4, 6, armed=False))  # the disarm after landing is expected
+    mon.handle(_heartbeat(PX4_MAIN_AUTO, PX4_SUB_AUTO_LAND, armed=False))  # the disarm after landing is expected
     assert mon.crash_reason is None
 
 

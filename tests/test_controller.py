@@ -10,6 +10,7 @@ import pytest
 from sim.autopilot.controller import (
     AttitudeControl,
     MixerConfig,
+    TrajectorySetpoint,
     body_z_to_attitude,
     mix,
     quat_dcm_z,
@@ -20,9 +21,6 @@ from sim.autopilot.params import ParameterStore
 from sim.autopilot.stack import Autopilot
 from sim.vehicle.sensors import SensorNoise
 from sim.world.mission import parse_mission
-
-# Velocity setpoint with yaw and yaw rate ignored (POSITION_TARGET_TYPEMASK: ignore x,y,z,ax,ay,az,yaw,yaw_rate).
-VELOCITY_ONLY = 3527
 
 OPEN = parse_mission("""
 name: open_test
@@ -78,12 +76,12 @@ def _hovering(noise: SensorNoise, seed: int = 3) -> Autopilot:
 
 
 def _velocity_step(ap: Autopilot, vx: float, duration_s: float) -> np.ndarray:
-    ap.set_position_target_local_ned(VELOCITY_ONLY, (0, 0, 0), (0, 0, 0), (0, 0, 0), 0.0, 0.0)
+    ap.set_trajectory_setpoint(TrajectorySetpoint(velocity_ned_mps=(0.0, 0.0, 0.0)))
     assert ap.set_px4_mode(6) == 0
     out = []
     for k in range(round(duration_s / ap.dt_s)):
         if k % 5 == 0:
-            ap.set_position_target_local_ned(VELOCITY_ONLY, (0, 0, 0), (vx, 0, 0), (0, 0, 0), 0.0, 0.0)
+            ap.set_trajectory_setpoint(TrajectorySetpoint(velocity_ned_mps=(vx, 0.0, 0.0)))
         ap.step()
         out.append(ap.truth.velocity_ned_mps[0])
     return np.array(out)

@@ -204,7 +204,7 @@ LOCAL_EVERY_STEPS = 8      # 31 Hz (the bridge asks for 30)
 
 
 def _telemetry(ap: Autopilot, until_s: float) -> Iterator[mavlink2.MAVLink_message]:
-    """The messages the SITL would send while `ap` flies to `until_s`, in MAVLink units (sim/mavlink/endpoint.py)."""
+    """The messages the SITL would send while `ap` flies to `until_s`, in MAVLink units (sim/mavlink/telemetry.py)."""
     step = 0
     while ap.time_s < until_s:
         ap.step()

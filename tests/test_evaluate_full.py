@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import csv
 import json
+import math
 from pathlib import Path
 
 import numpy as np
@@ -17,11 +18,12 @@ from bundles import write_constant_bundle, write_open_mission
 from sitl_fixtures import WireClient, free_udp_port, write_empty_mission
 from test_sitl_pymavlink import lockstep_takeoff_to_offboard
 
-from lab.evaluate_full import CSV_NAME, JSON_NAME, MARKDOWN_NAME, FullEvalConfig, evaluate_full, jittered_start
+from lab.evaluate_full import CSV_NAME, JSON_NAME, MARKDOWN_NAME, FullEvalConfig, evaluate_full
 from lab.replay import replay_log
 from lab.sitl_fork import ForkedSitl, SitlForkServer
 from sim.sitl import SitlProcess
 from sim.world.mission import load_mission
+from sim.world.trials import trial_start
 
 
 @pytest.fixture(scope="module")
@@ -43,7 +45,7 @@ def test_four_trials_on_two_workers(setup: tuple[Path, Path, Path]) -> None:
     starts = np.array([[float(r[k]) for k in ("start_x_m", "start_y_m", "start_z_m")] for r in rows])
     assert len({tuple(s) for s in starts.round(6)}) == 4  # every seed its own start ...
     assert np.all(np.abs(starts - np.asarray(mission.route.start)) <= np.asarray(mission.trials.start_jitter_m))
-    assert np.allclose(starts[1], jittered_start(mission, 11))  # ... drawn from the trial's seed
+    assert np.allclose(starts[1], trial_start(mission, 11))  # ... drawn from the trial's seed, as the env draws it
     report = json.loads((out / JSON_NAME).read_text())
     per = report["missions"][str(mission_path)]
     # The bridge stops on its EKF's arrival at the goal ball's edge; success is judged on the truth, so a
@@ -92,6 +94,13 @@ def test_bad_input_is_refused_before_any_trial(setup: tuple[Path, Path, Path]) -
         evaluate_full(bundle, [str(mission_path)], trials=1, workers=0, out_dir=work / "bad", progress=False)
     with pytest.raises(UserInputError, match=r"nothing\.snakefly"):
         evaluate_full(work / "nothing.snakefly", [str(mission_path)], trials=1, out_dir=work / "bad", progress=False)
+
+
+@pytest.mark.parametrize("value", [0.0, -1.0, math.inf, math.nan, True, "5"])
+def test_bad_wall_clock_limits_are_refused_naming_the_field(value: object) -> None:
+    with pytest.raises(ValueError, match=r"FullEvalConfig\.kill_grace_s = .*: must be a positive finite number "
+                                         r"of seconds"):
+        FullEvalConfig(kill_grace_s=value)  # type: ignore[arg-type]
 
 
 def _lockstep_flight(server: SitlForkServer | None, mission: Path, seed: int, log_dir: Path) \

@@ -32,8 +32,10 @@ from pymavlink.dialects.v20 import common as mavlink2
 from sim import _fcu_kernels as k
 from sim.autopilot.controller import AttitudeControl, MixerConfig, RateControl
 from sim.autopilot.params import ParameterStore
-from sim.mavlink import endpoint as endpoint
-from sim.mavlink.endpoint import _PACKERS, FieldValues, LinkConfig, MavlinkLink, VehicleIdentity
+from sim.mavlink import framing
+from sim.mavlink.framing import STREAM_PACKERS, FieldValues
+from sim.mavlink.identity import VehicleIdentity
+from sim.mavlink.instance import InstanceConfig, MavlinkInstance
 from sim.vehicle.quadrotor import QuadrotorVehicle
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -46,6 +48,7 @@ if sys.argv[1] == "interpreted":  # before anything imports the kernels' users
     for name, obj in list(vars(kernels).items()):
         if isinstance(obj, CPUDispatcher):
             setattr(kernels, name, obj.py_func)
+from sim.autopilot.controller import TrajectorySetpoint
 from sim.autopilot.stack import Autopilot
 from sim.world.mission import load_mission
 ap = Autopilot(load_mission("train"), seed=11)
@@ -60,11 +63,11 @@ def run(seconds):
 run(1.0)
 assert ap.arm() == 0 and ap.takeoff(2.0) == 0
 run(2.0)
-ap.set_position_target_local_ned(2503, (0, 0, 0), (1.0, -0.5, 0.0), (0, 0, 0), 0.4, 0.0)
+assert ap.set_trajectory_setpoint(TrajectorySetpoint(velocity_ned_mps=(1.0, -0.5, 0.0), yaw_rad=0.4))
 assert ap.set_px4_mode(6) == 0
 run(0.6)
 ap.reset_airborne((4.0, 1.0, -3.0), 0.2, 5)
-ap.set_position_target_local_ned(2503, (0, 0, 0), (0.5, 0.0, 0.0), (0, 0, 0), 0.2, 0.0)
+assert ap.set_trajectory_setpoint(TrajectorySetpoint(velocity_ned_mps=(0.5, 0.0, 0.0), yaw_rad=0.2))
 run(0.4)
 json.dump([[repr(c) for c in r] for r in rows], sys.stdout)
 """
@@ -199,11 +202,11 @@ def _random_values(packer, rng: random.Random) -> tuple:
 
 
 @pytest.mark.parametrize("crc", ["fastcrc", "pymavlink x25crc"])
-@pytest.mark.parametrize("msg_id", sorted(_PACKERS))
+@pytest.mark.parametrize("msg_id", sorted(STREAM_PACKERS))
 def test_frame_packer_builds_pymavlink_s_bytes(msg_id, crc, monkeypatch):
     if crc != "fastcrc":  # the fallback when pymavlink has no C CRC function
-        monkeypatch.setattr(endpoint, "_MCRF4XX", None)
-    packer = _PACKERS[msg_id]
+        monkeypatch.setattr(framing, "_MCRF4XX", None)
+    packer = STREAM_PACKERS[msg_id]
     rng = random.Random(msg_id)
     mav = mavlink2.MAVLink(None, 1, 1)
     for i in range(300):
@@ -215,16 +218,16 @@ def test_frame_packer_builds_pymavlink_s_bytes(msg_id, crc, monkeypatch):
 
 def test_signed_link_falls_back_to_pymavlink_signing():
     key = bytes(range(32))
-    link = MavlinkLink(LinkConfig("signed", 0, 9), VehicleIdentity())
-    receiver = MavlinkLink(LinkConfig("receiver", 0, 9), VehicleIdentity())
+    link = MavlinkInstance(InstanceConfig("signed", 0, 9), VehicleIdentity())
+    receiver = MavlinkInstance(InstanceConfig("receiver", 0, 9), VehicleIdentity())
     try:
         link.remote_address = ("127.0.0.1", receiver.local_port)
         link.encoder.signing.secret_key = key
         link.encoder.signing.sign_outgoing = True
         link.encoder.signing.timestamp = 1
         values = (1234, 0.1, -0.2, 0.3, 0.01, 0.02, -0.03)
-        link.send(FieldValues(_PACKERS[mavlink2.MAVLINK_MSG_ID_ATTITUDE], values))
-        receiver._parser.signing.secret_key = key
+        link.send(FieldValues(STREAM_PACKERS[mavlink2.MAVLINK_MSG_ID_ATTITUDE], values))
+        receiver.parser.signing.secret_key = key
         deadline = 200
         got = []
         while not got and deadline:

@@ -34,7 +34,7 @@ from fault_flights import (
 )
 
 from bridge.config import SafetyConfig
-from bridge.sequence import FINAL_DISARMED, FINAL_FAILSAFE_PREFIX
+from bridge.flight_result import FINAL_DISARMED, FINAL_FAILSAFE_PREFIX
 from harness.faultproxy import FaultProxy, FaultProxyConfig
 from sim.world.truth_log import TruthLog
 

@@ -20,6 +20,7 @@ import numpy as np
 import pytest
 import yaml
 from bundles import write_constant_bundle, write_open_mission
+from sitl_fixtures import HOLD_MODE
 
 from bridge.mission_log import read_tlog
 from lab.replay import SETPOINT_TOLERANCE_MPS, replay_log, replay_tlog
@@ -242,7 +243,7 @@ def _fly_with_pymavlink_logging(mission: Path, tlog: Path) -> None:
         assert c.command(m.MAV_CMD_COMPONENT_ARM_DISARM, 1) == m.MAV_RESULT_ACCEPTED
         nan = math.nan
         assert c.command(m.MAV_CMD_NAV_TAKEOFF, nan, nan, nan, nan, nan, nan, nan) == m.MAV_RESULT_ACCEPTED
-        c.wait_for(lambda msg: msg.get_type() == "HEARTBEAT" and c.px4_mode() == (4, 3)
+        c.wait_for(lambda msg: msg.get_type() == "HEARTBEAT" and c.px4_mode() == HOLD_MODE
                    and -c.position_ned()[2] > 2.2, 30, "take-off done, holding")
         c.send_velocity_ned(0.0, 0.0, 0.0)
         assert c.command(m.MAV_CMD_DO_SET_MODE, 1, 6) == m.MAV_RESULT_ACCEPTED
@@ -255,7 +256,7 @@ def _fly_with_pymavlink_logging(mission: Path, tlog: Path) -> None:
                 next_send = time.monotonic() + 0.02
             c.poll(0.005)
         assert c.command(m.MAV_CMD_DO_SET_MODE, 1, 4, 3) == m.MAV_RESULT_ACCEPTED
-        c.wait_for(lambda msg: msg.get_type() == "HEARTBEAT" and c.px4_mode() == (4, 3), 5, "HOLD")
+        c.wait_for(lambda msg: msg.get_type() == "HEARTBEAT" and c.px4_mode() == HOLD_MODE, 5, "HOLD")
         c.wait_for(lambda msg: msg.get_type() == "LOCAL_POSITION_NED" and c.sim_time_s > t0 + 5.0, 10, "hold a while")
     finally:
         log.close()

@@ -25,13 +25,17 @@ import pytest
 from bundles import write_constant_bundle
 from scipy.stats import t as student_t
 
+from lab.reproduce.plan import ReproduceConfig, plan_models
+from lab.reproduce.run import reproduce
+from lab.reproduce.stats import cell_stats
+from lab.reproduce.tables import PLACEHOLDER
+from lab.reproduce.trials import EnvTrialRunner, EnvTrialSpec
 from policy.config import PAPER_VARIANTS
+from policy.shipped import ACTORS_DIR
 from sim.errors import UserInputError
-from snakefly import reproduce as rp
 from snakefly.cli import main
-from snakefly.reproduce import EnvTrialRunner, EnvTrialSpec, ReproduceConfig
 
-SHIPPED_W_SMOOTH = Path(rp.__file__).resolve().parent.parent / "policy" / "actors" / "w_smooth.snakefly"
+SHIPPED_W_SMOOTH = ACTORS_DIR / "w_smooth.snakefly"
 UNTRAINED = ("deep_dist", "shallow_dist", "deep_vec")
 
 
@@ -195,23 +199,23 @@ def check_tables_against_csvs(out: Path, tables: tuple[str, ...]) -> int:
     (81, 263, 0.2553, 0.3662), (15, 148, 0.0624, 0.1605), (0, 20, 0.0, 0.1611), (1, 29, 0.0061, 0.1718)])
 def test_success_interval_is_wilson_against_published_values(k: int, n: int, low: float, high: float) -> None:
     rows = [{"mission": "ts1", "outcome": "x", "success": i < k, "collided": False} for i in range(n)]
-    stat = rp.cell_stats(rows)["success_rate"]
+    stat = cell_stats(rows)["success_rate"]
     assert stat["value"] == k / n and stat["count"] == k and stat["interval"] == "Wilson"
     assert (round(stat["ci95_low"], 4), round(stat["ci95_high"], 4)) == (low, high)
 
 
 def test_plan_shallow_vec_is_trained_as_wo_smooth(actors: Path, tmp_path: Path) -> None:
-    trained = rp.plan_models(ReproduceConfig("paper", tmp_path))
+    trained = plan_models(ReproduceConfig("paper", tmp_path))
     assert [(e.name, e.fills) for e in trained] == [
         ("wo_smooth", ["wo_smooth", "shallow_vec"]), ("w_smooth", ["w_smooth"]), ("deep_dist", ["deep_dist"]),
         ("shallow_dist", ["shallow_dist"]), ("deep_vec", ["deep_vec"])]
-    assert [e.name for e in rp.plan_models(ReproduceConfig("table2", tmp_path))] == \
+    assert [e.name for e in plan_models(ReproduceConfig("table2", tmp_path))] == \
         ["deep_dist", "shallow_dist", "deep_vec", "wo_smooth"]
     # A shipped shallow_vec actor of its own is evaluated on its own.
     own = tmp_path / "own"
     shutil.copytree(actors, own)
     shutil.copy(own / "wo_smooth.snakefly", own / "shallow_vec.snakefly")
-    shipped = rp.plan_models(ReproduceConfig("paper", tmp_path, use_shipped=True, actors_dir=own))
+    shipped = plan_models(ReproduceConfig("paper", tmp_path, use_shipped=True, actors_dir=own))
     assert ("shallow_vec", ["shallow_vec"]) in [(e.name, e.fills) for e in shipped]
 
 
@@ -285,7 +289,7 @@ def test_shipped_env_pipeline_tables_equal_their_csvs(actors: Path, tmp_path: Pa
                    "--trials 3 --seed 3 --jobs 1 --time-limit-s 40 --use-shipped", "**Machine:**", "**Versions:**",
                    "seeds 3-5", "shallow + vec is evaluated as WO_smooth"):
         assert needle in text, needle
-    assert text.count(rp.PLACEHOLDER) == 4  # the prose the lead writes, and nothing invented in its place
+    assert text.count(PLACEHOLDER) == 4  # the prose the lead writes, and nothing invented in its place
 
 
 def test_ctrl_c_keeps_finished_models_and_the_same_command_continues(actors: Path, tmp_path: Path) -> None:
@@ -299,7 +303,7 @@ def test_ctrl_c_keeps_finished_models_and_the_same_command_continues(actors: Pat
                 os.kill(os.getpid(), signal.SIGINT)  # a real Ctrl-C: Python raises KeyboardInterrupt in this thread
             return super().__call__(spec)
 
-    first = rp.reproduce(config, progress=False, runner=CtrlCOnSecondModel())
+    first = reproduce(config, progress=False, runner=CtrlCOnSecondModel())
     assert first.interrupted
     results = json.loads((out / "results.json").read_text())
     assert results["status"] == "interrupted"
@@ -311,13 +315,13 @@ def test_ctrl_c_keeps_finished_models_and_the_same_command_continues(actors: Pat
     marker = out / "eval" / "wo_smooth" / "reproduce.json"
     finished_at = marker.stat().st_mtime_ns
 
-    second = rp.reproduce(config, progress=False)
+    second = reproduce(config, progress=False)
     assert not second.interrupted and second.results["status"] == "complete"
     assert marker.stat().st_mtime_ns == finished_at  # the finished model was reused, not flown again
     check_tables_against_csvs(out, ("table1",))
     # The same --out with other trial settings is refused instead of mixing trials.
     with pytest.raises(UserInputError, match="trials_per_scene 2 -> 3"):
-        rp.reproduce(ReproduceConfig("table1", out, use_shipped=True, actors_dir=actors, pipeline="env", trials=3,
+        reproduce(ReproduceConfig("table1", out, use_shipped=True, actors_dir=actors, pipeline="env", trials=3,
                                      jobs=1, time_limit_s=5.0), progress=False)
 
 

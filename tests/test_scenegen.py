@@ -4,12 +4,12 @@ and the env that draws one per reset. Timing is not tested here."""
 from __future__ import annotations
 
 import warnings
-from collections import deque
 
 import gymnasium
 import numpy as np
 import pytest
 import yaml
+from free_space import route_connected
 from gymnasium.utils.env_checker import check_env
 
 from policy.env import EnvConfig, NavEnv
@@ -28,37 +28,6 @@ def scenes() -> list[Mission]:
     return [generate_mission(rng, CONFIG) for _ in range(SCENES)]
 
 
-def _bfs_connected(mission: Mission, clearance_m: float, grid_m: float = 0.1) -> bool:
-    """An independent check (plain BFS on a finer grid, as tests/test_scenes.py): start reaches goal."""
-    scene = Scene.from_mission(mission)
-    c = mission.container
-    z = mission.route.start[2]
-    xs = np.arange(0.0, c.length_m, grid_m)
-    ys = np.arange(-c.width_m / 2, c.width_m / 2, grid_m)
-    gx, gy = np.meshgrid(xs, ys, indexing="ij")
-    free = scene.distances(np.column_stack([gx.ravel(), gy.ravel(), np.full(gx.size, z)])).reshape(gx.shape) \
-        > clearance_m
-
-    def cell(p: tuple[float, ...]) -> tuple[int, int]:
-        return round(p[0] / grid_m), round((p[1] + c.width_m / 2) / grid_m)
-
-    start, goal = cell(mission.route.start), cell(mission.route.goal)
-    if not (free[start] and free[goal]):
-        return False
-    seen = np.zeros_like(free)
-    seen[start] = True
-    queue = deque([start])
-    while queue:
-        i, j = queue.popleft()
-        if (i, j) == goal:
-            return True
-        for n in ((i + 1, j), (i - 1, j), (i, j + 1), (i, j - 1)):
-            if 0 <= n[0] < free.shape[0] and 0 <= n[1] < free.shape[1] and free[n] and not seen[n]:
-                seen[n] = True
-                queue.append(n)
-    return False
-
-
 def test_generated_missions_validate_like_files(scenes: list[Mission]) -> None:
     for mission in scenes:
         text = yaml.safe_dump(mission.model_dump(mode="json"), sort_keys=False)
@@ -73,7 +42,7 @@ def test_generated_missions_validate_like_files(scenes: list[Mission]) -> None:
 def test_generated_missions_are_flyable_by_an_independent_search(scenes: list[Mission]) -> None:
     for mission in scenes:
         assert is_flyable(mission, CONFIG)
-        assert _bfs_connected(mission, CONFIG.clearance_m), mission.description
+        assert route_connected(mission, CONFIG.clearance_m), mission.description
     assert CONFIG.clearance_m == pytest.approx(VEHICLE_RADIUS_M + 0.6)
 
 
@@ -229,7 +198,7 @@ def test_screened_doors_stand_behind_a_blocking_solid_and_stay_flyable() -> None
     screened = 0
     for _ in range(15):
         mission = generate_mission(rng, cfg)
-        assert is_flyable(mission, cfg) and _bfs_connected(mission, cfg.clearance_m), mission.description
+        assert is_flyable(mission, cfg) and route_connected(mission, cfg.clearance_m), mission.description
         door = next(o for o in mission.obstacles if o.shape == "door")
         panel_x = door.center[0] - door.thickness_m / 2
         route_z = mission.route.start[2]

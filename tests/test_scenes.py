@@ -1,9 +1,9 @@
 """The bundled scenes are what the paper describes: the straight route is blocked, smooth detours exist."""
 
-from collections import deque
 
 import numpy as np
 import pytest
+from free_space import route_connected
 
 from sim.world.geometry import Scene
 from sim.world.margins import DEFAULT_MARGINS
@@ -11,7 +11,6 @@ from sim.world.mission import HexPrism, load_mission
 
 # A ~1 kg quadrotor's footprint (0.23 m arms plus propellers), as a sphere.
 VEHICLE_RADIUS_M = 0.35
-GRID_M = 0.1
 
 
 def test_bundled_names() -> None:
@@ -49,31 +48,6 @@ def test_straight_route_is_blocked(name: str) -> None:
 def test_a_detour_with_clearance_exists(name: str) -> None:
     """Breadth-first search on a grid at route height: start and goal connect through free space whose
     clearance keeps the vehicle out of the hard margin zone."""
-    mission = load_mission(name)
-    scene = Scene.from_mission(mission)
-    c = mission.container
-    z = mission.route.start[2]
-    xs = np.arange(0.0, c.length_m, GRID_M)
-    ys = np.arange(-c.width_m / 2, c.width_m / 2, GRID_M)
-    gx, gy = np.meshgrid(xs, ys, indexing="ij")
-    clearance = scene.distances(np.column_stack([gx.ravel(), gy.ravel(), np.full(gx.size, z)])).reshape(gx.shape)
-    free = clearance > VEHICLE_RADIUS_M + DEFAULT_MARGINS.d_hard_m
-
-    def cell(p: tuple[float, ...]) -> tuple[int, int]:
-        return round(p[0] / GRID_M), round((p[1] + c.width_m / 2) / GRID_M)
-
-    start, goal = cell(mission.route.start), cell(mission.route.goal)
-    assert free[start] and free[goal]
-    seen = np.zeros_like(free)
-    seen[start] = True
-    queue = deque([start])
-    while queue:
-        i, j = queue.popleft()
-        if (i, j) == goal:
-            return
-        for di, dj in ((1, 0), (-1, 0), (0, 1), (0, -1)):
-            n = (i + di, j + dj)
-            if 0 <= n[0] < free.shape[0] and 0 <= n[1] < free.shape[1] and free[n] and not seen[n]:
-                seen[n] = True
-                queue.append(n)
-    pytest.fail(f"{name}: no path from start to goal keeps {VEHICLE_RADIUS_M + DEFAULT_MARGINS.d_hard_m} m clear")
+    clearance_m = VEHICLE_RADIUS_M + DEFAULT_MARGINS.d_hard_m
+    if not route_connected(load_mission(name), clearance_m):
+        pytest.fail(f"{name}: no path from start to goal keeps {clearance_m} m clear")

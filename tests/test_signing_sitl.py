@@ -124,7 +124,7 @@ def test_signed_client_arms_and_takes_off_and_sees_only_signed_packets(tmp_path:
 
 def test_unsigned_and_wrongly_signed_arm_commands_are_never_acted_on(tmp_path: Path, key_file: Path,
                                                                      caplog: pytest.LogCaptureFixture) -> None:
-    caplog.set_level(logging.WARNING, logger="sim.mavlink.endpoint")
+    caplog.set_level(logging.WARNING, logger="sim.mavlink.instance")
     remote = free_udp_port()
     n_unsigned_v2, n_unsigned_v1, n_wrong_key = 400, 200, 600  # 1,200 in all
     with SitlServer(_config(tmp_path, remote, key_file)) as sitl:

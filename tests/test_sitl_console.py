@@ -19,15 +19,16 @@ import threading
 import time
 from pathlib import Path
 
-from sitl_fixtures import WireClient, free_udp_port, mavlink2, write_empty_mission
+from sitl_fixtures import HOLD_MODE, OFFBOARD_MODE, WireClient, free_udp_port, mavlink2, write_empty_mission
 
-from sim.sitl import READY_LINE, console_line
+from sim.sitl import READY_LINE
+from sim.sitl_cli import console_line
 
 M = mavlink2
 ROOT = Path(__file__).resolve().parent.parent
 CONSOLE_LINE = re.compile(r"^\[\s*(\d+\.\d{3}) s\] ([A-Z]+) +(\S.*)$")
-PX4_OFFBOARD = (6, 0)
-PX4_HOLD = (4, 3)
+PX4_OFFBOARD = OFFBOARD_MODE
+PX4_HOLD = HOLD_MODE
 
 # Two obstacles, the second one (obstacles[1], a cylinder) straight ahead of the take-off point, the first
 # (a sphere) off to the side: the crash line must name the one that was hit, not the first nor the nearest

@@ -1,6 +1,6 @@
 """At --speed max the SITL sends several MAVLink frames per UDP datagram; clients see the same messages.
 
-Coalescing (sim/mavlink/endpoint.py, LinkConfig.coalesce_datagrams) saves a sendto and a wake-up of the
+Coalescing (sim/mavlink/instance.py, InstanceConfig.coalesce_datagrams) saves a sendto and a wake-up of the
 client per frame, which is what limits the fast mode. It must not change what a client receives: the
 same lockstep flight flown once at --speed max (coalesced) and once at a finite speed (one frame per
 datagram, as PX4 sends) gives the same telemetry, message for message, through pymavlink's mavudp parser.
@@ -16,7 +16,7 @@ from typing import Any
 
 from sitl_fixtures import WireClient, free_udp_port, mavlink2, write_empty_mission
 
-from sim.mavlink.endpoint import COALESCED_DATAGRAM_MAX_BYTES
+from sim.mavlink.instance import COALESCED_DATAGRAM_MAX_BYTES
 from sim.sitl import LockstepConfig, SitlConfig, SitlServer
 
 M = mavlink2

@@ -14,9 +14,11 @@ import struct
 import time
 from pathlib import Path
 
-from sitl_fixtures import WireClient, free_udp_port, mavlink2, write_empty_mission
+from sitl_fixtures import OFFBOARD_MODE, WireClient, free_udp_port, mavlink2, write_empty_mission
 
-from sim.mavlink.endpoint import LinkConfig, MavlinkLink, VehicleIdentity
+from sim.mavlink.identity import VehicleIdentity
+from sim.mavlink.instance import InstanceConfig, MavlinkInstance
+from sim.mavlink.px4 import VELOCITY_YAW_TYPE_MASK
 from sim.sitl import SitlConfig, SitlServer
 
 M = mavlink2
@@ -38,8 +40,8 @@ def _unknown_id_frame(msg_id: int = 0xABCDE) -> bytes:
     return header + payload + b"\x00\x00"
 
 
-def _link() -> MavlinkLink:
-    return MavlinkLink(LinkConfig("test", 0, 9), VehicleIdentity())
+def _link() -> MavlinkInstance:
+    return MavlinkInstance(InstanceConfig("test", 0, 9), VehicleIdentity())
 
 
 def test_garbage_bad_crc_and_unknown_ids_are_counted_not_raised() -> None:
@@ -110,7 +112,7 @@ def _hostile_frames(enc: M.MAVLink, rng: random.Random) -> dict[str, list[bytes]
     force_disarm = enc.command_long_encode(1, 1, M.MAV_CMD_COMPONENT_ARM_DISARM, 0, 0, 21196, 0, 0, 0, 0, 0)
     bad_crc = bytearray(force_disarm.pack(enc))
     bad_crc[-2] ^= 0x5A
-    mask = 2503  # velocity + yaw
+    mask = VELOCITY_YAW_TYPE_MASK
     frames: dict[str, list[bytes]] = {
         "garbage": [rng.randbytes(n) for n in (1, 7, 64, 280, 1500)] + [b"\xfd" * 300, b"\xfe\x09" + b"\x00" * 5],
         "bad_crc": [bytes(bad_crc)],
@@ -201,7 +203,7 @@ def test_hostile_input_is_counted_and_never_moves_the_vehicle(tmp_path: Path) ->
             hover_for(2.0)
             after = c.position_ned()
             # Still flying offboard, armed, where it was; and still answering.
-            assert c.armed() and c.px4_mode() == (6, 0)
+            assert c.armed() and c.px4_mode() == OFFBOARD_MODE
             assert math.dist(before, after) < 0.3, (before, after)
             c.mav.ping_send(1, 2, 0, 0)
             c.wait_for(lambda m: m.get_type() == "PING" and m.seq == 2, 5, "PING answer after the attack")

@@ -28,6 +28,7 @@ from mavsdk_grpc import System
 from mavsdk_grpc.mission_raw import MissionItem, MissionRawError, MissionRawResult
 from mavsdk_grpc.offboard import VelocityNedYaw
 from mavsdk_grpc.telemetry import FlightMode
+from mavsdk_streams import first_item
 from sitl_fixtures import free_tcp_port, free_udp_port, write_empty_mission
 
 from sim.sitl import SitlProcess
@@ -44,26 +45,13 @@ GOTO_EAST_M = 3.0
 MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, MAV_CMD_NAV_WAYPOINT = 6, 16
 
 
-async def _first(stream: Any, predicate: Any, timeout_s: float, what: str) -> Any:
-    """The first item of a MAVSDK telemetry stream that satisfies `predicate`, within `timeout_s`."""
-    async def scan() -> Any:
-        async for item in stream:
-            if predicate(item):
-                return item
-        raise AssertionError(f"stream ended before {what}")
-    try:
-        return await asyncio.wait_for(scan(), timeout_s)
-    except TimeoutError:
-        raise AssertionError(f"MAVSDK: timed out after {timeout_s} s waiting for {what}") from None
-
-
 async def _fly(drone: System, sitl_remote_port: int) -> dict[str, float]:
     print("-- Waiting for the drone to connect")
     await drone.connect(system_address=f"udpin://127.0.0.1:{sitl_remote_port}")
-    await _first(drone.core.connection_state(), lambda s: s.is_connected, 20, "connection")
+    await first_item(drone.core.connection_state(), lambda s: s.is_connected, 20, "connection")
 
     print("-- Waiting for global position, home position and armable")
-    await _first(drone.telemetry.health(),
+    await first_item(drone.telemetry.health(),
                  lambda h: h.is_global_position_ok and h.is_home_position_ok and h.is_armable, 30, "health")
 
     print("-- Parameters: a float read, write, read back; an INT32 read (bytewise encoding)")
@@ -73,7 +61,7 @@ async def _fly(drone: System, sitl_remote_port: int) -> dict[str, float]:
     assert await drone.param.get_param_int("COM_OBL_RC_ACT") == 5
 
     print("-- Mission protocol: the (empty) plan downloads; an upload is refused at once, not timed out")
-    home = await _first(drone.telemetry.home(), lambda _: True, 5, "home")
+    home = await first_item(drone.telemetry.home(), lambda _: True, 5, "home")
     assert await drone.mission_raw.download_mission() == []
     waypoint = MissionItem(0, MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, MAV_CMD_NAV_WAYPOINT, 1, 1, 0.0, 0.0, 0.0,
                            math.nan, round(home.latitude_deg * 1e7), round(home.longitude_deg * 1e7), 3.0, 0)
@@ -86,21 +74,21 @@ async def _fly(drone: System, sitl_remote_port: int) -> dict[str, float]:
 
     print("-- Taking off")
     await drone.action.takeoff()
-    await _first(drone.telemetry.position(), lambda p: p.relative_altitude_m > 2.7, 20, "take-off altitude")
-    await _first(drone.telemetry.flight_mode(), lambda m: m == FlightMode.HOLD, 15, "HOLD after take-off")
+    await first_item(drone.telemetry.position(), lambda p: p.relative_altitude_m > 2.7, 20, "take-off altitude")
+    await first_item(drone.telemetry.flight_mode(), lambda m: m == FlightMode.HOLD, 15, "HOLD after take-off")
 
     print("-- Setting the initial setpoint")
     await drone.offboard.set_velocity_ned(VelocityNedYaw(0.0, 0.0, 0.0, 0.0))
 
     print("-- Starting offboard")
     await drone.offboard.start()
-    await _first(drone.telemetry.flight_mode(), lambda m: m == FlightMode.OFFBOARD, 5, "OFFBOARD")
-    start = await _first(drone.telemetry.position_velocity_ned(), lambda _: True, 5, "position")
+    await first_item(drone.telemetry.flight_mode(), lambda m: m == FlightMode.OFFBOARD, 5, "OFFBOARD")
+    start = await first_item(drone.telemetry.position_velocity_ned(), lambda _: True, 5, "position")
 
     print(f"-- Flying {CRUISE_NORTH_MPS} m/s north for {CRUISE_S} s")
     await drone.offboard.set_velocity_ned(VelocityNedYaw(CRUISE_NORTH_MPS, 0.0, 0.0, 0.0))
     await asyncio.sleep(CRUISE_S)
-    cruise = await _first(drone.telemetry.position_velocity_ned(), lambda _: True, 5, "position")
+    cruise = await first_item(drone.telemetry.position_velocity_ned(), lambda _: True, 5, "position")
 
     print("-- Braking")
     await drone.offboard.set_velocity_ned(VelocityNedYaw(0.0, 0.0, 0.0, 0.0))
@@ -108,10 +96,10 @@ async def _fly(drone: System, sitl_remote_port: int) -> dict[str, float]:
 
     print("-- Stopping offboard")
     await drone.offboard.stop()
-    await _first(drone.telemetry.flight_mode(), lambda m: m == FlightMode.HOLD, 5, "HOLD after offboard")
+    await first_item(drone.telemetry.flight_mode(), lambda m: m == FlightMode.HOLD, 5, "HOLD after offboard")
 
     print(f"-- Going to {GOTO_EAST_M} m east (action.goto_location: MAV_CMD_DO_REPOSITION), same altitude")
-    here = await _first(drone.telemetry.position_velocity_ned(), lambda _: True, 5, "position")
+    here = await first_item(drone.telemetry.position_velocity_ned(), lambda _: True, 5, "position")
     target_ned = (here.position.north_m, here.position.east_m + GOTO_EAST_M, here.position.down_m)
     target = ned_to_geodetic(target_ned, GeodeticPoint(home.latitude_deg, home.longitude_deg, home.absolute_altitude_m))
     await drone.action.goto_location(target.lat_deg, target.lon_deg, target.alt_m, 0.0)
@@ -120,13 +108,13 @@ async def _fly(drone: System, sitl_remote_port: int) -> dict[str, float]:
         p = pv.position
         return math.dist((p.north_m, p.east_m, p.down_m), target_ned) < 0.3 and abs(pv.velocity.east_m_s) < 0.2
 
-    await _first(drone.telemetry.position_velocity_ned(), arrived, 15, "goto_location target")
-    goto_mode = await _first(drone.telemetry.flight_mode(), lambda _: True, 5, "flight mode")
+    await first_item(drone.telemetry.position_velocity_ned(), arrived, 15, "goto_location target")
+    goto_mode = await first_item(drone.telemetry.flight_mode(), lambda _: True, 5, "flight mode")
 
     print("-- Landing")
     await drone.action.land()
-    await _first(drone.telemetry.in_air(), lambda in_air: not in_air, 30, "touchdown")
-    await _first(drone.telemetry.armed(), lambda armed: not armed, 15, "auto-disarm")
+    await first_item(drone.telemetry.in_air(), lambda in_air: not in_air, 30, "touchdown")
+    await first_item(drone.telemetry.armed(), lambda armed: not armed, 15, "auto-disarm")
     print("-- Landed and disarmed")
     return {
         "moved_north_m": cruise.position.north_m - start.position.north_m,

@@ -17,7 +17,6 @@ The gRPC wrapper (`mavsdk_grpc`) flies the same SITL in tests/test_sitl_mavsdk.p
 from __future__ import annotations
 
 import asyncio
-import contextlib
 import math
 from pathlib import Path
 from typing import Any
@@ -29,6 +28,7 @@ from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
 from mavsdk.asyncio.plugins.action import ActionAsync
 from mavsdk.asyncio.plugins.offboard import OffboardAsync, VelocityNedYaw
 from mavsdk.asyncio.plugins.telemetry import FlightMode, TelemetryAsync
+from mavsdk_streams import first_item
 from sitl_fixtures import free_udp_port, write_empty_mission
 
 from sim.sitl import SitlProcess
@@ -38,24 +38,6 @@ FLIGHT_TIMEOUT_S = 60.0
 TAKEOFF_ALT_M = 2.5  # MIS_TAKEOFF_ALT's default (sim/autopilot/params.py), what action.takeoff() climbs to
 CRUISE_EAST_MPS = 1.0
 CRUISE_S = 4.0
-
-
-async def _first(subscription: Any, predicate: Any, timeout_s: float, what: str) -> Any:
-    """The first item of a `subscribe_*` stream that satisfies `predicate`, within `timeout_s` (wall).
-
-    The stream is closed afterwards (its `finally` unsubscribes from the C library), so no callback of a
-    finished wait keeps running.
-    """
-    async def scan() -> Any:
-        async with contextlib.aclosing(subscription) as stream:
-            async for item in stream:
-                if predicate(item):
-                    return item
-        raise AssertionError(f"stream ended before {what}")
-    try:
-        return await asyncio.wait_for(scan(), timeout_s)
-    except TimeoutError:
-        raise AssertionError(f"MAVSDK: timed out after {timeout_s} s waiting for {what}") from None
 
 
 async def _fly(sitl_remote_port: int, log: list[str]) -> dict[str, Any]:
@@ -71,32 +53,32 @@ async def _fly(sitl_remote_port: int, log: list[str]) -> dict[str, Any]:
         action, telemetry, offboard = ActionAsync(drone), TelemetryAsync(drone), OffboardAsync(drone)
 
         print("-- Waiting for global position, home position and armable")
-        await _first(telemetry.subscribe_health(),
+        await first_item(telemetry.subscribe_health(),
                      lambda h: h.is_global_position_ok and h.is_home_position_ok and h.is_armable, 30, "health")
         takeoff_alt = await action.get_takeoff_altitude()
 
         print("-- Arming")
         await action.arm()
-        await _first(telemetry.subscribe_armed(), lambda armed: armed, 5, "armed")
+        await first_item(telemetry.subscribe_armed(), lambda armed: armed, 5, "armed")
 
         print("-- Taking off")
         await action.takeoff()
-        await _first(telemetry.subscribe_position(), lambda p: p.relative_altitude_m > takeoff_alt - 0.3, 20,
+        await first_item(telemetry.subscribe_position(), lambda p: p.relative_altitude_m > takeoff_alt - 0.3, 20,
                      "take-off altitude")
-        await _first(telemetry.subscribe_flight_mode(), lambda m: m == FlightMode.HOLD, 15, "HOLD after take-off")
+        await first_item(telemetry.subscribe_flight_mode(), lambda m: m == FlightMode.HOLD, 15, "HOLD after take-off")
 
         print("-- Setting the initial setpoint")
         await offboard.set_velocity_ned(VelocityNedYaw(0.0, 0.0, 0.0, 0.0))
 
         print("-- Starting offboard")
         await offboard.start()
-        await _first(telemetry.subscribe_flight_mode(), lambda m: m == FlightMode.OFFBOARD, 5, "OFFBOARD")
-        start = await _first(telemetry.subscribe_position_velocity_ned(), lambda _: True, 5, "position")
+        await first_item(telemetry.subscribe_flight_mode(), lambda m: m == FlightMode.OFFBOARD, 5, "OFFBOARD")
+        start = await first_item(telemetry.subscribe_position_velocity_ned(), lambda _: True, 5, "position")
 
         print(f"-- Flying {CRUISE_EAST_MPS} m/s east for {CRUISE_S} s")
         await offboard.set_velocity_ned(VelocityNedYaw(0.0, CRUISE_EAST_MPS, 0.0, 0.0))
         await asyncio.sleep(CRUISE_S)
-        cruise = await _first(telemetry.subscribe_position_velocity_ned(), lambda _: True, 5, "position")
+        cruise = await first_item(telemetry.subscribe_position_velocity_ned(), lambda _: True, 5, "position")
 
         print("-- Braking")
         await offboard.set_velocity_ned(VelocityNedYaw(0.0, 0.0, 0.0, 0.0))
@@ -104,12 +86,12 @@ async def _fly(sitl_remote_port: int, log: list[str]) -> dict[str, Any]:
 
         print("-- Stopping offboard")
         await offboard.stop()
-        await _first(telemetry.subscribe_flight_mode(), lambda m: m == FlightMode.HOLD, 5, "HOLD after offboard")
+        await first_item(telemetry.subscribe_flight_mode(), lambda m: m == FlightMode.HOLD, 5, "HOLD after offboard")
 
         print("-- Landing")
         await action.land()
-        await _first(telemetry.subscribe_in_air(), lambda in_air: not in_air, 30, "touchdown")
-        await _first(telemetry.subscribe_armed(), lambda armed: not armed, 15, "auto-disarm")
+        await first_item(telemetry.subscribe_in_air(), lambda in_air: not in_air, 30, "touchdown")
+        await first_item(telemetry.subscribe_armed(), lambda armed: not armed, 15, "auto-disarm")
         print("-- Landed and disarmed")
         return {
             "takeoff_alt_m": takeoff_alt,

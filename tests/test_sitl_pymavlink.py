@@ -17,14 +17,9 @@ from typing import Any
 import pytest
 from sitl_fixtures import WireClient, free_udp_port, mavlink2, write_empty_mission
 
-from sim.mavlink.endpoint import (
-    NORMAL_RATES_HZ,
-    ONBOARD_RATES_HZ,
-    StreamScheduler,
-    decode_param_value,
-    encode_param_value,
-)
+from sim.mavlink.param_protocol import decode_param_value, encode_param_value
 from sim.mavlink.px4 import Px4AutoSubMode, Px4MainMode, px4_base_mode, px4_custom_mode, px4_mode_parts
+from sim.mavlink.streams import NORMAL_RATES_HZ, ONBOARD_RATES_HZ, StreamScheduler
 from sim.sitl import READY_LINE, LockstepConfig, SitlConfig, SitlProcess, SitlServer
 from sim.world.truth_log import read_truth_log
 

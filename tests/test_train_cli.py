@@ -11,16 +11,30 @@ import argparse
 import csv
 import json
 import shutil
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from policy import cli
+from policy.action import ActionConfig
 from policy.bundle import ActorBundle
+from policy.config import PAPER_VARIANTS
 from policy.ddpg import DDPGAgent
-from policy.env import NavEnv
-from policy.train import load_run_config
+from policy.env import EnvConfig, NavEnv
+from policy.run_config import (
+    MOVED_KEYS,
+    RUN_FORMAT_VERSION,
+    RunConfig,
+    load_run_config,
+    read_config_file,
+    resume_config,
+    translate_v1_sections,
+)
+from sim.errors import UserInputError
+from sim.world.render import CameraConfig
+from sim.world.scenegen import SceneGenConfig
 
 SMOKE_OPTIONS = ["--steps", "300", "--learning-starts", "100", "--batch-size", "32", "--buffer-size", "3000",
                  "--log-every-steps", "100", "--eval-every-steps", "300", "--checkpoint-every-steps", "100",
@@ -61,6 +75,9 @@ def test_smoke_run_writes_logs_checkpoints_config_curve_and_bundle(smoke_run: Pa
     assert config["sections"]["ddpg"]["batch_size"] == 32 and config["sections"]["ddpg"]["seed"] == 3
     assert config["sections"]["rewards"]["use_smoothness"] is True  # the w_smooth variant
     assert config["env"]["camera"]["width_px"] == 32 and isinstance(config["command"], list)
+    assert config["version"] == RUN_FORMAT_VERSION and config["sections"]["camera"]["width_px"] == 32
+    assert config["sections"]["env"] == {"policy_rate_hz": 10.0, "stack_size": 4, "stack_stride": 1,
+                                         "sensor_noise": True}
     assert (smoke_run / "curve.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert DDPGAgent.load(smoke_run / "checkpoints" / "latest.pt").env_steps == 300
 
@@ -205,7 +222,11 @@ def test_bad_inputs_exit_2_with_a_clear_message(tmp_path: Path, smoke_run: Path,
     err = _error(capsys, "train", "--out", out, "--eval-missions", "ts1", "--select-missions", "ts2")
     assert "select_missions" in err and "ts2" in err
     err = _error(capsys, "train", "--out", out, "--scene-door-probability", "1.5")
-    assert "scene_door_probability" in err and "1.5" in err
+    assert "door_probability" in err and "1.5" in err
+    err = _error(capsys, "train", "--out", out, "--camera-hfov-deg", "200")
+    assert "hfov_deg" in err and "200" in err
+    err = _error(capsys, "train", "--out", out, "--camera-mount-rpy-deg", "0,10")
+    assert "camera.mount_rpy_deg" in err and "3 numbers" in err
     err = _error(capsys, "train", "--out", out, "--eval-stall-s", "-5")
     assert "eval_stall_s" in err and "-5" in err
     err = _error(capsys, "train", "--out", out, "--init-from", tmp_path / "nothing.pt")
@@ -224,8 +245,6 @@ def test_bad_inputs_exit_2_with_a_clear_message(tmp_path: Path, smoke_run: Path,
 
 
 def test_config_file_sets_fields_and_options_win(tmp_path: Path) -> None:
-    from policy.train import RunConfig, read_config_file
-
     path = tmp_path / "variant.yaml"
     path.write_text("train:\n  variant: deep_dist\n  eval_missions: [ts1, ts2]\nrewards:\n  r_goal: 80\n"
                     "ddpg:\n  actor_lr: 1e-4\n  lstm_hidden: 64\n")
@@ -240,11 +259,8 @@ def test_config_file_sets_fields_and_options_win(tmp_path: Path) -> None:
 
 
 def test_scene_door_probability_reaches_the_training_scenes_only() -> None:
-    from policy.train import RunConfig
-    from sim.world.scenegen import SceneGenConfig
-
     run = RunConfig.build({"train.mission": "generated", "train.eval_missions": ("generated", "ts3"),
-                           "train.scene_door_probability": 0.3})
+                           "scenes.door_probability": 0.3})
     training = run.env_config().generator
     assert training is not None and training.shape_probabilities[-1] == 0.3
     default = SceneGenConfig().shape_probabilities
@@ -263,3 +279,122 @@ def test_train_help_lists_the_dataclass_fields_with_their_docs(capsys: pytest.Ca
     text = " ".join(capsys.readouterr().out.split())
     assert "--actor-lr" in text and "Adam learning rate of the actor" in text
     assert "--c1-margin-soft" in text and "--eval-missions" in text and "--no-use-smoothness" in text
+
+
+# ---- the run's sections, old keys and version-1 runs ----------------------------------------------
+
+# Every env setting a run had before the sections, each at a value other than its default (new keys).
+NON_DEFAULT_ENV = {"env.policy_rate_hz": 25.0, "action.speed_limit_mps": 1.5, "camera.width_px": 40,
+                   "camera.height_px": 16, "camera.hfov_deg": 100.0, "env.stack_stride": 3, "env.stack_size": 6,
+                   "env.sensor_noise": False, "scenes.door_probability": 0.3,
+                   "scenes.screened_door_probability": 0.4}
+
+
+def _doors(p: float, screened: float) -> SceneGenConfig:
+    base = SceneGenConfig()
+    others = base.shape_probabilities[:-1]
+    scale = (1.0 - p) / sum(others)  # the other shapes keep their proportions
+    return SceneGenConfig(shape_probabilities=(*(q * scale for q in others), p), screened_door_probability=screened)
+
+
+def test_the_env_built_from_the_sections_equals_the_env_config_it_stands_for() -> None:
+    assert RunConfig.build({}).env_config() == EnvConfig()  # the default run trains in the default env
+    generated = {"train.mission": "generated", "train.eval_missions": ("ts1",)}
+    assert RunConfig.build(generated).env_config() == EnvConfig(mission="generated", scene_generator=SceneGenConfig())
+    run = RunConfig.build({**generated, **NON_DEFAULT_ENV})
+    expected = EnvConfig(mission="generated", policy_rate_hz=25.0, action=ActionConfig(speed_limit_mps=1.5),
+                         stack_size=6, stack_stride=3, camera=CameraConfig(width_px=40, height_px=16, hfov_deg=100.0),
+                         rewards=PAPER_VARIANTS["w_smooth"], sensor_noise=False, scene_generator=_doors(0.3, 0.4))
+    assert run.env_config() == expected
+    assert run.env_config("ts1") == replace(expected, mission="ts1", scene_generator=None)
+    # The agent's inputs follow the env, never given twice.
+    assert run.ddpg.depth_shape == (6, 16, 40) and run.ddpg.velocity_scale_mps == 1.5 and run.ddpg.seed == 1
+    err = "unknown setting 'ddpg.depth_width_px'"
+    with pytest.raises(UserInputError, match=err):
+        RunConfig.build({"ddpg.depth_width_px": 40})
+    with pytest.raises(UserInputError, match=r"train.camera_width_px is now camera.width_px"):
+        RunConfig.build({"train.camera_width_px": 40})
+
+
+def test_a_config_file_with_an_old_key_names_the_file_the_key_and_the_new_key(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    for text, old, new in (("train:\n  camera_width_px: 40\n", "train.camera_width_px", "camera.width_px"),
+                           ("train: {scene_door_probability: 0.3}\n", "train.scene_door_probability",
+                            "scenes.door_probability"),
+                           ("ddpg:\n  stack_k: 6\n", "ddpg.stack_k", "env.stack_size")):
+        path = tmp_path / "old.yaml"
+        path.write_text(text)
+        err = _error(capsys, "train", "--config", path, "--out", tmp_path / "run")
+        assert str(path) in err and old in err and new in err
+    path.write_text("env: {policy_rate_hz: 25}\ncamera: {hfov_deg: 100, mount_rpy_deg: [0, 10, 0]}\n"
+                    "scenes: {door_probability: 0.3}\n")
+    run = RunConfig.build(read_config_file(path))
+    assert run.env.policy_rate_hz == 25.0 and run.camera.hfov_deg == 100.0 and run.scenes.door_probability == 0.3
+    assert run.camera.mount_rpy_deg == (0.0, 10.0, 0.0)
+    assert not (tmp_path / "run").exists()
+
+
+# The flat train section of a version-1 config.json: its keys as that version wrote them.
+V1_TRAIN_KEYS = ("camera_height_px", "camera_hfov_deg", "camera_width_px", "checkpoint_every_steps", "eval_episodes",
+                 "eval_every_steps", "eval_missions", "eval_seed", "eval_stall_s", "init_from", "log_every_steps",
+                 "mission", "policy_rate_hz", "recent_episodes", "scene_door_probability",
+                 "scene_screened_door_probability", "seed", "select_missions", "sensor_noise", "speed_limit_mps",
+                 "stack_stride", "steps", "variant", "wall_time_budget_s")
+
+
+def _as_version_1(sections: dict[str, dict]) -> dict[str, dict]:
+    """Sections of the current version written as version 1 wrote them (env settings flat in train)."""
+    train = {**sections["train"], **{f"camera_{k}": sections["camera"][k] for k in ("width_px", "height_px",
+                                                                                   "hfov_deg")},
+             "speed_limit_mps": sections["action"]["speed_limit_mps"],
+             "scene_door_probability": sections["scenes"]["door_probability"],
+             "scene_screened_door_probability": sections["scenes"]["screened_door_probability"],
+             **{k: sections["env"][k] for k in ("policy_rate_hz", "stack_stride", "sensor_noise")}}
+    assert sorted(train) == sorted(V1_TRAIN_KEYS)
+    return {"train": train, "rewards": sections["rewards"], "ddpg": sections["ddpg"]}
+
+
+def test_version_1_sections_translate_to_the_same_run() -> None:
+    for overrides in ({}, {"train.mission": "generated", "train.eval_missions": ("ts1", "generated"),
+                           **NON_DEFAULT_ENV}):
+        run = RunConfig.build(overrides)
+        v1 = json.loads(json.dumps(_as_version_1(run.as_dict())))  # as config.json holds it
+        assert RunConfig.from_record({"format": "snakefly-train-run", "version": 1, "sections": v1}, "v1") == run
+    # Every moved key lands in a section that has the field.
+    sections = translate_v1_sections({"train": {k.partition(".")[2]: 1 for k in MOVED_KEYS if k.startswith("train.")},
+                                      "ddpg": {"stack_k": 6}})
+    assert set(sections) == {"train", "env", "camera", "action", "scenes", "ddpg"} and sections["train"] == {}
+    assert sections["env"]["stack_size"] == 6 and sections["ddpg"] == {"stack_k": 6}
+    with pytest.raises(UserInputError, match="version 3"):
+        RunConfig.from_record({"format": "snakefly-train-run", "version": 3, "sections": {}}, "config.json")
+
+
+def test_a_version_1_run_resumes_and_exports(smoke_run: Path, tmp_path: Path) -> None:
+    run_dir = tmp_path / "v1"
+    shutil.copytree(smoke_run, run_dir)
+    record = json.loads((run_dir / "config.json").read_text())
+    record.update(version=1, sections=_as_version_1(record["sections"]))
+    (run_dir / "config.json").write_text(json.dumps(record))
+    assert load_run_config(run_dir) == load_run_config(smoke_run)
+    assert resume_config(run_dir, {"train.steps": 400}).train.steps == 400
+    out = tmp_path / "v1.snakefly"
+    assert snakefly("export", run_dir, "-o", out, "--checkpoint", "latest") == 0
+    assert ActorBundle.load(out).depth_shape == (4, 12, 32)
+
+
+# The options of `snakefly train` before its settings were split into sections: the same names, the same defaults.
+KNOWN_OPTIONS = {"--policy-rate-hz": "10.0", "--speed-limit-mps": "2.0", "--camera-width-px": "32",
+                 "--camera-height-px": "12", "--camera-hfov-deg": "120.0", "--stack-stride": "1",
+                 "--sensor-noise": "True", "--scene-door-probability": "0.1",
+                 "--scene-screened-door-probability": "0.0", "--stack-k": "4", "--steps": "300000",
+                 "--mission": "train", "--variant": "w_smooth", "--eval-missions": "none", "--actor-lr": "0.0003"}
+
+
+def test_train_options_keep_their_names_and_defaults(capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit):
+        snakefly("train", "--help")
+    text = capsys.readouterr().out
+    for option, default in KNOWN_OPTIONS.items():
+        entry = text.split(f"\n  {option}", 1)[1].split("\n\n")[0].split("\n  --")[0]
+        assert f"(default: {default})" in " ".join(entry.split()), option
+    assert "--no-sensor-noise" in text and "--camera-max-range-m" in text

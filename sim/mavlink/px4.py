@@ -4,7 +4,8 @@
   main mode and a sub mode, numbered by PX4's src/modules/commander/px4_custom_mode.h (enum
   PX4_CUSTOM_MAIN_MODE, PX4_CUSTOM_SUB_MODE_AUTO, PX4_CUSTOM_SUB_MODE_POSCTL); the union px4_custom_mode of
   that header packs them as main << 16 | sub << 24 (`px4_custom_mode`, `px4_mode_parts`). No MAVLink
-  dialect defines these numbers. `px4_base_mode` is HEARTBEAT.base_mode as PX4's commander fills it, and
+  dialect defines these numbers; pymavlink's `mavutil` names most of them, and they are taken from there.
+  `px4_base_mode` is HEARTBEAT.base_mode as PX4's commander fills it, and
   `px4_mode_name` the mode as PX4, QGroundControl and MAVSDK show it ("OFFBOARD", "AUTO.LOITER").
 * Offboard setpoints. The SET_POSITION_TARGET_LOCAL_NED type_mask bits (POSITION_TARGET_TYPEMASK), the
   frames PX4's mavlink_receiver accepts for it (MAV_FRAME), the SET_ATTITUDE_TARGET type_mask bits
@@ -12,13 +13,14 @@
   named masks built from them (velocity + yaw = 2503, as MAVSDK's set_velocity_ned sends it).
 * AUTOPILOT_VERSION.flight_sw_version as PX4 encodes a release (`px4_version_word`).
 
-It imports nothing but pymavlink's common dialect, so the bridge uses it without loading the SITL.
+It imports nothing but pymavlink, so the bridge uses it without loading the SITL.
 """
 
 from __future__ import annotations
 
 from enum import IntEnum
 
+from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink2
 
 # ---------------------------------------------------------------------------------------------------
@@ -27,31 +29,34 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 
 class Px4MainMode(IntEnum):
-    """PX4's custom main modes (enum PX4_CUSTOM_MAIN_MODE); the member names are the names PX4 shows."""
+    """PX4's custom main modes (enum PX4_CUSTOM_MAIN_MODE); the member names are the names PX4 shows.
 
-    MANUAL = 1
-    ALTCTL = 2
-    POSCTL = 3
-    AUTO = 4
-    ACRO = 5
-    OFFBOARD = 6
-    STABILIZED = 7
-    RATTITUDE = 8       # PX4_CUSTOM_MAIN_MODE_RATTITUDE_LEGACY
-    TERMINATION = 10    # 9, SIMPLE, is reserved and never reported
+    pymavlink's `mavutil.PX4_CUSTOM_MAIN_MODE_*` numbers where it has them; TERMINATION it lacks.
+    """
+
+    MANUAL = mavutil.PX4_CUSTOM_MAIN_MODE_MANUAL
+    ALTCTL = mavutil.PX4_CUSTOM_MAIN_MODE_ALTCTL
+    POSCTL = mavutil.PX4_CUSTOM_MAIN_MODE_POSCTL
+    AUTO = mavutil.PX4_CUSTOM_MAIN_MODE_AUTO
+    ACRO = mavutil.PX4_CUSTOM_MAIN_MODE_ACRO
+    OFFBOARD = mavutil.PX4_CUSTOM_MAIN_MODE_OFFBOARD
+    STABILIZED = mavutil.PX4_CUSTOM_MAIN_MODE_STABILIZED
+    RATTITUDE = mavutil.PX4_CUSTOM_MAIN_MODE_RATTITUDE  # PX4_CUSTOM_MAIN_MODE_RATTITUDE_LEGACY
+    TERMINATION = 10    # px4_custom_mode.h; 9, SIMPLE, is reserved and never reported
 
 
 class Px4AutoSubMode(IntEnum):
-    """PX4's sub modes of AUTO (enum PX4_CUSTOM_SUB_MODE_AUTO)."""
+    """PX4's sub modes of AUTO (enum PX4_CUSTOM_SUB_MODE_AUTO): pymavlink's numbers, and PX4's for the rest."""
 
-    READY = 1
-    TAKEOFF = 2
-    LOITER = 3
-    MISSION = 4
-    RTL = 5
-    LAND = 6
-    FOLLOW_TARGET = 8   # 7 is reserved (was RTGS)
-    PRECLAND = 9
-    VTOL_TAKEOFF = 10
+    READY = mavutil.PX4_CUSTOM_SUB_MODE_AUTO_READY
+    TAKEOFF = mavutil.PX4_CUSTOM_SUB_MODE_AUTO_TAKEOFF
+    LOITER = mavutil.PX4_CUSTOM_SUB_MODE_AUTO_LOITER
+    MISSION = mavutil.PX4_CUSTOM_SUB_MODE_AUTO_MISSION
+    RTL = mavutil.PX4_CUSTOM_SUB_MODE_AUTO_RTL
+    LAND = mavutil.PX4_CUSTOM_SUB_MODE_AUTO_LAND
+    FOLLOW_TARGET = mavutil.PX4_CUSTOM_SUB_MODE_AUTO_FOLLOW_TARGET  # 7 (RTGS) is reserved in PX4 now
+    PRECLAND = 9        # px4_custom_mode.h (pymavlink does not name it)
+    VTOL_TAKEOFF = 10   # px4_custom_mode.h (pymavlink does not name it)
 
 
 class Px4PosctlSubMode(IntEnum):

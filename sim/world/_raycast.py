@@ -11,6 +11,11 @@ compiled into them), held in numpy record arrays with the dtypes below:
 
 Every formula here is exact (closed form), not sampled. All kernels are compiled with ``cache=True`` so
 that a test run pays the JIT cost once per machine.
+
+Why the kernels stay in one module of about 700 lines: numba's on-disk cache judges a compiled function
+by its own source file only, so a kernel calling a kernel of another file would keep running a stale copy
+of it after that file changed. The shapes' distance and ray formulas call each other (the renderer's kernel
+calls all of them), so they share one file and one cache.
 """
 
 from __future__ import annotations

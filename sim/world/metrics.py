@@ -29,7 +29,9 @@ from scipy.interpolate import CubicSpline
 from scipy.signal import savgol_filter
 from scipy.stats import t as student_t
 
+from sim.validation import require_fields_positive
 from sim.world.frames import ned_to_mission
+from sim.world.trials import arrived_before_collision, in_goal_ball
 
 if TYPE_CHECKING:
     from sim.world.mission import Mission, Route
@@ -122,10 +124,7 @@ class MetricsConfig:
     clearance_step_m: float = 0.05
 
     def __post_init__(self) -> None:
-        for name in ("resample_rate_hz", "smoothing_window_s", "min_speed_mps", "clearance_step_m"):
-            value = getattr(self, name)
-            if not (math.isfinite(value) and value > 0.0):
-                raise ValueError(f"MetricsConfig.{name} = {value} must be a positive finite number")
+        require_fields_positive(self, ("resample_rate_hz", "smoothing_window_s", "min_speed_mps", "clearance_step_m"))
         if not (isinstance(self.smoothing_polyorder, int) and self.smoothing_polyorder >= 2):
             raise ValueError(f"MetricsConfig.smoothing_polyorder = {self.smoothing_polyorder} must be an "
                              f"integer of at least 2 (acceleration is a second derivative)")
@@ -225,7 +224,7 @@ def arrival_time_s(traj: Trajectory, route: Route) -> float | None:
     if hits.size:
         i = int(hits[0])
         return float(traj.t_s[i] + u[i] * (traj.t_s[i + 1] - traj.t_s[i]))
-    if float(np.linalg.norm(p[-1] - goal)) <= r:
+    if in_goal_ball(p[-1], goal, r):
         return float(traj.t_s[-1])
     return None
 
@@ -238,9 +237,9 @@ def success(traj: Trajectory, route: Route, time_limit_s: float) -> bool:
     segment). A collision at the very moment of arrival counts as a failure.
     """
     t_arr = arrival_time_s(traj, route)
-    if t_arr is None or t_arr - traj.t_s[0] > time_limit_s:
+    if t_arr is not None and t_arr - traj.t_s[0] > time_limit_s:
         return False
-    return traj.collision_time_s is None or traj.collision_time_s > t_arr
+    return arrived_before_collision(t_arr, traj.collision_time_s)
 
 
 def average_acceleration_mps2(traj: Trajectory, config: MetricsConfig = DEFAULT_CONFIG) -> float:

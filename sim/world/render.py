@@ -38,22 +38,23 @@ DEPTH_KINDS = ("planar", "range")
 
 @dataclass(frozen=True)
 class CameraConfig:
-    """A pinhole depth camera and its mounting on the body (FRD).
-
-    mount_offset_frd_m: camera position in the body frame (forward, right, down), metres.
-    mount_rpy_deg: camera orientation relative to the body, roll-pitch-yaw in degrees (applied as yaw,
-        then pitch, then roll, the aerospace convention); (0, 0, 0) looks along body +x.
-    max_range_m: depth beyond this reads max_range_m.
-    depth_kind: "planar" (along the optical axis) or "range" (along the ray).
-    """
+    """A pinhole depth camera and its mounting on the body (FRD). Training's camera is `policy.env.TRAINING_CAMERA`."""
 
     width_px: int = 64
+    """Depth camera width, pixels (the network's input width)."""
     height_px: int = 48
+    """Depth camera height, pixels (the network's input height)."""
     hfov_deg: float = 90.0
+    """Depth camera horizontal field of view, degrees (the vertical one follows from the square pixels)."""
     mount_offset_frd_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    """Camera position in the body frame (forward, right, down), metres."""
     mount_rpy_deg: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    """Camera orientation on the body, roll, pitch, yaw in degrees (applied as yaw, then pitch, then roll, the
+    aerospace convention); 0,0,0 looks along the body's x axis."""
     max_range_m: float = 20.0
+    """Depth beyond this reads max_range_m, metres."""
     depth_kind: DepthKind = "planar"
+    """planar (depth along the optical axis) or range (along the pixel's ray)."""
 
     def __post_init__(self) -> None:
         for name in ("width_px", "height_px"):

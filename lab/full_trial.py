@@ -1,0 +1,237 @@
+"""One full-pipeline trial, in a worker process: the SITL as a child (or forked) process, the bridge here.
+
+`run_trial(spec)` flies what `snakefly fly` flies (`lab.local_flight.LocalSitlFlight`) from the trial's
+jittered start (`TrialSpec.start_m`, `sim.world.trials.trial_start`) and returns the trial's CSV row: the
+bridge's outcome and the metrics of the SITL's ground truth over the route-following segment
+(`lab.truth.truth_segment`, `sim.world.metrics.compute_metrics`). It never raises: a trial that fails or
+passes its wall-clock limit is a row with outcome `failed` / `hung`. `worker_main` is a worker process's
+loop; the parent's side (the pool of workers, the aggregation and the outputs) is `lab.evaluate_full`'s.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import time
+import traceback
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from functools import partial
+from multiprocessing.connection import Connection
+from pathlib import Path
+from typing import Any
+
+from sim.world.mission import load_mission
+
+SITL_STOP_TIMEOUT_S = 5.0
+"""Wall seconds a trial's SITL gets to stop after SIGINT before it is killed."""
+METRIC_FIELDS = ("success", "collided", "arrival_time_s", "avg_acceleration_mps2", "avg_curvature_per_m",
+                 "cac_percent", "path_length_m", "min_clearance_m", "mean_route_deviation_m", "max_route_deviation_m",
+                 "duration_s")
+"""The metric columns of a trial's row (`sim.world.metrics.FlightMetrics`, in its order)."""
+
+
+@dataclass(frozen=True)
+class TrialSpec:
+    """One trial, everything a worker needs (picklable)."""
+
+    mission: str
+    """The mission as the user named it (the CSV's label)."""
+    mission_path: str
+    index: int
+    seed: int
+    start_m: tuple[float, float, float]
+    """The jittered route start (mission frame) the bridge flies to before the actor starts:
+    `sim.world.trials.trial_start` of the trial's seed."""
+    bundle_path: str
+    log_dir: str
+    timeout_s: float
+    time_limit_s: float | None = None
+    """Override of the mission's trials.time_limit_s (route timeout and the metrics' success limit)."""
+    startup_timeout_s: float = 60.0
+    fork_sitl: bool = True
+    lockstep_timeout_s: float = 5.0
+    local_clock_limit_s: float = 2.0
+
+
+class TrialTimeout(BaseException):
+    """Raised in the worker by its wall-clock timer: the trial is hung.
+
+    A BaseException, so that no `except Exception` on the way (pymavlink, the flight loop) swallows it.
+    """
+
+
+def _raise_timeout(signum: int, frame: object) -> None:
+    raise TrialTimeout("wall-clock limit reached")
+
+
+def empty_row(spec: TrialSpec, outcome: str, reason: str, wall_s: float) -> dict[str, Any]:
+    """The row of a trial without metrics (hung, failed, or before its metrics are filled in): not a success."""
+    row: dict[str, Any] = {"mission": spec.mission, "trial": spec.index, "seed": spec.seed,
+                           "start_x_m": spec.start_m[0], "start_y_m": spec.start_m[1], "start_z_m": spec.start_m[2],
+                           "outcome": outcome, "reason": reason, **dict.fromkeys(METRIC_FIELDS),
+                           "steps": None, "wall_s": wall_s, "log_dir": spec.log_dir}
+    row["success"] = False
+    row["collided"] = False
+    return row
+
+
+@dataclass
+class WorkerState:
+    """What a worker keeps between its trials: the bundles it has loaded (by path), its SITL fork server."""
+
+    bundles: dict[str, Any] = field(default_factory=dict)
+    fork_server: Any = None
+    fork_server_error: str | None = None
+    """Why the fork server could not start (the worker then starts fresh SITL processes)."""
+
+    def bundle(self, path: str) -> Any:
+        from policy.bundle import ActorBundle
+
+        if path not in self.bundles:
+            self.bundles[path] = ActorBundle.load(path)
+        return self.bundles[path]
+
+    def sitl_launcher(self, spec: TrialSpec) -> tuple[Callable[[list[str]], Any], str]:
+        """What makes the trial's SITL from its arguments, and how it is launched: 'forked' from the warm
+        server or 'process'."""
+        from sim.sitl import SitlProcess
+
+        if spec.fork_sitl and self.fork_server_error is None:
+            from lab.sitl_fork import ForkedSitl, ForkServerError, SitlForkServer
+
+            if self.fork_server is None or not self.fork_server.alive:
+                try:
+                    self.fork_server = SitlForkServer(spec.mission_path, startup_timeout_s=spec.startup_timeout_s)
+                except ForkServerError as exc:
+                    self.fork_server_error = str(exc)
+            if self.fork_server is not None and self.fork_server_error is None:
+                return partial(ForkedSitl, self.fork_server, startup_timeout_s=spec.startup_timeout_s), "forked"
+        # Not a session of its own (unlike `snakefly fly`): the SITL stays in the worker's process group,
+        # so the parent's kill of a hung worker takes its SITL with it.
+        return partial(SitlProcess, startup_timeout_s=spec.startup_timeout_s), "process"
+
+    def drop_fork_server(self) -> None:
+        """Stop the fork server (after a trial cut short: its request and answer may be out of step)."""
+        if self.fork_server is not None:
+            self.fork_server.close()
+            self.fork_server = None
+
+    def close(self) -> None:
+        """Release what the worker holds."""
+        self.drop_fork_server()
+
+
+def run_trial(spec: TrialSpec, state: WorkerState | None = None) -> dict[str, Any]:
+    """Fly one trial (SITL child process + bridge in this process); the CSV row. Never raises (but Ctrl-C)."""
+    state = state if state is not None else WorkerState()
+    t0 = time.monotonic()
+    log_dir = Path(spec.log_dir)
+    log_dir.mkdir(parents=True, exist_ok=True)
+    previous = signal.signal(signal.SIGALRM, _raise_timeout)
+    signal.setitimer(signal.ITIMER_REAL, spec.timeout_s)
+    try:
+        return _fly_trial(spec, state, log_dir, t0)
+    except TrialTimeout:
+        state.drop_fork_server()
+        return empty_row(spec, "hung", f"no result within the trial's wall-clock limit of {spec.timeout_s:g} s",
+                          time.monotonic() - t0)
+    except Exception as exc:  # a failed trial is a result row, with the traceback in its log directory
+        state.drop_fork_server()
+        (log_dir / "error.txt").write_text(traceback.format_exc(), encoding="utf-8")
+        wall_s = time.monotonic() - t0
+        if wall_s >= spec.timeout_s:  # the timer fired inside code that turned it into its own error
+            return empty_row(spec, "hung", f"no result within the trial's wall-clock limit of {spec.timeout_s:g} s "
+                                            f"(then {type(exc).__name__}: {exc})", wall_s)
+        return empty_row(spec, "failed", f"{type(exc).__name__}: {exc}", wall_s)
+    finally:
+        signal.setitimer(signal.ITIMER_REAL, 0.0)
+        signal.signal(signal.SIGALRM, previous)
+
+
+def _disarm_timer() -> None:
+    """The trial's wall-clock timer off: the clean-up (stopping the SITL) must not be cut short."""
+    signal.setitimer(signal.ITIMER_REAL, 0.0)
+
+
+def _fly_trial(spec: TrialSpec, state: WorkerState, log_dir: Path, t0: float) -> dict[str, Any]:
+    from dataclasses import replace
+
+    from bridge.cli import SUMMARY_NAME, flight_meta
+    from bridge.config import DEFAULT_SAFETY_CONFIG, FlightConfig
+    from bridge.depth_source import RenderedDepthSource
+    from bridge.mission_log import MissionLog
+    from bridge.runtime import PolicyRuntime, bundle_camera
+    from bridge.sequence import MissionFlight
+    from lab.local_flight import SITL_OUTPUT_NAME, LocalSitlConfig, LocalSitlFlight
+    from lab.truth import truth_segment
+    from sim.world.geometry import Scene
+    from sim.world.metrics import compute_metrics
+
+    mission = load_mission(spec.mission_path)
+    if spec.time_limit_s is not None:
+        mission = mission.model_copy(update={"trials": mission.trials.model_copy(
+            update={"time_limit_s": spec.time_limit_s})})
+    bundle = state.bundle(spec.bundle_path)
+    runtime = PolicyRuntime(bundle, mission, bundle_camera(bundle))
+    depth = RenderedDepthSource(mission, runtime.camera)
+    mission_log = MissionLog(log_dir)
+    try:
+        launcher, launch = state.sitl_launcher(spec)
+        local = LocalSitlFlight(LocalSitlConfig(mission=spec.mission_path, log_dir=log_dir, speed=math.inf,
+                                                lockstep=True, lockstep_timeout_s=spec.lockstep_timeout_s,
+                                                seed=spec.seed),
+                                launcher=launcher, stop_timeout_s=SITL_STOP_TIMEOUT_S,
+                                output_path=log_dir / SITL_OUTPUT_NAME, start_failure_is_user_error=False)
+        safety = replace(DEFAULT_SAFETY_CONFIG,
+                         max_state_age_s=max(DEFAULT_SAFETY_CONFIG.max_state_age_s, spec.local_clock_limit_s),
+                         max_inference_s=max(DEFAULT_SAFETY_CONFIG.max_inference_s, spec.local_clock_limit_s))
+        flight = MissionFlight(local.connection, mission, runtime, depth, mission_log, safety=safety,
+                               flight=FlightConfig(route_timeout_s=spec.time_limit_s), start_m=spec.start_m)
+        meta = flight_meta(mission, runtime, flight, spec.bundle_path)
+        meta["trial"] = {"mission": spec.mission, "index": spec.index, "seed": spec.seed, "start_m": spec.start_m,
+                         "sitl_launch": launch, "sitl_args": list(local.sitl.args),
+                         "fork_server_error": state.fork_server_error}
+        mission_log.start_policy_log(meta, runtime.spec.depth_shape)
+        flown = local.fly(flight, stopping=_disarm_timer)
+    finally:
+        _disarm_timer()
+        mission_log.close()
+    result = flown.result
+    if result is None:
+        return empty_row(spec, "failed", f"the vehicle never became ready: {flown.not_ready}", time.monotonic() - t0)
+    truth_path = flown.truth_log
+    trajectory = truth_segment(truth_path, result, mission.route)[0] if truth_path is not None else None
+    row = empty_row(spec, result.outcome, result.reason, time.monotonic() - t0)
+    row["steps"] = result.steps
+    row["collided"] = result.collided
+    if trajectory is not None:
+        row.update(compute_metrics(trajectory, mission, Scene.from_mission(mission).distance).as_dict())
+    (log_dir / SUMMARY_NAME).write_text(json.dumps({**row, "bridge": result.as_dict()}, indent=2, default=str),
+                                        encoding="utf-8")
+    return row
+
+
+def worker_main(conn: Connection) -> None:
+    """A worker: its own process group (so the parent can kill it with its SITL), trials until told to stop."""
+    os.setpgrp()  # also keeps the terminal's Ctrl-C away from it: stopping workers is the parent's job
+    # Import the flight stack before the first trial's wall-clock timer starts: an import is not a trial's
+    # time, and onnxruntime turns a timer signal during its import into an ImportError.
+    import bridge.cli  # noqa: F401
+    import sim.sitl  # noqa: F401
+    from lab import local_flight, truth  # noqa: F401
+
+    state = WorkerState()
+    while True:
+        try:
+            spec = conn.recv()
+        except EOFError:
+            return
+        if spec is None:
+            state.close()
+            return
+        conn.send(("started", spec.index))
+        conn.send(("done", run_trial(spec, state)))
+
