@@ -58,7 +58,7 @@ from sim.world.render import DepthRenderer
 from sim.world.truth_log import TruthLog, read_truth_log
 
 SITL_LOCKSTEP_PERIOD_S = 0.04
-"""The SITL's default `--lockstep-period` (sim.sitl.LockstepConfig; not imported: sim.sitl imports jsbsim)."""
+"""The SITL's default `--lockstep-period` (sim.sitl.runner.LockstepConfig; not imported: sim.sitl imports jsbsim)."""
 DEPTH_TOLERANCE_M = 0.25
 """Depth difference (m) above which a pixel counts as different: well above the codes (5 m / 255 each) that
 the few centimetres of position error shift every pixel by, below an obstacle edge's jump."""

@@ -28,7 +28,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from benchmarks.machine import describe_machine
-from sim.sitl import SitlConfig, SitlRunner, build_autopilot  # after the path set-up
+from sim.sitl.runner import SitlConfig, SitlRunner, build_autopilot  # after the path set-up
 
 WARMUP_S = 3.0
 """Simulated seconds before arming: GPS fix and estimator start."""

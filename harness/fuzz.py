@@ -804,7 +804,7 @@ class SitlFuzzConfig:
 
 
 class SitlEndpointTarget:
-    """The SITL's MAVLink endpoint (`sim.sitl.SitlServer`, the real one) behind a `UdpPingTarget`.
+    """The SITL's MAVLink endpoint (`sim.sitl.runner.SitlServer`, the real one) behind a `UdpPingTarget`.
 
     Each input goes to the offboard link's port, then a PING; no answer within the timeout is a crash
     (`EndpointUnresponsiveError`). `vehicle_state()` tells whether the inputs moved or armed the vehicle.
@@ -818,7 +818,7 @@ class SitlEndpointTarget:
         self.start_position_ned_m: tuple[float, float, float] | None = None
 
     def __enter__(self) -> SitlEndpointTarget:
-        from sim.sitl import SitlConfig, SitlServer  # late: JSBSim loads only for this target
+        from sim.sitl.runner import SitlConfig, SitlServer  # late: JSBSim loads only for this target
 
         cfg = self.config
         with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:  # a port nobody listens on until the

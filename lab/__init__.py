@@ -1,9 +1,10 @@
 """The workstation's lab: flying missions against a local SITL, replaying flights, reports, evaluation.
 
 The lab runs on the workstation only, never on the companion computer. It sits above the three layers
-(and the test harness) and imports them all: `sim` (the SITL it starts and forks, the ground truth it measures), `policy` (the
-bundles it evaluates) and `bridge` (the program it flies and replays). Nothing in `sim`, `policy` or
-`bridge` imports it, so the companion computer's install never needs it (tests/test_bridge_noimport.py).
+(and the test harness) and imports them all: `sim` (the SITL it starts and forks, the ground truth it
+measures), `policy` (the bundles it evaluates) and `bridge` (the program it flies and replays). Nothing
+in `sim`, `policy` or `bridge` imports it, so the companion computer's install never needs it
+(tests/test_bridge_noimport.py).
 
 * `lab.local_flight`: one mission flown by the bridge against a SITL started on this machine
   (`LocalSitlFlight`), the SITL's arguments built in one place; `snakefly fly`, the full-pipeline

@@ -97,7 +97,7 @@ class WorkerState:
     def sitl_launcher(self, spec: TrialSpec) -> tuple[Callable[[list[str]], Any], str]:
         """What makes the trial's SITL from its arguments, and how it is launched: 'forked' from the warm
         server or 'process'."""
-        from sim.sitl import SitlProcess
+        from sim.sitl.runner import SitlProcess
 
         if spec.fork_sitl and self.fork_server_error is None:
             from lab.sitl_fork import ForkedSitl, ForkServerError, SitlForkServer
@@ -220,7 +220,7 @@ def worker_main(conn: Connection) -> None:
     # Import the flight stack before the first trial's wall-clock timer starts: an import is not a trial's
     # time, and onnxruntime turns a timer signal during its import into an ImportError.
     import bridge.cli  # noqa: F401
-    import sim.sitl  # noqa: F401
+    import sim.sitl.runner  # noqa: F401
     from lab import local_flight, truth  # noqa: F401
 
     state = WorkerState()

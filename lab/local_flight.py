@@ -106,7 +106,7 @@ class LocalSitlFlight:
     """A local SITL and the bridge flying one mission against it (module docstring).
 
     The SITL object is made (not started) here, so that `sitl.args` can be logged before the flight:
-    by default a fresh `sim.sitl.SitlProcess` (in a session of its own with `new_session`, so that the
+    by default a fresh `sim.sitl.runner.SitlProcess` (in a session of its own with `new_session`, so that the
     terminal's Ctrl-C reaches only the bridge, which then holds and lands the vehicle while the SITL keeps
     flying it); `launcher` makes another kind (a forked SITL). `output_path`: where the SITL's console is
     written once it was launched. With `start_failure_is_user_error`, a SITL that does not start is a
@@ -121,7 +121,7 @@ class LocalSitlFlight:
         self.config = config
         self.sitl_args = sitl_arguments(config)
         if launcher is None:
-            from sim.sitl import SitlProcess  # the SITL runs in its own process; this one only starts it
+            from sim.sitl.runner import SitlProcess  # the SITL runs in its own process; this one only starts it
 
             self.sitl = SitlProcess(self.sitl_args, new_session=new_session, startup_timeout_s=startup_timeout_s)
         else:

@@ -8,7 +8,7 @@ evaluation worker) pays it once: it imports the SITL, builds and flies one throw
 fraction of a simulated second (so every kernel has run once), and then forks a child per trial.
 
 Each child is still a separate SITL process of its own, started from nothing the previous trial
-touched: `sim.sitl_cli.main(args)` with the trial's arguments (mission, seed, lockstep, ports, truth log),
+touched: `sim.sitl.cli.main(args)` with the trial's arguments (mission, seed, lockstep, ports, truth log),
 its stdout and stderr on a pipe to the worker, stopped by SIGINT like `SitlProcess`. What the child
 inherits from the server is only modules and compiled code; every piece of simulation state is built
 by `main` from the arguments, as in a fresh process (tests/test_evaluate_full.py flies the same seed
@@ -166,7 +166,7 @@ class ForkedSitl:
 
     def start(self) -> ForkedSitl:
         """Fork and wait until the SITL listens; raises RuntimeError with its output if it does not."""
-        from sim.sitl import READY_LINE  # standard library and numpy only; the SITL itself runs in the child
+        from sim.sitl.runner import READY_LINE  # standard library and numpy only; the SITL itself runs in the child
 
         self.pid, read_fd = self.server.launch(self.args)
         stream = os.fdopen(read_fd, "r", encoding="utf-8", errors="replace")
@@ -223,7 +223,8 @@ def _warm_up(mission: str) -> None:
     """Build and fly one throw-away runner, so that the children find every module and kernel loaded."""
     import argparse
 
-    from sim import sitl, sitl_cli
+    from sim.sitl import cli as sitl_cli
+    from sim.sitl import runner as sitl
 
     parser = argparse.ArgumentParser()
     sitl_cli.add_arguments(parser)
@@ -249,7 +250,7 @@ def _child(args: list[str], output_fd: int, server_sock: socket.socket) -> None:
         os.close(output_fd)
         sys.stdout = open(1, "w", encoding="utf-8", buffering=1, closefd=False)  # noqa: SIM115 -- lives until _exit
         sys.stderr = open(2, "w", encoding="utf-8", buffering=1, closefd=False)  # noqa: SIM115
-        from sim import sitl_cli
+        from sim.sitl import cli as sitl_cli
 
         code = sitl_cli.main(args)
     except KeyboardInterrupt:

@@ -7,7 +7,7 @@
   navigator, offboard intake, parameters. With real PX4 in the loop, this is the part PX4 replaces.
 * `sim.mavlink`: the vehicle on the wire: the MAVLink endpoint, message signing and PX4's MAVLink vocabulary
   (modes, type masks), which the bridge speaks too.
-* `sim.sitl`: the SITL runner that joins them, `sim.sitl_cli` its command line (`snakefly sitl`); `sim.warmup`
+* `sim.sitl`: the SITL runner that joins them, `sim.sitl.cli` its command line (`snakefly sitl`); `sim.warmup`
   readies its compiled kernels.
 
 Nothing here imports from `policy`, `bridge`, `harness` or `lab`: dependencies flow

@@ -1,6 +1,6 @@
 """`snakefly`: one command line for the whole project.
 
-Each layer registers its own sub-commands (`sim.world.cli`, `sim.mavlink.cli`, `sim.sitl_cli`, `policy.cli`,
+Each layer registers its own sub-commands (`sim.world.cli`, `sim.mavlink.cli`, `sim.sitl.cli`, `policy.cli`,
 `bridge.cli`, `harness.cli` and the workstation's `lab.cli`), so the companion-computer path never imports
 the training stack. A user's mistake (`UserInputError`) is printed without a traceback and exits with
 code 2, and so is a command run without the optional extra it needs (`pip install .` leaves out `[sim]` and
@@ -34,8 +34,8 @@ def build_parser() -> argparse.ArgumentParser:
     from lab import cli as lab_cli
     from lab.reproduce import cli as reproduce_cli
     from policy import cli as policy_cli
-    from sim import sitl_cli
     from sim.mavlink import cli as mavlink_cli
+    from sim.sitl import cli as sitl_cli
     from sim.world import cli as scene_cli
 
     parser = argparse.ArgumentParser(

@@ -41,7 +41,7 @@ def free_udp_port() -> int:
 def start_sitl(mission: str | Path, log_dir: Path, *, offboard_port: int = 0, remote_port: int | None = None,
                speed: str = "1", lockstep: bool = False, faults: tuple[str, ...] = (), seed: int | None = None) -> Any:
     """`python -m sim.sitl` with a truth log in `log_dir`, the offboard link only, faults injected; started."""
-    from sim.sitl import SitlProcess
+    from sim.sitl.runner import SitlProcess
 
     args = ["--mission", str(mission), "--speed", speed, "--offboard-port", str(offboard_port),
             "--offboard-remote-port", str(remote_port if remote_port is not None else free_udp_port()),

@@ -1,7 +1,7 @@
 """Fly one mission in this fresh process and list the numba kernels that were first loaded during the flight.
 
 Run by tests/test_no_compile_in_flight.py as `python tests/flight_kernel_probe.py MISSION BUNDLE LOG_DIR
-[--skip-sitl-warm-up]`; prints one JSON object. The SITL (`sim.sitl.SitlServer`, lockstep, as fast as
+[--skip-sitl-warm-up]`; prints one JSON object. The SITL (`sim.sitl.runner.SitlServer`, lockstep, as fast as
 possible) and the bridge (`MissionFlight` with the runtime and depth source `snakefly fly` builds) share
 this process, so every numba dispatcher of `sim._fcu_kernels` and `sim.world._raycast` is the same object for
 both: a dispatcher that gains an overload (compiled, or loaded from numba's disk cache) between the end
@@ -43,15 +43,15 @@ def main(argv: list[str]) -> int:
     mission_arg, bundle_arg, log_dir = argv[0], argv[1], Path(argv[2])
     dispatchers = _dispatchers()
     if "--skip-sitl-warm-up" in argv:
-        import sim.sitl
+        import sim.sitl.runner
 
-        sim.sitl.warm_up_flight_kernels = lambda: 0.0
+        sim.sitl.runner.warm_up_flight_kernels = lambda: 0.0
 
     from bridge.depth_source import RenderedDepthSource
     from bridge.mission_log import MissionLog
     from bridge.runtime import PolicyRuntime, bundle_camera, load_policy
     from bridge.sequence import MissionFlight
-    from sim.sitl import LockstepConfig, SitlConfig, SitlServer
+    from sim.sitl.runner import LockstepConfig, SitlConfig, SitlServer
     from sim.world.mission import load_mission, resolve_mission_path
 
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:

@@ -331,7 +331,7 @@ def test_ekf_on_real_sitl_telemetry_tracks_the_truth(tmp_path) -> None:
 
     from bridge.config import LinkConfig
     from bridge.link import MavlinkLink
-    from sim.sitl import SitlConfig, SitlServer
+    from sim.sitl.runner import SitlConfig, SitlServer
     from sim.world.truth_log import read_truth_log
 
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:

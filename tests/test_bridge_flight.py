@@ -293,7 +293,7 @@ def test_nan_actor_holds_and_logs(tmp_path: Path, open_mission: Path) -> None:
 
 
 def _sitl(args: list[str]) -> object:
-    from sim.sitl import SitlProcess
+    from sim.sitl.runner import SitlProcess
 
     return SitlProcess(args).start()
 

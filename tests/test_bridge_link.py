@@ -1,5 +1,5 @@
 """The bridge's MAVLink link: connection strings, PX4 modes, TIMESYNC maths, and the link against the
-real SITL (`sim.sitl.SitlServer`: JSBSim vehicle + PX4-dialect endpoint) over UDP on 127.0.0.1.
+real SITL (`sim.sitl.runner.SitlServer`: JSBSim vehicle + PX4-dialect endpoint) over UDP on 127.0.0.1.
 
 Serial ports cannot be opened on this machine, so serial connection strings are tested for parsing only.
 One test uses a minimal MAVLink peer on a real UDP socket instead of the SITL: it drops the first copy
@@ -162,7 +162,7 @@ TEST_LINK_CONFIG = LinkConfig(link_lost_timeout_s=1.0, timesync_period_s=0.2, me
 
 
 def start_sitl(bridge_port: int):
-    from sim.sitl import SitlConfig, SitlServer  # loads JSBSim: only the tests, never the bridge, do this
+    from sim.sitl.runner import SitlConfig, SitlServer  # loads JSBSim: only the tests, never the bridge, do this
 
     config = SitlConfig(mission="ts1", speed=1.0, offboard_local_port=0, offboard_remote_port=bridge_port,
                         gcs_local_port=None)

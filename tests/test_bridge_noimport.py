@@ -18,7 +18,7 @@ ROOT = Path(__file__).resolve().parent.parent
 FORBIDDEN_PACKAGES = ("torch", "jsbsim", "gymnasium", "lab", "harness")
 # The simulated vehicle and its firmware, the SITL and its MAVLink side, and the trainer: with each its
 # sub-modules. Of sim.mavlink the companion computer may use the PX4 vocabulary and signing only.
-FORBIDDEN_MODULES = ("sim.vehicle", "sim.autopilot", "sim.sitl", "sim.sitl_cli", "sim.warmup", "policy.env",
+FORBIDDEN_MODULES = ("sim.vehicle", "sim.autopilot", "sim.sitl", "sim.sitl.cli", "sim.warmup", "policy.env",
                      "policy.export", "policy.ddpg", "policy.networks", "policy.train", "policy.run_config")
 ALLOWED_MAVLINK = ("sim.mavlink", "sim.mavlink.px4", "sim.mavlink.signing")
 

@@ -21,7 +21,7 @@ from test_sitl_pymavlink import lockstep_takeoff_to_offboard
 from lab.evaluate_full import CSV_NAME, JSON_NAME, MARKDOWN_NAME, FullEvalConfig, evaluate_full
 from lab.replay import replay_log
 from lab.sitl_fork import ForkedSitl, SitlForkServer
-from sim.sitl import SitlProcess
+from sim.sitl.runner import SitlProcess
 from sim.world.mission import load_mission
 from sim.world.trials import trial_start
 

@@ -25,7 +25,7 @@ from bridge.mission_log import MissionLog
 from bridge.runtime import PolicyRuntime, bundle_camera, load_policy
 from bridge.sequence import MissionFlight, PreflightError
 from sim.autopilot.stack import Autopilot
-from sim.sitl import LockstepConfig, SitlConfig, SitlServer
+from sim.sitl.runner import LockstepConfig, SitlConfig, SitlServer
 from sim.world.frames import mission_to_ned
 from sim.world.mission import MissionError, load_mission, parse_mission
 

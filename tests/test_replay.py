@@ -216,7 +216,7 @@ def _fly_with_pymavlink_logging(mission: Path, tlog: Path) -> None:
     from pymavlink.dialects.v20 import common as mavlink2
     from sitl_fixtures import WireClient, free_udp_port
 
-    from sim.sitl import SitlProcess
+    from sim.sitl.runner import SitlProcess
 
     class LoggingClient(WireClient):
         def __init__(self, port: int, out: object) -> None:

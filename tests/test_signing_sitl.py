@@ -20,7 +20,7 @@ import pytest
 from sitl_fixtures import WireClient, free_udp_port, mavlink2, write_empty_mission
 
 from sim.mavlink.signing import create_key_file, load_key
-from sim.sitl import SitlConfig, SitlServer
+from sim.sitl.runner import SitlConfig, SitlServer
 
 M = mavlink2
 ARM = M.MAV_CMD_COMPONENT_ARM_DISARM

@@ -21,8 +21,8 @@ from pathlib import Path
 
 from sitl_fixtures import HOLD_MODE, OFFBOARD_MODE, WireClient, free_udp_port, mavlink2, write_empty_mission
 
-from sim.sitl import READY_LINE
-from sim.sitl_cli import console_line
+from sim.sitl.cli import console_line
+from sim.sitl.runner import READY_LINE
 
 M = mavlink2
 ROOT = Path(__file__).resolve().parent.parent

@@ -17,7 +17,7 @@ from typing import Any
 from sitl_fixtures import WireClient, free_udp_port, mavlink2, write_empty_mission
 
 from sim.mavlink.instance import COALESCED_DATAGRAM_MAX_BYTES
-from sim.sitl import LockstepConfig, SitlConfig, SitlServer
+from sim.sitl.runner import LockstepConfig, SitlConfig, SitlServer
 
 M = mavlink2
 # The streams stamped with simulated time (HEARTBEAT and the boundary TIMESYNC are also sent while the

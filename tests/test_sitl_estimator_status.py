@@ -22,7 +22,7 @@ import pytest
 from sitl_fixtures import WireClient, free_udp_port, mavlink2, write_empty_mission
 
 from sim.autopilot.estimator import EstimatorConfig
-from sim.sitl import LockstepConfig, SitlConfig, SitlServer
+from sim.sitl.runner import LockstepConfig, SitlConfig, SitlServer
 from sim.vehicle.faults import parse_fault
 
 M = mavlink2

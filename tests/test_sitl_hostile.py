@@ -19,7 +19,7 @@ from sitl_fixtures import OFFBOARD_MODE, WireClient, free_udp_port, mavlink2, wr
 from sim.mavlink.identity import VehicleIdentity
 from sim.mavlink.instance import InstanceConfig, MavlinkInstance
 from sim.mavlink.px4 import VELOCITY_YAW_TYPE_MASK
-from sim.sitl import SitlConfig, SitlServer
+from sim.sitl.runner import SitlConfig, SitlServer
 
 M = mavlink2
 

@@ -40,7 +40,7 @@ from pathlib import Path
 import pytest
 from sitl_fixtures import free_udp_port, write_empty_mission
 
-from sim.sitl import SitlProcess
+from sim.sitl.runner import SitlProcess
 from sim.world.truth_log import read_truth_log
 
 FLIGHT_TIMEOUT_S = 60.0

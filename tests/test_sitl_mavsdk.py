@@ -31,7 +31,7 @@ from mavsdk_grpc.telemetry import FlightMode
 from mavsdk_streams import first_item
 from sitl_fixtures import free_tcp_port, free_udp_port, write_empty_mission
 
-from sim.sitl import SitlProcess
+from sim.sitl.runner import SitlProcess
 from sim.world.frames import GeodeticPoint, ned_to_geodetic
 from sim.world.truth_log import read_truth_log
 

@@ -31,7 +31,7 @@ from mavsdk.asyncio.plugins.telemetry import FlightMode, TelemetryAsync
 from mavsdk_streams import first_item
 from sitl_fixtures import free_udp_port, write_empty_mission
 
-from sim.sitl import SitlProcess
+from sim.sitl.runner import SitlProcess
 from sim.world.truth_log import read_truth_log
 
 FLIGHT_TIMEOUT_S = 60.0

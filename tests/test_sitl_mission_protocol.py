@@ -12,7 +12,7 @@ from pathlib import Path
 
 from sitl_fixtures import WireClient, free_udp_port, mavlink2, write_empty_mission
 
-from sim.sitl import SitlConfig, SitlServer
+from sim.sitl.runner import SitlConfig, SitlServer
 
 M = mavlink2
 MISSION_TYPES = (M.MAV_MISSION_TYPE_MISSION, M.MAV_MISSION_TYPE_FENCE, M.MAV_MISSION_TYPE_RALLY)

@@ -20,7 +20,7 @@ from sitl_fixtures import WireClient, free_udp_port, mavlink2, write_empty_missi
 from sim.mavlink.param_protocol import decode_param_value, encode_param_value
 from sim.mavlink.px4 import Px4AutoSubMode, Px4MainMode, px4_base_mode, px4_custom_mode, px4_mode_parts
 from sim.mavlink.streams import NORMAL_RATES_HZ, ONBOARD_RATES_HZ, StreamScheduler
-from sim.sitl import READY_LINE, LockstepConfig, SitlConfig, SitlProcess, SitlServer
+from sim.sitl.runner import READY_LINE, LockstepConfig, SitlConfig, SitlProcess, SitlServer
 from sim.world.truth_log import read_truth_log
 
 M = mavlink2

@@ -15,7 +15,7 @@ from typing import Any
 import pytest
 from sitl_fixtures import WireClient, free_udp_port, mavlink2, write_empty_mission
 
-from sim.sitl import LockstepConfig, SitlConfig, SitlServer
+from sim.sitl.runner import LockstepConfig, SitlConfig, SitlServer
 from sim.world.frames import GeodeticPoint, ned_to_geodetic
 
 M = mavlink2

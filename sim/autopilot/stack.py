@@ -254,7 +254,7 @@ class Autopilot:
     def status_listener(self) -> StatusListener | None:
         """Told every status text as it is said: (simulated time s, MAV_SEVERITY, text with its detail, e.g.
         "Crash detected: collision with obstacles[1] (cylinder)"). None (the default, as in the policy env):
-        the texts are only queued for `pop_status_texts`. `snakefly sitl` sets its console here (sim/sitl.py)."""
+        the texts are only queued for `pop_status_texts`. `snakefly sitl` sets its console here (sim/sitl/cli.py)."""
         return self.log.listener
 
     @status_listener.setter

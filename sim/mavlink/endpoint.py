@@ -15,7 +15,7 @@ publishes the telemetry due at the Autopilot's simulated time. It mirrors PX4's 
 The endpoint answers TIMESYNC and PING itself, and takes the offboard setpoints (SET_POSITION_TARGET_LOCAL_NED,
 SET_ATTITUDE_TARGET; `setpoints` decodes them). What PX4 behaviour is copied, and from where, is written in
 docs/sitl.md; PX4's mode numbers and their encoding are in `sim.mavlink.px4`. The endpoint does no timing of
-its own: the runner (`sim/sitl.py`) calls `receive()` when a socket is readable and `publish()` after every
+its own: the runner (`sim/sitl/runner.py`) calls `receive()` when a socket is readable and `publish()` after every
 simulation step.
 """
 

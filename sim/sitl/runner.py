@@ -9,7 +9,7 @@ is repeatable.
 
 Start it from Python with `SitlServer` (a thread in this process) or `SitlProcess` (the real command
 line in a child process), or from a shell with `snakefly sitl --mission NAME_OR_PATH` or
-`python -m sim.sitl --mission NAME_OR_PATH`; that command line and its console are `sim.sitl_cli`'s.
+`python -m sim.sitl --mission NAME_OR_PATH`; that command line and its console are `sim.sitl.cli`'s.
 """
 
 from __future__ import annotations
@@ -57,7 +57,7 @@ SIGNING_REFRESH_PERIOD_S = 1.0
 FAST_MODE_POLL_EVERY_STEPS = 5
 
 READY_LINE = "snakefly sitl: ready"
-"""Printed (and flushed) by the command line (`sim.sitl_cli`) once the sockets are bound; `SitlProcess` waits
+"""Printed (and flushed) by the command line (`sim.sitl.cli`) once the sockets are bound; `SitlProcess` waits
 for it."""
 
 
@@ -536,10 +536,3 @@ class SitlProcess:
     def __exit__(self, *exc: object) -> None:
         self.stop()
 
-
-if __name__ == "__main__":
-    # `python -m sim.sitl` is the SITL's command line, which lives above this module in `sim.sitl_cli` (it
-    # imports the runner, never the other way): run that module as the program.
-    import runpy
-
-    runpy.run_module("sim.sitl_cli", run_name="__main__", alter_sys=True)

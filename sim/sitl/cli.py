@@ -4,7 +4,7 @@ The options (PX4 SITL's ports and defaults) become a `SitlConfig`; `run_command`
 prints where each link listens, READY_LINE once the sockets are bound, every status text of the autopilot as
 one console line with its simulated time (as PX4's shell does), and the link counters when it stops on
 Ctrl-C or SIGTERM. `register` adds the sub-command to `snakefly` (snakefly/cli.py); `main` is the entry point
-of `python -m sim.sitl` (sim/sitl.py hands over to it) and of `python -m sim.sitl_cli`.
+of `python -m sim.sitl` (sim/sitl/__main__.py).
 """
 
 from __future__ import annotations
@@ -25,7 +25,7 @@ from sim.mavlink.instance import (
     PX4_OFFBOARD_LOCAL_PORT,
     PX4_OFFBOARD_REMOTE_PORT,
 )
-from sim.sitl import READY_LINE, LockstepConfig, SitlConfig, SitlRunner
+from sim.sitl.runner import READY_LINE, LockstepConfig, SitlConfig, SitlRunner
 from sim.timebase import parse_speed
 from sim.vehicle.faults import Fault, parse_fault
 
