@@ -5,13 +5,13 @@
 Targets: `mission` (sim.world.mission.parse_mission: only MissionError is allowed), `mavlink-parser`
 (pymavlink's robust common-dialect parser as the endpoints use it: nothing may be raised),
 `sitl-endpoint` (a real SITL on free ports; each input goes to its offboard port, then a PING that must be
-answered: `harness.fuzz.SitlEndpointTarget`; afterwards the vehicle must not have moved more than 0.1 m nor be
+answered: `harness.fuzz_targets.SitlEndpointTarget`; afterwards the vehicle must not have moved more than 0.1 m nor be
 armed) and `bridge-link` (a real `bridge.link.MavlinkLink` on a free UDP port; each input, half of them
 re-addressed as the autopilot's, then a sentinel that `poll()` must hand back: `harness.bridge_target`) and
 `bundle` (policy bundles mutated from the shipped actors: `ActorBundle.load` may raise only BundleError).
 The first crashing and hanging inputs are saved under --out (one .bin with the input, one .txt with
 the traceback); replay one with
-`python -c "from harness.fuzz import mission_target; mission_target(open(P,'rb').read())"`.
+`python -c "from harness.fuzz_targets import mission_target; mission_target(open(P,'rb').read())"`.
 """
 
 from __future__ import annotations
@@ -33,15 +33,9 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from harness.bridge_target import BridgeLinkTarget, BundleLoaderTarget, bridge_link_inputs, bundle_inputs
-from harness.fuzz import (
-    SitlEndpointTarget,
-    Target,
-    frame_inputs,
-    fuzz_target,
-    mavlink_parser_target,
-    mission_target,
-    mission_texts,
-)
+from harness.fuzz import Target, fuzz_target
+from harness.fuzz_documents import mission_texts
+from harness.fuzz_targets import SitlEndpointTarget, frame_inputs, mavlink_parser_target, mission_target
 from policy.bundle import BundleError
 from sim.world.mission import MissionError
 

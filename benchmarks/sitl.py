@@ -25,7 +25,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from benchmarks.machine import describe_machine
-from sim.autopilot.controller import TrajectorySetpoint
+from sim.autopilot.setpoints import TrajectorySetpoint
 from sim.autopilot.stack import Autopilot, NavState
 from sim.vehicle.sensors import SensorNoise
 from sim.world.mission import Mission, load_mission, parse_mission

@@ -22,6 +22,10 @@ keep the messages they receive meanwhile for the next `poll()`.
 Connection strings: pymavlink's forms and MAVSDK's URLs, parsed by `bridge.connection`; the table is in
 docs/conventions.md. The vehicle's clock (stamps, TIMESYNC, restarts) is `bridge.vehicle_clock`, a command in
 flight `bridge.command`, what the link reports `bridge.link_status`.
+
+Why `MavlinkLink` stays one class of about 500 lines: discovery, rate requests, TIMESYNC, restarts,
+heartbeat watch and command retries all act on one parser, one transport and one autopilot identity, in
+the order messages arrive; split, each part would need the others' state.
 """
 
 from __future__ import annotations

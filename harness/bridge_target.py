@@ -6,7 +6,7 @@ then, per input, it sends the input from the autopilot's address, then a sentine
 `poll()` until the sentinel comes back. `poll()` raising is a crash (the fuzzer reports it); no sentinel
 within the timeout means the link stopped reading (`LinkUnresponsiveError`, a crash too).
 
-Half of the fuzz inputs are re-addressed as sent by the discovered autopilot (`harness.fuzz.as_sender`), so
+Half of the fuzz inputs are re-addressed as sent by the discovered autopilot (`harness.fuzz_targets.as_sender`), so
 that they reach the handlers the link runs only for its autopilot (COMMAND_ACK, TIMESYNC, HOME_POSITION,
 restart detection), not only the parser.
 
@@ -29,7 +29,8 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from bridge.config import LinkConfig
 from bridge.link import MavlinkLink
-from harness.fuzz import as_sender, bundle_files, frame_inputs
+from harness.fuzz_documents import bundle_files
+from harness.fuzz_targets import as_sender, frame_inputs
 
 AUTOPILOT_SYSTEM_ID = 1
 AUTOPILOT_COMPONENT_ID = mavlink2.MAV_COMP_ID_AUTOPILOT1
@@ -50,7 +51,7 @@ class BridgeFuzzConfig:
 
 
 def bridge_link_inputs(rng: np.random.Generator, count: int) -> Iterator[bytes]:
-    """`harness.fuzz.frame_inputs`, every other one re-addressed as sent by the autopilot the link discovered."""
+    """`harness.fuzz_targets.frame_inputs`, every other one re-addressed as sent by the discovered autopilot."""
     for i, data in enumerate(frame_inputs(rng, count)):
         yield as_sender(data, AUTOPILOT_SYSTEM_ID, AUTOPILOT_COMPONENT_ID) if i % 2 else data
 
@@ -183,7 +184,7 @@ def example_bundles() -> list[bytes]:
 
 
 def bundle_inputs(rng: np.random.Generator, count: int) -> Iterator[bytes]:
-    """`harness.fuzz.bundle_files` from the shipped actors."""
+    """`harness.fuzz_documents.bundle_files` from the shipped actors."""
     return bundle_files(rng, count, example_bundles())
 
 

@@ -54,7 +54,7 @@ from policy.observation import (
     velocity_observation,
 )
 from policy.rewards import step_reward
-from sim.autopilot.controller import TrajectorySetpoint
+from sim.autopilot.setpoints import TrajectorySetpoint
 from sim.autopilot.stack import Autopilot, NavState
 from sim.vehicle.sensors import SensorNoise
 from sim.world.frames import mission_to_ned, yaw_mission_to_ned

@@ -31,7 +31,7 @@ PHASE_S = 0.05
 
 def warm_up_flight_kernels() -> float:
     """Fly a throw-away vehicle through every phase so each flight kernel is ready; wall seconds it took."""
-    from sim.autopilot.controller import AttitudeSetpoint, TrajectorySetpoint
+    from sim.autopilot.setpoints import AttitudeSetpoint, TrajectorySetpoint
     from sim.autopilot.stack import Autopilot
     from sim.world.frames import mission_to_ned
     from sim.world.mission import load_mission

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from sim.autopilot.controller import AttitudeSetpoint, TrajectorySetpoint
+from sim.autopilot.setpoints import AttitudeSetpoint, TrajectorySetpoint
 from sim.autopilot.stack import Autopilot, CommandResult, LandedState, NavState, Severity
 from sim.mavlink.setpoints import receive_attitude_target, receive_position_target
 from sim.vehicle.sensors import SensorNoise

@@ -10,7 +10,6 @@ import pytest
 from sim.autopilot.controller import (
     AttitudeControl,
     MixerConfig,
-    TrajectorySetpoint,
     body_z_to_attitude,
     mix,
     quat_dcm_z,
@@ -18,6 +17,7 @@ from sim.autopilot.controller import (
 )
 from sim.autopilot.estimator import quaternion_to_euler
 from sim.autopilot.params import ParameterStore
+from sim.autopilot.setpoints import TrajectorySetpoint
 from sim.autopilot.stack import Autopilot
 from sim.vehicle.sensors import SensorNoise
 from sim.world.mission import parse_mission

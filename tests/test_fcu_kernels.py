@@ -48,7 +48,7 @@ if sys.argv[1] == "interpreted":  # before anything imports the kernels' users
     for name, obj in list(vars(kernels).items()):
         if isinstance(obj, CPUDispatcher):
             setattr(kernels, name, obj.py_func)
-from sim.autopilot.controller import TrajectorySetpoint
+from sim.autopilot.setpoints import TrajectorySetpoint
 from sim.autopilot.stack import Autopilot
 from sim.world.mission import load_mission
 ap = Autopilot(load_mission("train"), seed=11)

@@ -15,7 +15,9 @@ from collections.abc import Iterator
 import numpy as np
 
 from harness.bridge_target import AUTOPILOT_SYSTEM_ID, BridgeLinkTarget, bridge_link_inputs
-from harness.fuzz import FuzzReport, SitlEndpointTarget, Target, as_sender, frame_inputs, fuzz_target, valid_frames
+from harness.fuzz import FuzzReport, Target, fuzz_target
+from harness.fuzz_frames import valid_frames
+from harness.fuzz_targets import SitlEndpointTarget, as_sender, frame_inputs
 
 CI_INPUTS = 2000
 SEED = 5

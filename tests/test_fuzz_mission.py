@@ -15,21 +15,10 @@ import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as mavlink2
 
-from harness.fuzz import (
-    Outcome,
-    UdpPingConfig,
-    UdpPingTarget,
-    frame_inputs,
-    fuzz_target,
-    message_classes,
-    mission_target,
-    mission_texts,
-    mutated_files,
-    mutated_frames,
-    random_bytes,
-    repair_crc,
-    valid_frames,
-)
+from harness.fuzz import Outcome, fuzz_target
+from harness.fuzz_documents import mission_texts, mutated_files
+from harness.fuzz_frames import message_classes, mutated_frames, random_bytes, repair_crc, valid_frames
+from harness.fuzz_targets import UdpPingConfig, UdpPingTarget, frame_inputs, mission_target
 from sim.world.mission import BUNDLED_DIR, MissionError
 
 FUZZ_SEED = 2024

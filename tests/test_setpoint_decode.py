@@ -14,9 +14,8 @@ import math
 import numpy as np
 import pytest
 
-from sim.autopilot.controller import AttitudeSetpoint, TrajectorySetpoint
 from sim.autopilot.estimator import VehicleEstimate
-from sim.autopilot.offboard import SetpointLimits
+from sim.autopilot.setpoints import AttitudeSetpoint, SetpointLimits, TrajectorySetpoint
 from sim.autopilot.stack import Autopilot
 from sim.mavlink.px4 import (
     AT_IGNORE_ATTITUDE,

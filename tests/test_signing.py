@@ -14,7 +14,7 @@ import warnings
 import pytest
 from pymavlink.dialects.v20 import common as mavlink2
 
-from harness.fuzz import repair_crc
+from harness.fuzz_frames import repair_crc
 from sim.mavlink.signing import (
     KEY_BYTES,
     KeyFilePermissionWarning,

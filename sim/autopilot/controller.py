@@ -28,32 +28,12 @@ from numpy.typing import NDArray
 
 from sim import _fcu_kernels as _k
 from sim.autopilot.params import ParameterStore
+from sim.autopilot.setpoints import AttitudeSetpoint, TrajectorySetpoint
 from sim.vehicle.quadrotor import STANDARD_GRAVITY_MPS2
 
 NAN = math.nan
 Vec3 = tuple[float, float, float]
 Quat = tuple[float, float, float, float]
-
-
-@dataclass(frozen=True)
-class TrajectorySetpoint:
-    """PX4's trajectory_setpoint: NED position, velocity, acceleration (NaN = free), yaw and yaw rate."""
-
-    position_ned_m: Vec3 = (NAN, NAN, NAN)
-    velocity_ned_mps: Vec3 = (NAN, NAN, NAN)
-    acceleration_ned_mps2: Vec3 = (NAN, NAN, NAN)
-    yaw_rad: float = NAN
-    yaw_rate_radps: float = NAN
-
-
-@dataclass(frozen=True)
-class AttitudeSetpoint:
-    """Attitude (body FRD -> NED), optional body-rate override per axis (NaN = from attitude), thrust."""
-
-    quaternion_wxyz: Quat
-    collective_thrust: float
-    """Fraction of maximum total thrust, 0..1."""
-    body_rates_frd_radps: Vec3 = (NAN, NAN, NAN)
 
 
 def _nz(v: float) -> float:

@@ -21,10 +21,10 @@ from dataclasses import dataclass
 
 from sim.autopilot.commander import NavState
 from sim.autopilot.config import AutopilotConfig
-from sim.autopilot.controller import TrajectorySetpoint
 from sim.autopilot.estimator import StateEstimator
 from sim.autopilot.mavlink_log import Severity, StatusLog
 from sim.autopilot.params import ParameterStore
+from sim.autopilot.setpoints import TrajectorySetpoint
 from sim.vehicle.quadrotor import VehicleConfig
 from sim.world.frames import mission_to_ned, ned_to_mission
 from sim.world.geofence import Geofence

@@ -35,12 +35,10 @@ from sim.autopilot.commander import Commander, CommandResult, NavState
 from sim.autopilot.config import AutopilotConfig
 from sim.autopilot.controller import (
     AttitudeControl,
-    AttitudeSetpoint,
     InnerLoop,
     MixerConfig,
     PositionControl,
     RateControl,
-    TrajectorySetpoint,
     thrust_to_attitude,
 )
 from sim.autopilot.crash import Crash, CrashDetector, load_scene
@@ -48,8 +46,9 @@ from sim.autopilot.estimator import EstimatorConfig, StateEstimator, VehicleEsti
 from sim.autopilot.land_detector import LandDetector, LandedState
 from sim.autopilot.mavlink_log import Severity, StatusListener, StatusLog
 from sim.autopilot.navigator import Navigator
-from sim.autopilot.offboard import OffboardIntake, SetpointLimits
+from sim.autopilot.offboard import OffboardIntake
 from sim.autopilot.params import ParameterStore
+from sim.autopilot.setpoints import AttitudeSetpoint, SetpointLimits, TrajectorySetpoint
 from sim.vehicle.quadrotor import QuadrotorVehicle, VehicleConfig, VehicleTruth
 from sim.vehicle.sensors import BatteryState, GpsSample, ImuSample, SensorConfig, SensorNoise, SensorSuite
 from sim.world.frames import GeodeticPoint, mission_to_ned, ned_to_mission

@@ -15,9 +15,8 @@ SET_ATTITUDE_TARGET into a `vehicle_attitude_setpoint`; the autopilot never sees
   STATUSTEXT). The MAVLink endpoint's two handlers call them.
 The checks run on the fields as sent, in the sender's frame, before any rotation or offset.
 
-This module loads no flight code when imported (the endpoint imports it, and `sim.sitl` imports the
-endpoint without JSBSim or numba): the autopilot's modules are imported when a setpoint is decoded, by
-which time an autopilot exists.
+The setpoint types and their rules are `sim.autopilot.setpoints`, which loads no flight code: importing
+the endpoint (and with it `sim.sitl`) pulls in neither JSBSim nor the compiled kernels.
 """
 
 from __future__ import annotations
@@ -27,6 +26,18 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
+from sim.autopilot.setpoints import (
+    AttitudeSetpoint,
+    SetpointLimits,
+    TrajectorySetpoint,
+    body_rate_problem,
+    component_problem,
+    quaternion_norm,
+    quaternion_problem,
+    thrust_problem,
+    yaw_problem,
+    yaw_rate_problem,
+)
 from sim.mavlink.px4 import (
     AT_IGNORE_ATTITUDE,
     AT_IGNORE_PITCH_RATE,
@@ -53,9 +64,7 @@ from sim.mavlink.px4 import (
 )
 
 if TYPE_CHECKING:
-    from sim.autopilot.controller import AttitudeSetpoint, TrajectorySetpoint
     from sim.autopilot.estimator import VehicleEstimate
-    from sim.autopilot.offboard import SetpointLimits
     from sim.autopilot.stack import Autopilot
 
 NAN = math.nan
@@ -83,9 +92,6 @@ def decode_position_target(type_mask: int, position_ned_m: Sequence[float], velo
     `estimate` gives the heading (body frames) and the position (offset frames) the setpoint is relative
     to; `limits` the largest controlled components accepted.
     """
-    from sim.autopilot.controller import TrajectorySetpoint
-    from sim.autopilot.offboard import component_problem, yaw_problem, yaw_rate_problem
-
     try:
         mask = int(type_mask)
         frame = int(frame)
@@ -144,9 +150,6 @@ def decode_attitude_target(type_mask: int, quaternion_wxyz: Sequence[float], bod
                            thrust: float, *, limits: SetpointLimits) -> AttitudeSetpoint | SetpointRefusal:
     """SET_ATTITUDE_TARGET's fields as PX4 reads them (attitude and/or body rates, collective thrust 0..1):
     the attitude setpoint, its quaternion normalised, or the refusal."""
-    from sim.autopilot.controller import AttitudeSetpoint
-    from sim.autopilot.offboard import body_rate_problem, quaternion_norm, quaternion_problem, thrust_problem
-
     try:
         mask = int(type_mask)
         q = [float(v) for v in quaternion_wxyz]
