@@ -27,12 +27,12 @@ from numpy.typing import ArrayLike, NDArray
 
 from policy.action import ActionConfig, VelocitySetpoint, action_to_setpoint
 from policy.bundle import ActorBundle, BundleError
+from policy.contract import camera_config, observation_spec
 from policy.observation import (
     DEPTH_KEY,
     TARGET_KEY,
     VELOCITY_KEY,
     DepthStack,
-    ObservationSpec,
     encode_depth,
     target_observation,
     velocity_observation,
@@ -41,10 +41,6 @@ from sim.world.frames import mission_to_ned, yaw_mission_to_ned
 from sim.world.mission import Mission
 from sim.world.render import CameraConfig
 from sim.world.route import RouteFrame
-
-VELOCITY_BOUND_PER_SPEED_LIMIT = 3.0
-"""The env's velocity-observation bound is three times the speed limit (policy.env.EnvConfig); the
-manifest does not record it, so the runtime applies the env's rule."""
 
 
 def load_policy(name_or_path: str | Path) -> ActorBundle:
@@ -56,10 +52,7 @@ def load_policy(name_or_path: str | Path) -> ActorBundle:
 
 def bundle_camera(bundle: ActorBundle) -> CameraConfig:
     """The camera the bundle was trained with, as a `CameraConfig` the renderer takes."""
-    cam = bundle.camera
-    return CameraConfig(width_px=cam.width_px, height_px=cam.height_px, hfov_deg=cam.hfov_deg,
-                        mount_offset_frd_m=tuple(cam.mount_offset_frd_m), mount_rpy_deg=tuple(cam.mount_rpy_deg),
-                        max_range_m=cam.max_range_m, depth_kind=cam.depth_kind)  # type: ignore[arg-type]
+    return camera_config(bundle.camera)
 
 
 @dataclass(frozen=True)
@@ -90,13 +83,9 @@ class PolicyRuntime:
         self.route = RouteFrame.from_route(mission.route)
         k, height, width = bundle.depth_shape
         c = mission.container
-        self.spec = ObservationSpec(
-            stack_size=k, height_px=height, width_px=width, depth_mode=bundle.depth_mode,  # type: ignore[arg-type]
-            depth_full_scale_m=bundle.depth_full_scale_m,
-            target_encoding=bundle.target_encoding,  # type: ignore[arg-type]
-            velocity_bound_mps=VELOCITY_BOUND_PER_SPEED_LIMIT * bundle.speed_limit_mps,
-            distance_bound_m=float(math.hypot(c.length_m, c.width_m, c.height_m)), stack_stride=bundle.stack_stride)
-        self.action_config = ActionConfig(speed_limit_mps=bundle.speed_limit_mps)
+        self.deployment = bundle.deployment
+        self.spec = observation_spec(self.deployment, k, math.hypot(c.length_m, c.width_m, c.height_m))
+        self.action_config = ActionConfig(speed_limit_mps=self.deployment.speed_limit_mps)
         self._stack = DepthStack(self.spec)
         self._started = False
         # One inference now, before anything is armed: onnxruntime builds its kernels on the first run, which

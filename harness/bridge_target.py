@@ -146,7 +146,8 @@ def tiny_bundle_bytes() -> bytes | None:
         from onnx import TensorProto, helper
     except ImportError:
         return None
-    from policy.bundle import CameraSpec, DeploymentSpec, build_manifest, write_bundle
+    from policy.bundle import build_manifest, write_bundle
+    from policy.contract import CameraSpec, DeploymentSpec
 
     camera = CameraSpec(width_px=8, height_px=6, hfov_deg=90.0, max_range_m=20.0, depth_kind="planar")
     inputs = [helper.make_tensor_value_info("depth", TensorProto.UINT8, ["batch", 2, 6, 8]),

@@ -22,13 +22,14 @@ import math
 import zipfile
 import zlib
 from collections.abc import Mapping
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import onnxruntime as ort
 
+from policy.contract import CameraSpec, ContractError, DeploymentSpec
 from sim.errors import UserInputError
 
 BUNDLE_FORMAT = "snakefly-actor-bundle"
@@ -58,63 +59,6 @@ RANGE_TOLERANCE_M = 1e-6
 
 class BundleError(UserInputError):
     """A bundle that cannot be used: the message names the file, the field, the value and the fix."""
-
-
-@dataclass(frozen=True)
-class CameraSpec:
-    """The depth camera a bundle was trained with (the fields of `sim.world.render.CameraConfig`)."""
-
-    width_px: int
-    height_px: int
-    hfov_deg: float
-    max_range_m: float
-    depth_kind: str
-    mount_offset_frd_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    mount_rpy_deg: tuple[float, float, float] = (0.0, 0.0, 0.0)
-
-    @classmethod
-    def from_any(cls, camera: Any) -> CameraSpec:
-        """From a mapping or from any object with these attributes (such as a `CameraConfig`)."""
-        names = [f.name for f in fields(cls)]
-        if isinstance(camera, Mapping):
-            missing = [n for n in names[:5] if n not in camera]
-            get = camera.get
-        else:
-            missing = [n for n in names[:5] if not hasattr(camera, n)]
-
-            def get(name: str, default: Any = None) -> Any:
-                return getattr(camera, name, default)
-        if missing:
-            raise BundleError(f"camera {camera!r} lacks {', '.join(missing)}; give all of {', '.join(names[:5])}")
-        return cls(width_px=int(get("width_px")), height_px=int(get("height_px")),
-                   hfov_deg=float(get("hfov_deg")), max_range_m=float(get("max_range_m")),
-                   depth_kind=str(get("depth_kind")),
-                   mount_offset_frd_m=tuple(float(v) for v in get("mount_offset_frd_m", (0.0, 0.0, 0.0))),
-                   mount_rpy_deg=tuple(float(v) for v in get("mount_rpy_deg", (0.0, 0.0, 0.0))))
-
-
-@dataclass(frozen=True)
-class DeploymentSpec:
-    """What a bundle's manifest says about the world around the network (the `manifest_fields` of export)."""
-
-    camera: CameraSpec
-    """The camera the actor was trained with."""
-    depth_mode: str
-    """'shallow' (depth truncated at shallow_truncate_m) or 'deep'."""
-    shallow_truncate_m: float
-    """Truncation distance of shallow depth, metres (recorded for deep depth too, unused there)."""
-    depth_full_scale_m: float
-    """The depth that uint8 code 255 means (`RewardConfig.depth_full_scale_m`)."""
-    target_encoding: str
-    """'unit_vector' (route frame, 2) or 'distance' (metres, 1)."""
-    speed_limit_mps: float
-    """Action scaling: velocity setpoint = action * speed_limit_mps, per axis."""
-    policy_rate_hz: float
-    """How often the actor is asked for an action."""
-    action_frame: str = "route"
-    """Frame of the action and of the velocity and target inputs: the route frame (x along the route)."""
-    stack_stride: int = 1
-    """Policy steps between the stacked depth frames (policy.observation.DepthStack)."""
 
 
 def onnx_sha256(onnx_bytes: bytes) -> str:
@@ -378,7 +322,20 @@ class ActorBundle:
     @property
     def camera(self) -> CameraSpec:
         """The camera the actor was trained with."""
-        return CameraSpec.from_any(self.manifest["camera"])
+        try:
+            return CameraSpec.from_any(self.manifest["camera"])
+        except ContractError as exc:
+            raise BundleError(f"{self.source}: manifest field 'camera': {exc}") from None
+
+    @property
+    def deployment(self) -> DeploymentSpec:
+        """The deployment contract the manifest records (`policy.contract`)."""
+        return DeploymentSpec(camera=self.camera, depth_mode=self.depth_mode,
+                              shallow_truncate_m=self.shallow_truncate_m, depth_full_scale_m=self.depth_full_scale_m,
+                              target_encoding=self.target_encoding, speed_limit_mps=self.speed_limit_mps,
+                              policy_rate_hz=self.policy_rate_hz,
+                              action_frame=str(self.manifest["action"].get("frame", "route")),
+                              stack_stride=self.stack_stride)
 
     @property
     def depth_shape(self) -> tuple[int, int, int]:
@@ -451,7 +408,10 @@ class ActorBundle:
         Resolution, field of view, depth kind and mount must match; the range must match for deep depth,
         and reach at least the truncation distance for shallow depth (beyond it the images agree anyway).
         """
-        have = CameraSpec.from_any(camera)
+        try:
+            have = CameraSpec.from_any(camera)
+        except ContractError as exc:
+            raise BundleError(f"{self.source}: {exc}") from None
         want = self.camera
 
         def mismatch(name: str, fix: str) -> BundleError:

@@ -43,12 +43,12 @@ from numpy.typing import NDArray
 
 from policy.action import ActionConfig, action_to_setpoint
 from policy.config import RewardConfig
+from policy.contract import deployment_spec, observation_spec
 from policy.observation import (
     DEPTH_KEY,
     TARGET_KEY,
     VELOCITY_KEY,
     DepthStack,
-    ObservationSpec,
     encode_depth,
     target_observation,
     velocity_observation,
@@ -98,7 +98,7 @@ class EnvConfig:
     start_jitter_m: tuple[float, float, float] | None = None
     """Uniform start jitter, +- metres per mission axis (x, y, z); None: the mission's trials.start_jitter_m."""
     velocity_bound_mps: float | None = None
-    """Bound of the velocity observation's Box (clipped to it); None: three times the speed limit."""
+    """Bound of the velocity observation's Box (clipped to it); None: the contract's rule (policy.contract)."""
     scene_generator: SceneGenConfig | None = None
     """Draw a new scene (sim.world.scenegen) at every reset instead of flying `mission` ("train" or "generated")."""
 
@@ -198,17 +198,14 @@ class NavEnv(gym.Env[dict[str, NDArray[Any]], NDArray[np.float32]]):
 
         cam = config.camera
         c = mission.container
-        velocity_bound = config.velocity_bound_mps if config.velocity_bound_mps is not None \
-            else 3.0 * config.action.speed_limit_mps
         # Generated containers vary; the space must not, so it is bounded by the largest one.
         diagonal_m = self._generator.max_diagonal_m if self._generator is not None \
             else math.hypot(c.length_m, c.width_m, c.height_m)
-        self.observation_spec = ObservationSpec(
-            stack_size=config.stack_size, height_px=cam.height_px, width_px=cam.width_px,
-            depth_mode=config.rewards.depth_mode,
-            depth_full_scale_m=config.rewards.depth_full_scale_m(cam.max_range_m),
-            target_encoding=config.rewards.target_encoding, velocity_bound_mps=float(velocity_bound),
-            distance_bound_m=float(diagonal_m), stack_stride=config.stack_stride)
+        # The deployment contract this env trains and evaluates under: the bundle records it, the bridge obeys it.
+        self.deployment = deployment_spec(config.rewards, cam, config.action.speed_limit_mps,
+                                          config.policy_rate_hz, config.stack_stride)
+        self.observation_spec = observation_spec(self.deployment, config.stack_size, diagonal_m,
+                                                 config.velocity_bound_mps)
         self.observation_space = self.observation_spec.space()
         self.action_space = spaces.Box(-1.0, 1.0, (2,), np.float32)
 

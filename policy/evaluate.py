@@ -30,10 +30,10 @@ import numpy as np
 from policy.action import ActionConfig
 from policy.bundle import ActorBundle
 from policy.config import RewardConfig
+from policy.contract import camera_config
 from policy.env import EnvConfig, NavEnv
 from sim.world.metrics import FlightMetrics, MetricsSummary, Trajectory, compute_metrics, summarize
 from sim.world.mission import Mission, load_mission
-from sim.world.render import CameraConfig
 from sim.world.scenegen import GENERATED_MISSION_NAME
 from sim.world.trials import trial_seed
 
@@ -70,16 +70,12 @@ def env_config_for_bundle(bundle: ActorBundle, mission: str | Mission) -> EnvCon
     Reward constants other than the ablation switches are the defaults: they change the reported
     return, never the flight or its metrics.
     """
-    cam = bundle.camera
-    camera = CameraConfig(width_px=cam.width_px, height_px=cam.height_px, hfov_deg=cam.hfov_deg,
-                          mount_offset_frd_m=tuple(cam.mount_offset_frd_m), mount_rpy_deg=tuple(cam.mount_rpy_deg),
-                          max_range_m=cam.max_range_m, depth_kind=cam.depth_kind)
-    rewards = RewardConfig(depth_mode=bundle.depth_mode, target_encoding=bundle.target_encoding,
-                           shallow_truncate_m=bundle.shallow_truncate_m)
-    return EnvConfig(mission=mission, policy_rate_hz=bundle.policy_rate_hz,
-                     action=ActionConfig(speed_limit_mps=bundle.speed_limit_mps), stack_size=bundle.depth_shape[0],
-                     stack_stride=bundle.stack_stride,
-                     camera=camera, rewards=rewards)
+    contract = bundle.deployment
+    rewards = RewardConfig(depth_mode=contract.depth_mode, target_encoding=contract.target_encoding,
+                           shallow_truncate_m=contract.shallow_truncate_m)
+    return EnvConfig(mission=mission, policy_rate_hz=contract.policy_rate_hz,
+                     action=ActionConfig(speed_limit_mps=contract.speed_limit_mps), stack_size=bundle.depth_shape[0],
+                     stack_stride=contract.stack_stride, camera=camera_config(contract.camera), rewards=rewards)
 
 
 def evaluation_env(bundle: ActorBundle, mission: str | Mission) -> NavEnv:

@@ -23,8 +23,9 @@ import numpy as np
 import onnxruntime
 import torch
 
-from policy.bundle import ActorBundle, CameraSpec, DeploymentSpec, build_manifest, write_bundle
+from policy.bundle import ActorBundle, build_manifest, write_bundle
 from policy.config import RewardConfig
+from policy.contract import CameraSpec, DeploymentSpec, deployment_spec
 from policy.ddpg import DDPGAgent, DDPGConfig
 from policy.networks import Actor
 from sim.version import snakefly_version
@@ -32,16 +33,6 @@ from sim.version import snakefly_version
 ONNX_OPSET = 17
 PARITY_TOLERANCE = 1e-5
 _PARITY_SAMPLES = 8
-
-
-def deployment_spec(rewards: RewardConfig, camera: Any, speed_limit_mps: float,
-                    policy_rate_hz: float, stack_stride: int = 1) -> DeploymentSpec:
-    """The manifest fields for a reward variant (depth mode, truncation, target encoding) and a camera."""
-    cam = CameraSpec.from_any(camera)
-    return DeploymentSpec(camera=cam, depth_mode=rewards.depth_mode, shallow_truncate_m=rewards.shallow_truncate_m,
-                          depth_full_scale_m=rewards.depth_full_scale_m(cam.max_range_m),
-                          target_encoding=rewards.target_encoding, speed_limit_mps=speed_limit_mps,
-                          policy_rate_hz=policy_rate_hz, stack_stride=stack_stride)
 
 
 def random_observation(cfg: DDPGConfig, rng: np.random.Generator) -> dict[str, np.ndarray]:

@@ -51,10 +51,11 @@ from typing import Any
 
 import numpy as np
 
+from policy.contract import deployment_spec
 from policy.ddpg import DDPGAgent
 from policy.env import NavEnv
 from policy.evaluate import evaluate, summarize_trials
-from policy.export import deployment_spec, export_actor
+from policy.export import export_actor
 from policy.replay import ReplayBuffer
 from policy.run_config import (
     GENERATED_MISSION,

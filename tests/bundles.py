@@ -12,7 +12,8 @@ from pathlib import Path
 import onnx
 from onnx import TensorProto, helper
 
-from policy.bundle import CameraSpec, DeploymentSpec, build_manifest, write_bundle
+from policy.bundle import build_manifest, write_bundle
+from policy.contract import CameraSpec, DeploymentSpec
 
 TEST_CAMERA = CameraSpec(width_px=32, height_px=24, hfov_deg=90.0, max_range_m=20.0, depth_kind="planar")
 

@@ -13,10 +13,11 @@ import numpy as np
 import pytest
 import torch
 
-from policy.bundle import ActorBundle, BundleError, CameraSpec, onnx_sha256
+from policy.bundle import ActorBundle, BundleError, onnx_sha256
 from policy.config import PAPER_VARIANTS, RewardConfig
+from policy.contract import CameraSpec, deployment_spec
 from policy.ddpg import DDPGAgent, DDPGConfig
-from policy.export import deployment_spec, export_actor, make_untrained_bundle, random_observation
+from policy.export import export_actor, make_untrained_bundle, random_observation
 
 REPO = Path(__file__).resolve().parent.parent
 CAMERA = CameraSpec(width_px=16, height_px=12, hfov_deg=90.0, max_range_m=20.0, depth_kind="planar")
