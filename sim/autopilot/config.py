@@ -9,8 +9,9 @@
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
+from sim.autopilot.setpoints import SetpointLimits
 from sim.world.geofence import GEOFENCE_MARGIN_M
 
 
@@ -25,10 +26,8 @@ class AutopilotConfig:
     geofence_margin_m: float = GEOFENCE_MARGIN_M
     """The fence is the container shrunk by this much on its walls and ceiling (sim.world.geofence, where the
     mission checker takes the room a route needs inside it from)."""
-    max_setpoint_position_m: float = 10_000.0
-    max_setpoint_velocity_mps: float = 50.0
-    max_setpoint_acceleration_mps2: float = 50.0
-    max_setpoint_yaw_rate_radps: float = 20.0
+    setpoint_limits: SetpointLimits = field(default_factory=SetpointLimits)
+    """The largest offboard setpoint components taken (sim.autopilot.setpoints); larger ones are refused."""
     takeoff_acceptance_m: float = 0.2
     """Take-off is complete (switch to loiter) within this height of the target."""
     landed_speed_mps: float = 0.25

@@ -98,8 +98,7 @@ class Autopilot:
         """The status texts of every part (`pop_status_texts`, `status_listener`)."""
         self.crash_detector = CrashDetector(cfg, load_scene(mission))
         self.land_detector = LandDetector(cfg, self.params, self.log, -self.vehicle.config.rest_height_m)
-        limits = SetpointLimits(cfg.max_setpoint_position_m, cfg.max_setpoint_velocity_mps,
-                                cfg.max_setpoint_acceleration_mps2, cfg.max_setpoint_yaw_rate_radps)
+        limits = cfg.setpoint_limits
         self.offboard = OffboardIntake(limits, self.params, self.log, self._clock)
         self.navigator = Navigator(cfg, self.params, self.geofence, self.vehicle.config, self.log)
         self.commander = Commander(cfg, self.params, self.geofence, self.log, self.navigator, self.land_detector,
