@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 from bundles import write_constant_bundle, write_open_mission
 from sitl_fixtures import WireClient, free_udp_port, write_empty_mission
-from test_sitl_pymavlink import lockstep_takeoff_to_offboard
+from test_sitl_pymavlink import scripted_lockstep_trace
 
 from lab.evaluate_full import CSV_NAME, JSON_NAME, MARKDOWN_NAME, FullEvalConfig, evaluate_full
 from lab.replay import replay_log
@@ -112,17 +112,9 @@ def _lockstep_flight(server: SitlForkServer | None, mission: Path, seed: int, lo
             "--log", str(log_dir), "--no-gcs", "--offboard-port", "0", "--offboard-remote-port", str(remote)]
     c = WireClient(remote)
     sitl = SitlProcess(args) if server is None else ForkedSitl(server, args)
-    trace: list[tuple[int, float, float, float]] = []
     try:
         sitl.start()
-        lockstep_takeoff_to_offboard(c, [0.8, -0.3, 0.0])
-
-        def record(t_s: float) -> None:
-            c.send_velocity_ned(0.8, -0.3, 0.0, time_boot_ms=round(t_s * 1000))
-            m = c.latest["LOCAL_POSITION_NED"]
-            trace.append((m.time_boot_ms, m.x, m.y, m.z))
-
-        c.lockstep_advance(c.sim_time_s + 2.0, record)
+        trace = scripted_lockstep_trace(c)
     finally:
         c.close()
         assert sitl.stop(10.0) == 0, "".join(sitl.output)

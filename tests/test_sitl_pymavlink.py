@@ -15,10 +15,17 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from sitl_fixtures import WireClient, free_udp_port, mavlink2, write_empty_mission
+from sitl_fixtures import HOLD_MODE, OFFBOARD_MODE, WireClient, free_udp_port, mavlink2, write_empty_mission
 
 from sim.mavlink.param_protocol import decode_param_value, encode_param_value
-from sim.mavlink.px4 import Px4AutoSubMode, Px4MainMode, px4_base_mode, px4_custom_mode, px4_mode_parts
+from sim.mavlink.px4 import (
+    PX4_MAIN_OFFBOARD,
+    Px4AutoSubMode,
+    Px4MainMode,
+    px4_base_mode,
+    px4_custom_mode,
+    px4_mode_parts,
+)
 from sim.mavlink.streams import NORMAL_RATES_HZ, ONBOARD_RATES_HZ, StreamScheduler
 from sim.sitl.runner import READY_LINE, LockstepConfig, SitlConfig, SitlProcess, SitlServer
 from sim.world.truth_log import read_truth_log
@@ -119,8 +126,8 @@ def test_scheduler_rejects_bad_rates() -> None:
 # --------------------------------------------------------------------------------------------------
 
 MAV_RESULT_ACCEPTED = M.MAV_RESULT_ACCEPTED
-PX4_OFFBOARD = (6, 0)
-PX4_HOLD = (4, 3)
+PX4_OFFBOARD = OFFBOARD_MODE
+PX4_HOLD = HOLD_MODE
 
 
 @pytest.fixture
@@ -202,7 +209,7 @@ def test_pymavlink_script_flies_arm_takeoff_offboard_land(mission_path: Path) ->
             assert 3.0 < moved[0] < 4.6 and abs(moved[1]) < 0.5 and abs(moved[2]) < 0.5, moved
             assert c.latest["LOCAL_POSITION_NED"].vx == pytest.approx(1.0, abs=0.25)
 
-            assert c.command(M.MAV_CMD_DO_SET_MODE, 1, 4, 3) == MAV_RESULT_ACCEPTED  # hold
+            assert c.command(M.MAV_CMD_DO_SET_MODE, 1, *HOLD_MODE) == MAV_RESULT_ACCEPTED  # hold
             c.wait_for(lambda m: m.get_type() == "HEARTBEAT" and c.px4_mode() == PX4_HOLD, 5, "HOLD")
             assert c.command(M.MAV_CMD_NAV_LAND) == MAV_RESULT_ACCEPTED
             c.wait_for(lambda m: m.get_type() == "EXTENDED_SYS_STATE"
@@ -276,9 +283,27 @@ def lockstep_takeoff_to_offboard(c: WireClient, setpoint: list[float]) -> None:
         c.send_velocity_ned(*setpoint, time_boot_ms=round(t_s * 1000))
 
     c.lockstep_advance(c.sim_time_s + 0.2, stream)
-    assert c.command(M.MAV_CMD_DO_SET_MODE, 1, 6) == MAV_RESULT_ACCEPTED
+    assert c.command(M.MAV_CMD_DO_SET_MODE, 1, PX4_MAIN_OFFBOARD) == MAV_RESULT_ACCEPTED
     c.lockstep_advance(c.sim_time_s + 0.2, stream)
     assert c.px4_mode() == PX4_OFFBOARD
+
+
+TRACE_VELOCITY_NED_MPS = (0.8, -0.3, 0.0)
+
+
+def scripted_lockstep_trace(c: WireClient, duration_s: float = 2.0) -> list[tuple[int, float, float, float]]:
+    """Take off, enter offboard, fly TRACE_VELOCITY_NED_MPS for `duration_s` with setpoints sent only at lockstep
+    boundaries (so the simulation is deterministic); the LOCAL_POSITION_NED seen at each: (time ms, x, y, z)."""
+    lockstep_takeoff_to_offboard(c, list(TRACE_VELOCITY_NED_MPS))
+    trace: list[tuple[int, float, float, float]] = []
+
+    def record(t_s: float) -> None:
+        c.send_velocity_ned(*TRACE_VELOCITY_NED_MPS, time_boot_ms=round(t_s * 1000))
+        m = c.latest["LOCAL_POSITION_NED"]
+        trace.append((m.time_boot_ms, m.x, m.y, m.z))
+
+    c.lockstep_advance(c.sim_time_s + duration_s, record)
+    return trace
 
 
 def test_offboard_loss_failsafe_leaves_offboard_in_time_and_holds(mission_path: Path) -> None:
@@ -310,7 +335,7 @@ def test_offboard_loss_failsafe_leaves_offboard_in_time_and_holds(mission_path: 
             c.lockstep_advance(t_last + 8.0, watch)
             # PX4 reports an active failsafe as MAV_STATE_CRITICAL, until the user takes over.
             failsafe_status = c.latest["HEARTBEAT"].system_status
-            assert c.command(M.MAV_CMD_DO_SET_MODE, 1, 4, 3) == MAV_RESULT_ACCEPTED  # the user: hold
+            assert c.command(M.MAV_CMD_DO_SET_MODE, 1, *HOLD_MODE) == MAV_RESULT_ACCEPTED  # the user: hold
             c.lockstep_advance(c.sim_time_s + 0.2)
             status_after_takeover = c.latest["HEARTBEAT"].system_status
         finally:
@@ -352,21 +377,12 @@ def test_lockstep_dead_client_times_out_and_failsafe_fires(mission_path: Path) -
 def _lockstep_trace(mission: Path, seed: int) -> list[tuple[int, float, float, float]]:
     remote = free_udp_port()
     cfg = _config(mission, remote, speed=math.inf, seed=seed, lockstep=LockstepConfig(timeout_s=5.0))
-    trace: list[tuple[int, float, float, float]] = []
     with SitlServer(cfg):
         c = WireClient(remote)
         try:
-            lockstep_takeoff_to_offboard(c, [0.8, -0.3, 0.0])
-
-            def record(t_s: float) -> None:
-                c.send_velocity_ned(0.8, -0.3, 0.0, time_boot_ms=round(t_s * 1000))
-                m = c.latest["LOCAL_POSITION_NED"]
-                trace.append((m.time_boot_ms, m.x, m.y, m.z))
-
-            c.lockstep_advance(c.sim_time_s + 2.0, record)
+            return scripted_lockstep_trace(c)
         finally:
             c.close()
-    return trace
 
 
 def test_seeded_lockstep_flights_are_repeatable(mission_path: Path) -> None:
