@@ -15,11 +15,12 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import subprocess
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, fields, replace
 from pathlib import Path
 from typing import Any
@@ -168,16 +169,52 @@ def estimate_segment(log_dir: Path, result: FlightResult) -> Any:
     return Trajectory.from_ned(t, p[unique], collision)
 
 
+def logged_setpoints(steps: Sequence[Mapping[str, Any]], until_s: float | None = None) -> Any:
+    """The velocity setpoints the bridge sent in the route-following segment, from policy-log step records.
+
+    A `sim.world.metrics.SetpointSequence`: each record's `setpoint.velocity_ned_mps` at its `t_vehicle_s`
+    (mission frame). Left out: a record whose step ended the route phase (an arrival or a guard trip: the
+    bridge then sends zero velocity to stop the actor, a command the actor did not choose; the env's episode
+    has no such step), and records after `until_s` (the measured segment's end, e.g. the truth's arrival in
+    the goal ball), so the setpoints cover the segment the other metrics measure. Zero setpoints of rejected
+    actions within the segment stay: they were commanded.
+    """
+    from sim.world.metrics import SetpointSequence
+
+    kept = [s for s in steps if s.get("arrival") is None and (s.get("watchdog") or {}).get("trip_reason") is None
+            and (until_s is None or float(s["t_vehicle_s"]) <= until_s + 1e-9)]
+    t = np.array([float(s["t_vehicle_s"]) for s in kept], dtype=np.float64)
+    v = np.array([s["setpoint"]["velocity_ned_mps"] for s in kept], dtype=np.float64).reshape(-1, 3)
+    t, unique = np.unique(t, return_index=True)  # one setpoint per step time, as the steps are scheduled
+    return SetpointSequence.from_ned(t, v[unique])
+
+
+def flight_setpoints(log_dir: Path, trajectory: Any) -> Any:
+    """`logged_setpoints` of a flight directory's policy log, up to the end of `trajectory` (if there is one)."""
+    from bridge.mission_log import read_policy_log
+
+    until_s = None if trajectory is None else float(trajectory.t_s[-1])
+    return logged_setpoints(read_policy_log(log_dir).steps, until_s)
+
+
 def summarize_flight(mission: Mission, result: FlightResult, trajectory: Any, log_dir: Path,
                      metrics_source: str, extra: dict[str, Any]) -> dict[str, Any]:
-    """The JSON object printed with --json (and written to summary.json)."""
-    from sim.world.geometry import Scene
-    from sim.world.metrics import compute_metrics
+    """The JSON object printed with --json (and written to summary.json).
 
+    The setpoint metrics (mean_setpoint_change_mps, p95_setpoint_change_mps, lateral_power_above_1hz) come
+    from the policy log's setpoints over the measured segment (`flight_setpoints`), with or without a trajectory.
+    """
+    from sim.world.geometry import Scene
+    from sim.world.metrics import compute_metrics, setpoint_metrics
+
+    setpoints = flight_setpoints(log_dir, trajectory)
     metrics: dict[str, Any] = {"success": False, "collided": result.collided, "avg_acceleration_mps2": None,
-                               "avg_curvature_per_m": None, "cac_percent": None}
+                               "avg_curvature_per_m": None, "cac_percent": None,
+                               **{k: None if math.isnan(v) else v
+                                  for k, v in setpoint_metrics(setpoints, mission.route).items()}}
     if trajectory is not None:
-        metrics = compute_metrics(trajectory, mission, Scene.from_mission(mission).distance).as_dict()
+        metrics = compute_metrics(trajectory, mission, Scene.from_mission(mission).distance,
+                                  setpoints=setpoints).as_dict()
     return {**metrics, "log_dir": str(log_dir), "metrics_source": metrics_source,
             "metrics_segment": "route following: actor's first step to arrival / collision / stop",
             "mission": mission.name, "bridge": result.as_dict(),
@@ -197,7 +234,8 @@ def print_summary(summary: dict[str, Any], as_json: bool) -> None:
     table.add_column("metric")
     table.add_column("value", justify="right")
     for key in ("success", "collided", "arrival_time_s", "avg_acceleration_mps2", "avg_curvature_per_m",
-                "cac_percent", "path_length_m", "min_clearance_m", "max_route_deviation_m", "duration_s"):
+                "cac_percent", "path_length_m", "min_clearance_m", "max_route_deviation_m", "duration_s",
+                "mean_setpoint_change_mps", "p95_setpoint_change_mps", "lateral_power_above_1hz"):
         if key in summary:
             value = summary[key]
             table.add_row(key, f"{value:.4g}" if isinstance(value, float) else str(value))

@@ -16,7 +16,8 @@ uses seed `seed + i` (`sim.world.trials.trial_seed`):
 * sensor noise: the SITL's `--seed seed + i`.
 
 Metrics are `sim.world.metrics.compute_metrics` on the SITL's ground truth over the route-following segment
-(as `snakefly fly` measures); arrival on the truth is `sim.world.trials`' rule, as in the env. One trial in
+(as `snakefly fly` measures), and the setpoint metrics on the setpoints the bridge sent over it (its policy
+log); arrival on the truth is `sim.world.trials`' rule, as in the env. One trial in
 a worker is `lab.full_trial`; this module is the parent's side: the trials' specs, the pool of worker
 processes, the aggregation and the outputs. A trial that fails (an exception, the vehicle never ready) or hangs
 (its wall-clock limit passes: a timer in the worker, and a harder one in the parent that kills the
@@ -51,7 +52,7 @@ from lab.full_trial import METRIC_FIELDS, TrialSpec, empty_row, run_trial, worke
 from sim.errors import UserInputError, run_command_line
 from sim.machine import usable_cores
 from sim.validation import require_fields_positive
-from sim.world.metrics import FlightMetrics, summarize
+from sim.world.metrics import SETPOINT_METRICS, FlightMetrics, summarize
 from sim.world.mission import load_mission, resolve_mission_path
 from sim.world.trials import trial_seed, trial_start
 
@@ -237,7 +238,8 @@ def summarize_rows(rows: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
     report: dict[str, Any] = {"trials": s.n_trials, "success_rate": s.success.rate,
                               "success_ci95_low": s.success.ci_low, "success_ci95_high": s.success.ci_high,
                               "collision_rate": s.collision.rate}
-    for name in ("avg_acceleration_mps2", "avg_curvature_per_m", "cac_percent", "path_length_m", "min_clearance_m"):
+    for name in ("avg_acceleration_mps2", "avg_curvature_per_m", "cac_percent", "path_length_m", "min_clearance_m",
+                 *SETPOINT_METRICS):
         m = s.means[name]
         report[name] = None if math.isnan(m.mean) else m.mean
         report[f"{name}_n"] = m.n
@@ -292,7 +294,8 @@ def markdown_tables(evaluation: FullEvaluation, title: str) -> str:
     lines = [f"# {title}", "", f"{len(evaluation.rows)} trials, {evaluation.workers} workers, "
              f"{evaluation.wall_s:.1f} s wall. Hung and failed trials count as unsuccessful.", "",
              "| mission | trials | success (95 % CI) | collisions | hung | failed | avg accel (m/s²) | "
-             "avg curvature (1/m) | CAC (%) | path length (m) |", "|---|---|---|---|---|---|---|---|---|---|"]
+             "avg curvature (1/m) | CAC (%) | path length (m) | setpoint change (m/s) | p95 (m/s) | "
+             "lateral > 1 Hz |", "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     table = dict(evaluation.per_mission)
     if len(table) > 1:
         table["all (pooled)"] = evaluation.pooled
@@ -300,8 +303,12 @@ def markdown_tables(evaluation: FullEvaluation, title: str) -> str:
         lines.append(f"| {name} | {r['trials']} | {100 * r['success_rate']:.1f} % ({100 * r['success_ci95_low']:.1f}"
                      f"-{100 * r['success_ci95_high']:.1f}) | {100 * r['collision_rate']:.1f} % | {r['hung']} | "
                      f"{r['failed']} | {_fmt(r['avg_acceleration_mps2'])} | {_fmt(r['avg_curvature_per_m'])} | "
-                     f"{_fmt(r['cac_percent'])} | {_fmt(r['path_length_m'])} |")
-    lines += ["", "## Trials", "", "| mission | trial | seed | outcome | success | avg accel | avg curvature | CAC | "
+                     f"{_fmt(r['cac_percent'])} | {_fmt(r['path_length_m'])} | {_fmt(r['mean_setpoint_change_mps'])} | "
+                     f"{_fmt(r['p95_setpoint_change_mps'])} | {_fmt(r['lateral_power_above_1hz'])} |")
+    lines += ["", "The last three columns are snakefly's additions (docs/metrics.md): the setpoints the bridge sent, "
+              "their mean and 95th-percentile change per step and the share of the lateral setpoint's power above "
+              "1 Hz, means over all trials.", "",
+              "## Trials", "", "| mission | trial | seed | outcome | success | avg accel | avg curvature | CAC | "
               "wall (s) | log |", "|---|---|---|---|---|---|---|---|---|---|"]
     for r in evaluation.rows:
         lines.append(f"| {r['mission']} | {r['trial']} | {r['seed']} | {r['outcome']} | {r['success']} | "

@@ -3,8 +3,9 @@
 `run_trial(spec)` flies what `snakefly fly` flies (`lab.local_flight.LocalSitlFlight`) from the trial's
 jittered start (`TrialSpec.start_m`, `sim.world.trials.trial_start`) and returns the trial's CSV row: the
 bridge's outcome and the metrics of the SITL's ground truth over the route-following segment
-(`lab.truth.truth_segment`, `sim.world.metrics.compute_metrics`). It never raises: a trial that fails or
-passes its wall-clock limit is a row with outcome `failed` / `hung`. `worker_main` is a worker process's
+(`lab.truth.truth_segment`, `sim.world.metrics.compute_metrics`), with the setpoint metrics of the setpoints
+the bridge sent over that segment (its policy log: `bridge.cli.flight_setpoints`). It never raises: a trial
+that fails or passes its wall-clock limit is a row with outcome `failed` / `hung`. `worker_main` is a worker process's
 loop; the parent's side (the pool of workers, the aggregation and the outputs) is `lab.evaluate_full`'s.
 """
 
@@ -29,8 +30,9 @@ SITL_STOP_TIMEOUT_S = 5.0
 """Wall seconds a trial's SITL gets to stop after SIGINT before it is killed."""
 METRIC_FIELDS = ("success", "collided", "arrival_time_s", "avg_acceleration_mps2", "avg_curvature_per_m",
                  "cac_percent", "path_length_m", "min_clearance_m", "mean_route_deviation_m", "max_route_deviation_m",
-                 "duration_s")
-"""The metric columns of a trial's row (`sim.world.metrics.FlightMetrics`, in its order)."""
+                 "duration_s", "mean_setpoint_change_mps", "p95_setpoint_change_mps", "lateral_power_above_1hz")
+"""The metric columns of a trial's row (`sim.world.metrics.FlightMetrics`, in its order; the last three, of the
+setpoints the bridge sent, are snakefly's additions to the paper's)."""
 
 
 @dataclass(frozen=True)
@@ -159,7 +161,7 @@ def _disarm_timer() -> None:
 def _fly_trial(spec: TrialSpec, state: WorkerState, log_dir: Path, t0: float) -> dict[str, Any]:
     from dataclasses import replace
 
-    from bridge.cli import SUMMARY_NAME, flight_meta
+    from bridge.cli import SUMMARY_NAME, flight_meta, flight_setpoints
     from bridge.config import DEFAULT_SAFETY_CONFIG, FlightConfig
     from bridge.depth_source import RenderedDepthSource
     from bridge.mission_log import MissionLog
@@ -168,7 +170,7 @@ def _fly_trial(spec: TrialSpec, state: WorkerState, log_dir: Path, t0: float) ->
     from lab.local_flight import SITL_OUTPUT_NAME, LocalSitlConfig, LocalSitlFlight
     from lab.truth import truth_segment
     from sim.world.geometry import Scene
-    from sim.world.metrics import compute_metrics
+    from sim.world.metrics import compute_metrics, setpoint_metrics
 
     mission = load_mission(spec.mission_path)
     if spec.time_limit_s is not None:
@@ -207,8 +209,13 @@ def _fly_trial(spec: TrialSpec, state: WorkerState, log_dir: Path, t0: float) ->
     row = empty_row(spec, result.outcome, result.reason, time.monotonic() - t0)
     row["steps"] = result.steps
     row["collided"] = result.collided
+    # The setpoints the bridge sent over the measured segment (its policy log), for the setpoint metrics.
+    setpoints = flight_setpoints(log_dir, trajectory)
     if trajectory is not None:
-        row.update(compute_metrics(trajectory, mission, Scene.from_mission(mission).distance).as_dict())
+        row.update(compute_metrics(trajectory, mission, Scene.from_mission(mission).distance,
+                                   setpoints=setpoints).as_dict())
+    else:
+        row.update({k: None if math.isnan(v) else v for k, v in setpoint_metrics(setpoints, mission.route).items()})
     (log_dir / SUMMARY_NAME).write_text(json.dumps({**row, "bridge": result.as_dict()}, indent=2, default=str),
                                         encoding="utf-8")
     return row

@@ -16,7 +16,9 @@ Files (each figure only when there is something to draw):
 * `report.md`: the replay check, the metrics and where they came from, and the problems found.
 
 The metrics come from the SITL's truth log when the log directory has one, else from the replayed
-EKF (snakefly logs) or from the vehicle's own position messages (foreign tlogs).
+EKF (snakefly logs) or from the vehicle's own position messages (foreign tlogs). The setpoint metrics (mean
+and p95 change per step, lateral power above 1 Hz) are of the setpoints the bridge recorded in the policy log
+over the same segment, as `snakefly fly` computes them; a foreign tlog has none (NA).
 """
 
 from __future__ import annotations
@@ -31,6 +33,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from bridge.cli import logged_setpoints
 from lab.replay import LogReplay, TlogReplay, sha256_file
 from sim.world.frames import ned_to_mission
 from sim.world.geometry import Scene
@@ -274,7 +277,10 @@ def write_log_report(replay: LogReplay, out_dir: str | Path, config: ReportConfi
     out.mkdir(parents=True, exist_ok=True)
     mission = replay.mission
     traj, whole, source = log_trajectories(replay)
-    metrics = compute_metrics(traj, mission, Scene.from_mission(mission).distance) if traj is not None else None
+    # The setpoints the bridge sent (recorded, as `fly` measured them) over the same segment as the other metrics.
+    setpoints = logged_setpoints(replay.policy_log.steps, None if traj is None else float(traj.t_s[-1]))
+    metrics = compute_metrics(traj, mission, Scene.from_mission(mission).distance, setpoints=setpoints) \
+        if traj is not None else None
     report = Report(out, metrics, source)
     _figures(report, traj, whole, mission, f"{mission.name}: {replay.outcome} (replay of {replay.log_dir.name})",
              config)

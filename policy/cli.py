@@ -196,18 +196,23 @@ def _cmd_train(args: argparse.Namespace) -> int:
 _EVALUATE_DESCRIPTION = """\
 Fly seeded trials of an exported actor (the bundle, through onnxruntime: the artefact the bridge flies)
 in the env, and print success rate (Wilson 95 % CI), average acceleration and curvature (successful
-trials), CAC, path length and minimum clearance.
+trials), CAC, path length and minimum clearance, and the commanded setpoints' roughness (all trials; mean and
+p95 change per step, share of the lateral setpoint's power above 1 Hz: docs/metrics.md).
 
 --json prints one object: the pooled figures over all trials of all missions at the top level (trials,
 success_rate, success_ci95_low/high, collision_rate, avg_acceleration_mps2, avg_curvature_per_m,
-cac_percent, path_length_m, min_clearance_m, mean_return, outcomes, each mean with its _n), the same
+cac_percent, path_length_m, min_clearance_m, mean_setpoint_change_mps, p95_setpoint_change_mps,
+lateral_power_above_1hz, mean_return, outcomes, each mean with its _n), the same
 figures per mission under "missions" (keyed as given on the command line), and policy, bundle, pipeline,
 seed. With one mission the top level equals its entry.
 """
 
 _TABLE_ROWS = (("success rate", "success_rate"), ("collisions", "collision_rate"),
                ("avg acceleration", "avg_acceleration_mps2"), ("avg curvature", "avg_curvature_per_m"),
-               ("CAC", "cac_percent"), ("path length", "path_length_m"), ("min clearance", "min_clearance_m"))
+               ("CAC", "cac_percent"), ("path length", "path_length_m"), ("min clearance", "min_clearance_m"),
+               # snakefly's additions: the commanded setpoints' roughness (docs/metrics.md), over all trials
+               ("setpoint change", "mean_setpoint_change_mps"), ("setpoint chg p95", "p95_setpoint_change_mps"),
+               ("lateral > 1 Hz", "lateral_power_above_1hz"))
 
 
 def _format_value(key: str, report: dict[str, Any]) -> str:
@@ -220,8 +225,11 @@ def _format_value(key: str, report: dict[str, Any]) -> str:
     if value is None or (isinstance(value, float) and math.isnan(value)):
         return "NA      (no successful trial)" if key in ("avg_acceleration_mps2", "avg_curvature_per_m",
                                                           "path_length_m") else "NA"
+    if key == "lateral_power_above_1hz":
+        return f"{100 * value:5.1f} %   of the lateral setpoint's power"
     unit = {"avg_acceleration_mps2": "m/s^2", "avg_curvature_per_m": "1/m", "cac_percent": "%",
-            "path_length_m": "m", "min_clearance_m": "m"}[key]
+            "path_length_m": "m", "min_clearance_m": "m", "mean_setpoint_change_mps": "m/s per step",
+            "p95_setpoint_change_mps": "m/s per step"}[key]
     return f"{value:7.3f} {unit}"
 
 

@@ -9,10 +9,10 @@ Kept free of heavy imports: the companion-computer runtime and the env both read
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from typing import Literal
 
+from sim.validation import is_finite_number, require_fields_positive, require_non_negative
 from sim.world.margins import DEFAULT_MARGINS
 
 DepthMode = Literal["shallow", "deep"]
@@ -73,19 +73,12 @@ class RewardConfig:
         positive = ("c1_margin_soft", "c2_margin_hard_m", "d_obs_floor_m", "shallow_truncate_m", "min_speed_mps")
         non_negative = ("c3_collinearity_per_m", "c4_second_order_per_m", "forward_per_m", "deviation_per_m",
                         "towards_distance_per_m", "r_goal")
-        for name in positive + non_negative + ("r_collision",):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
-                raise ValueError(f"RewardConfig.{name} = {value!r}: must be a finite number")
-        for name in positive:
-            if getattr(self, name) <= 0.0:
-                raise ValueError(f"RewardConfig.{name} = {getattr(self, name)!r}: must be > 0")
-        for name in non_negative:
-            if getattr(self, name) < 0.0:
-                raise ValueError(f"RewardConfig.{name} = {getattr(self, name)!r}: must be >= 0 (the sign is "
-                                 f"built into the reward)")
-        if self.r_collision > 0.0:
-            raise ValueError(f"RewardConfig.r_collision = {self.r_collision!r}: a collision reward must be <= 0")
+        require_fields_positive(self, positive)
+        for name in non_negative:  # the sign is built into the reward
+            require_non_negative("RewardConfig", name, getattr(self, name))
+        if not (is_finite_number(self.r_collision) and self.r_collision <= 0.0):
+            raise ValueError(f"RewardConfig.r_collision = {self.r_collision!r}: must be a finite number <= 0 "
+                             f"(a collision reward is a penalty)")
         if self.depth_mode not in DEPTH_MODES:
             raise ValueError(f"RewardConfig.depth_mode = {self.depth_mode!r}: use one of {', '.join(DEPTH_MODES)}")
         if self.target_encoding not in TARGET_ENCODINGS:

@@ -45,6 +45,7 @@ from policy.augment import mirror_rows
 from policy.config import RewardConfig
 from policy.networks import ENCODER_KINDS, Actor, ActorHead, Critic, CriticHead, DepthLSTMEncoder, EncoderKind
 from policy.replay import Batch, Observation
+from sim.validation import require_fields_positive, require_non_negative, require_whole_number
 
 NoiseKind = Literal["gaussian", "ou"]
 NOISE_KINDS: tuple[NoiseKind, ...] = ("gaussian", "ou")
@@ -154,22 +155,13 @@ class DDPGConfig:
                          "lstm_hidden", "head_hidden", "batch_size", "buffer_size", "policy_frequency",
                          "noise_decay_steps", "update_threads", "inference_threads")
         for name in positive_ints:
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-                raise ValueError(f"DDPGConfig.{name} = {value!r}: must be a whole number >= 1")
+            require_whole_number("DDPGConfig", name, getattr(self, name), minimum=1)
         for name in ("seed", "learning_starts"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < 0:
-                raise ValueError(f"DDPGConfig.{name} = {value!r}: must be a whole number >= 0")
-        for name in ("velocity_scale_mps", "target_scale", "actor_lr", "critic_lr", "tau"):
-            value = getattr(self, name)
-            if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
-                raise ValueError(f"DDPGConfig.{name} = {value!r}: must be a finite number > 0")
+            require_whole_number("DDPGConfig", name, getattr(self, name), minimum=0)
+        require_fields_positive(self, ("velocity_scale_mps", "target_scale", "actor_lr", "critic_lr", "tau"))
         for name in ("update_to_data", "noise_sigma_start", "noise_sigma_end", "ou_theta", "max_grad_norm",
                      "target_noise_sigma", "target_noise_clip", "actor_average_tau"):
-            value = getattr(self, name)
-            if not (isinstance(value, int | float) and math.isfinite(value) and value >= 0):
-                raise ValueError(f"DDPGConfig.{name} = {value!r}: must be a finite number >= 0")
+            require_non_negative("DDPGConfig", name, getattr(self, name))
         if not 0.0 <= self.gamma < 1.0:
             raise ValueError(f"DDPGConfig.gamma = {self.gamma!r}: must be in [0, 1)")
         if self.tau > 1.0:

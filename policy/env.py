@@ -56,8 +56,9 @@ from policy.observation import (
 from policy.rewards import step_reward
 from sim.autopilot.setpoints import TrajectorySetpoint
 from sim.autopilot.stack import Autopilot, NavState
+from sim.validation import require_positive, require_whole_number
 from sim.vehicle.sensors import SensorNoise
-from sim.world.frames import mission_to_ned, yaw_mission_to_ned
+from sim.world.frames import mission_to_ned, ned_to_mission, yaw_mission_to_ned
 from sim.world.geometry import Scene
 from sim.world.mission import Mission, load_mission
 from sim.world.render import CameraConfig, DepthRenderer
@@ -105,26 +106,21 @@ class EnvConfig:
     def __post_init__(self) -> None:
         if not isinstance(self.mission, str | Mission):
             raise ValueError(f"EnvConfig.mission = {self.mission!r}: give a mission name, a YAML path or a Mission")
-        if not (_number(self.policy_rate_hz) and self.policy_rate_hz > 0):
-            raise ValueError(f"EnvConfig.policy_rate_hz = {self.policy_rate_hz!r}: must be a positive number of Hz")
-        if isinstance(self.stack_size, bool) or not isinstance(self.stack_size, int) or self.stack_size < 1:
-            raise ValueError(f"EnvConfig.stack_size = {self.stack_size!r}: must be a whole number of frames >= 1")
-        if isinstance(self.stack_stride, bool) or not isinstance(self.stack_stride, int) or self.stack_stride < 1:
-            raise ValueError(f"EnvConfig.stack_stride = {self.stack_stride!r}: must be a whole number of steps >= 1")
+        require_positive("EnvConfig", "policy_rate_hz", self.policy_rate_hz, unit="Hz")
+        require_whole_number("EnvConfig", "stack_size", self.stack_size, minimum=1, unit="frames")
+        require_whole_number("EnvConfig", "stack_stride", self.stack_stride, minimum=1, unit="steps")
         for name, cls in (("action", ActionConfig), ("camera", CameraConfig), ("rewards", RewardConfig)):
             if not isinstance(getattr(self, name), cls):
                 raise ValueError(f"EnvConfig.{name} = {getattr(self, name)!r}: must be a {cls.__name__}")
-        if self.time_limit_s is not None and not (_number(self.time_limit_s) and self.time_limit_s > 0):
-            raise ValueError(f"EnvConfig.time_limit_s = {self.time_limit_s!r}: must be a positive number of "
-                             f"seconds, or None for the mission's")
+        require_positive("EnvConfig", "time_limit_s", self.time_limit_s, unit="seconds", allow_none=True,
+                         none_means="the mission's")
         if self.start_jitter_m is not None:
             jitter = tuple(self.start_jitter_m)
             if len(jitter) != 3 or not all(_number(j) and j >= 0 for j in jitter):
                 raise ValueError(f"EnvConfig.start_jitter_m = {self.start_jitter_m!r}: give three numbers >= 0 "
                                  f"(metres, mission x, y, z), or None for the mission's")
-        if self.velocity_bound_mps is not None and not (_number(self.velocity_bound_mps)
-                                                        and self.velocity_bound_mps > 0):
-            raise ValueError(f"EnvConfig.velocity_bound_mps = {self.velocity_bound_mps!r}: must be > 0 m/s or None")
+        require_positive("EnvConfig", "velocity_bound_mps", self.velocity_bound_mps, unit="m/s", allow_none=True,
+                         none_means="the contract's rule")
         if self.scene_generator is not None:
             if not isinstance(self.scene_generator, SceneGenConfig):
                 raise ValueError(f"EnvConfig.scene_generator = {self.scene_generator!r}: must be a SceneGenConfig "
@@ -153,7 +149,9 @@ class NavEnv(gym.Env[dict[str, NDArray[Any]], NDArray[np.float32]]):
     limit. `info`: every reward term (`reward_margin`, `reward_towards`, `reward_smooth`, `reward_goal`,
     `reward_collision`, `reward_forward`, `reward_total`), `d_obs_m`, `progress_m`, `deviation_m`,
     `success`, `collided`, `geofence_hold`, `left_container`, `time_limit`, `true_position_m` (mission frame),
-    `true_velocity_mps`, `time_s` (since the episode's start).
+    `true_velocity_mps`, `time_s` (since the episode's start); after a step also `setpoint_velocity_mps`, the
+    velocity setpoint that step commanded (mission frame, m/s, (3,): the actor's horizontal velocity and the
+    altitude hold's climb rate).
     reset(options={"start_m": (x, y, z)}) starts at a given mission-frame point instead of the jittered start.
     """
 
@@ -312,6 +310,9 @@ class NavEnv(gym.Env[dict[str, NDArray[Any]], NDArray[np.float32]]):
         info.update(terms.as_info())
         info.update(success=arrived, collided=collided, geofence_hold=geofence_hold,
                     left_container=left_container, time_limit=time_limit and not terminated)
+        # What was commanded, not flown: the setpoint metrics (sim.world.metrics) measure the actor's chatter
+        # from it, which the velocity loop filters out of true_velocity_mps.
+        info["setpoint_velocity_mps"] = ned_to_mission(np.array([vn, ve, vd]))
         return self._observation(), float(terms.total), terminated, truncated, info
 
     def render(self) -> NDArray[np.uint8] | None:

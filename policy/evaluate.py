@@ -13,7 +13,9 @@ Each trial's TRUE trajectory (the route-following segment: route start to arriva
 end of the episode, sampled at the policy rate) goes to `sim.world.metrics.compute_metrics`. Success is the
 metrics' definition (goal ball reached without collision within the mission's time limit); the env's
 own reason for ending the episode is kept beside it as `outcome`. A collision is dated at the end of
-the policy step in which it happened (within 1 / policy_rate_hz s).
+the policy step in which it happened (within 1 / policy_rate_hz s). The velocity setpoints the env
+commanded, one per step (`info["setpoint_velocity_mps"]`, stamped at the step's start), give the setpoint
+metrics (mean and p95 change per step, lateral power above 1 Hz) of the same segment.
 
 Needs the env (JSBSim, numba) and numpy; not torch.
 """
@@ -32,7 +34,15 @@ from policy.bundle import ActorBundle
 from policy.config import RewardConfig
 from policy.contract import camera_config
 from policy.env import EnvConfig, NavEnv
-from sim.world.metrics import FlightMetrics, MetricsSummary, Trajectory, compute_metrics, summarize
+from sim.world.metrics import (
+    SETPOINT_METRICS,
+    FlightMetrics,
+    MetricsSummary,
+    SetpointSequence,
+    Trajectory,
+    compute_metrics,
+    summarize,
+)
 from sim.world.mission import Mission, load_mission
 from sim.world.scenegen import GENERATED_MISSION_NAME
 from sim.world.trials import trial_seed
@@ -57,9 +67,11 @@ class TrialResult:
     steps: int
     metrics: FlightMetrics
     trajectory: Trajectory
+    setpoints: SetpointSequence | None = None
+    """The velocity setpoints the env commanded, one per step, stamped at the step's start (mission frame)."""
 
     def as_dict(self) -> dict[str, Any]:
-        """JSON-ready: the scalars and the metrics (NaN as None), without the trajectory."""
+        """JSON-ready: the scalars and the metrics (NaN as None), without the trajectory and setpoints."""
         return {"mission": self.mission, "seed": self.seed, "outcome": self.outcome,
                 "episode_return": self.episode_return, "steps": self.steps, **self.metrics.as_dict()}
 
@@ -113,13 +125,17 @@ def run_trial(policy: Policy, env: NavEnv, seed: int, mission_label: str,
     obs, info = env.reset(seed=seed)
     times = [info["time_s"]]
     positions = [np.array(info["true_position_m"], dtype=np.float64)]
+    setpoint_t: list[float] = []  # when each step's setpoint was commanded: the step's start
+    setpoint_v: list[np.ndarray] = []
     episode_return = 0.0
     steps = 0
     window_start = 0  # index of the oldest sample inside the stall window
     stalled = False
     while True:
         action = np.asarray(policy.act(obs), dtype=np.float32)
+        setpoint_t.append(times[-1])
         obs, reward, terminated, truncated, info = env.step(np.clip(action, -1.0, 1.0))
+        setpoint_v.append(np.array(info["setpoint_velocity_mps"], dtype=np.float64))
         episode_return += reward
         steps += 1
         times.append(info["time_s"])
@@ -135,9 +151,11 @@ def run_trial(policy: Policy, env: NavEnv, seed: int, mission_label: str,
                 break
     collision_time_s = times[-1] if info["collided"] else None
     trajectory = Trajectory(np.asarray(times), np.asarray(positions), collision_time_s)
-    metrics = compute_metrics(trajectory, env.mission, distance_fn=env.scene.distance)
+    setpoints = SetpointSequence(np.asarray(setpoint_t), np.asarray(setpoint_v).reshape(-1, 3))
+    metrics = compute_metrics(trajectory, env.mission, distance_fn=env.scene.distance, setpoints=setpoints)
     return TrialResult(mission=mission_label, seed=seed, outcome="stalled" if stalled else _outcome(info, terminated),
-                       episode_return=float(episode_return), steps=steps, metrics=metrics, trajectory=trajectory)
+                       episode_return=float(episode_return), steps=steps, metrics=metrics, trajectory=trajectory,
+                       setpoints=setpoints)
 
 
 def evaluate(policy: Policy, mission: str | Mission, trials: int, seed: int = 0, env: NavEnv | None = None,
@@ -170,8 +188,10 @@ def summarize_trials(results: Sequence[TrialResult]) -> dict[str, Any]:
 
     Keys: trials, success_rate with success_ci95_low/high (Wilson), collision_rate, avg_acceleration_mps2,
     avg_curvature_per_m, path_length_m (means over the successful trials, None if none succeeded, as the
-    paper's NA), cac_percent and min_clearance_m (means over all trials), mean_return, and `outcomes`
-    (count per env outcome). The `_n` keys say how many trials each mean used.
+    paper's NA), cac_percent and min_clearance_m (means over all trials), the setpoint metrics
+    mean_setpoint_change_mps, p95_setpoint_change_mps and lateral_power_above_1hz (means over all trials,
+    snakefly's additions), mean_return, and `outcomes` (count per env outcome). The `_n` keys say how many
+    trials each mean used.
     """
     if not results:
         raise ValueError("summarize_trials needs at least one trial")
@@ -187,7 +207,8 @@ def summarize_trials(results: Sequence[TrialResult]) -> dict[str, Any]:
         "success_ci95_high": summary.success.ci_high,
         "collision_rate": summary.collision.rate,
     }
-    for name in ("avg_acceleration_mps2", "avg_curvature_per_m", "cac_percent", "path_length_m", "min_clearance_m"):
+    for name in ("avg_acceleration_mps2", "avg_curvature_per_m", "cac_percent", "path_length_m", "min_clearance_m",
+                 *SETPOINT_METRICS):
         report[name] = _clean(means[name].mean)
         report[f"{name}_n"] = means[name].n
     report["mean_return"] = float(np.mean([r.episode_return for r in results]))

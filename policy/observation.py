@@ -24,6 +24,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from policy.config import DEPTH_MODES, TARGET_ENCODINGS, DepthMode, TargetEncoding
+from sim.validation import require_fields_positive, require_whole_number
 from sim.world.frames import ned_to_mission
 from sim.world.render import depth_to_uint8, shallow_depth
 from sim.world.route import RouteFrame
@@ -60,18 +61,13 @@ class ObservationSpec:
 
     def __post_init__(self) -> None:
         for name in ("stack_size", "height_px", "width_px", "stack_stride"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-                raise ValueError(f"ObservationSpec.{name} = {value!r}: must be a whole number >= 1")
+            require_whole_number("ObservationSpec", name, getattr(self, name), minimum=1)
         if self.depth_mode not in DEPTH_MODES:
             raise ValueError(f"ObservationSpec.depth_mode = {self.depth_mode!r}: use one of {', '.join(DEPTH_MODES)}")
         if self.target_encoding not in TARGET_ENCODINGS:
             raise ValueError(f"ObservationSpec.target_encoding = {self.target_encoding!r}: use one of "
                              f"{', '.join(TARGET_ENCODINGS)}")
-        for name in ("depth_full_scale_m", "velocity_bound_mps", "distance_bound_m"):
-            value = getattr(self, name)
-            if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
-                raise ValueError(f"ObservationSpec.{name} = {value!r}: must be a finite number > 0")
+        require_fields_positive(self, ("depth_full_scale_m", "velocity_bound_mps", "distance_bound_m"))
 
     @property
     def depth_shape(self) -> tuple[int, int, int]:

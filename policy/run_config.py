@@ -41,7 +41,7 @@ from policy.config import PAPER_VARIANTS, RewardConfig, field_docs
 from policy.ddpg import DDPGConfig
 from policy.env import TRAINING_CAMERA, EnvConfig
 from sim.errors import UserInputError
-from sim.validation import is_finite_number, require_whole_number
+from sim.validation import is_finite_number, require_non_negative, require_whole_number
 from sim.world.render import CameraConfig
 from sim.world.scenegen import SceneGenConfig
 
@@ -100,9 +100,9 @@ class TrainConfig:
             require_whole_number(owner, name, getattr(self, name), minimum=1)
         for name in ("seed", "eval_seed"):
             require_whole_number(owner, name, getattr(self, name), minimum=0)
-        _require_at_least_zero(owner, "wall_time_budget_s", self.wall_time_budget_s,
-                               "a finite number of seconds >= 0 (0: no budget)")
-        _require_at_least_zero(owner, "eval_stall_s", self.eval_stall_s, "a number of seconds >= 0 (0: off)")
+        require_non_negative(owner, "wall_time_budget_s", self.wall_time_budget_s, unit="seconds",
+                             zero_means="no budget")
+        require_non_negative(owner, "eval_stall_s", self.eval_stall_s, unit="seconds", zero_means="off")
         if self.variant not in PAPER_VARIANTS:
             raise ValueError(f"{owner}.variant = {self.variant!r}: use one of {', '.join(PAPER_VARIANTS)}")
         for name in ("eval_every_steps", "checkpoint_every_steps"):
@@ -118,12 +118,6 @@ class TrainConfig:
         if self.mission == GENERATED_MISSION and not self.eval_missions:
             raise ValueError(f"{owner}.mission = 'generated' needs eval_missions (e.g. --eval-missions "
                              f"train,ts1,ts2,ts3): the best actor is chosen on them")
-
-
-def _require_at_least_zero(owner: str, name: str, value: object, what: str) -> None:
-    """Raise unless `value` is a finite number >= 0 (`what` words it for the message)."""
-    if not (is_finite_number(value) and value >= 0):  # type: ignore[operator]
-        raise ValueError(f"{owner}.{name} = {value!r}: must be {what}")
 
 
 _SCENE_GENERATOR = SceneGenConfig()

@@ -3,12 +3,14 @@
 A config's `__post_init__` names its fields; these functions raise `ValueError` naming the class, the field
 and the value (`SafetyConfig.max_state_age_s = -1: must be a positive finite number of seconds`). The
 command lines turn that into a one-line user error. Booleans are refused where numbers are wanted (`True`
-is an int to Python, never a rate or a length to a user).
+is an int to Python, never a rate or a length to a user); numpy's number types are numbers (`numbers.Real`,
+`numbers.Integral`), numpy's bool is not.
 """
 
 from __future__ import annotations
 
 import math
+import numbers
 from collections.abc import Iterable
 
 __all__ = ["is_finite_number", "require_fields_positive", "require_non_negative", "require_positive",
@@ -16,8 +18,8 @@ __all__ = ["is_finite_number", "require_fields_positive", "require_non_negative"
 
 
 def is_finite_number(value: object) -> bool:
-    """Whether `value` is an int or float (not a bool) and finite."""
-    return isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value)
+    """Whether `value` is a real number (int, float, numpy's numbers; not a bool) and finite."""
+    return isinstance(value, numbers.Real) and not isinstance(value, bool) and math.isfinite(value)
 
 
 def require_positive(owner: str, name: str, value: object, *, unit: str = "", allow_none: bool = False,
@@ -55,8 +57,8 @@ def require_non_negative(owner: str, name: str, value: object, *, unit: str = ""
 
 
 def require_whole_number(owner: str, name: str, value: object, *, minimum: int = 0, unit: str = "") -> None:
-    """Raise unless `value` is an int (not a bool) of at least `minimum`."""
-    if isinstance(value, int) and not isinstance(value, bool) and value >= minimum:
+    """Raise unless `value` is an integer (int or numpy's; not a bool) of at least `minimum`."""
+    if isinstance(value, numbers.Integral) and not isinstance(value, bool) and value >= minimum:
         return
     what = "a whole number" + (f" of {unit}" if unit else "")
     raise ValueError(f"{owner}.{name} = {value!r}: must be {what} >= {minimum}")

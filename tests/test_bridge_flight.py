@@ -178,6 +178,30 @@ def test_capture_steps_head_straight_at_the_goal(success_flight: tuple[int, dict
     assert plog.steps[-1]["arrival"] is not None and plog.steps[-1]["setpoint"]["kind"] == "zero"
 
 
+def test_fly_json_has_the_setpoint_metrics_of_the_logged_setpoints(success_flight: tuple[int, dict, Path]) -> None:
+    """The three setpoint metrics of --json: of the setpoints the policy log recorded, over the truth's segment."""
+    from bridge.flight_result import FlightResult
+    from lab.truth import truth_segment
+    from sim.world.metrics import SETPOINT_METRICS, setpoint_metrics
+    from sim.world.mission import Route
+
+    _, summary, log_dir = success_flight
+    plog = read_policy_log(log_dir)
+    route = Route(**plog.meta["mission"]["route"])
+    b = summary["bridge"]
+    segment, _ = truth_segment(Path(summary["truth_log"]), FlightResult(
+        route_start_vehicle_s=b["route_start_vehicle_s"], route_end_vehicle_s=b["route_end_vehicle_s"]), route)
+    setpoints = cli.flight_setpoints(log_dir, segment)
+    assert 20 < setpoints.steps < len(plog.steps)  # the arrival step's zero setpoint is not the actor's
+    assert setpoints.t_s[-1] <= segment.t_s[-1] + 1e-9
+    expected = setpoint_metrics(setpoints, route)
+    for key in SETPOINT_METRICS:
+        assert summary[key] == pytest.approx(expected[key], abs=1e-12), key
+    # A constant action: the horizontal setpoint holds still but for the few capture steps at the goal.
+    assert summary["mean_setpoint_change_mps"] < 0.05 and summary["p95_setpoint_change_mps"] < 0.05
+    assert 0.0 <= summary["lateral_power_above_1hz"] <= 1.0
+
+
 def test_tlog_reads_with_mavlogdump(success_flight: tuple[int, dict, Path]) -> None:
     _, summary, _ = success_flight
     tlog = summary["tlog"]

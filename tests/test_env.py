@@ -211,6 +211,19 @@ def test_observations_are_in_their_spaces_and_follow_the_estimate(train_env: Nav
     assert np.dot(obs["target"], to_goal / np.linalg.norm(to_goal)) > 0.99
 
 
+def test_step_info_has_the_commanded_setpoint_in_the_mission_frame(train_env: NavEnv) -> None:
+    _, info = train_env.reset(seed=5)
+    assert "setpoint_velocity_mps" not in info  # nothing commanded yet
+    action = np.array([0.25, 0.6], dtype=np.float32)
+    _, _, _, _, info = train_env.step(action)
+    commanded = info["setpoint_velocity_mps"]
+    assert commanded.shape == (3,)
+    speed_limit = train_env.config.action.speed_limit_mps
+    expected = train_env.route.route_to_mission(np.array([*(speed_limit * action.astype(np.float64)), 0.0]))
+    np.testing.assert_allclose(commanded[:2], expected[:2], atol=1e-6)  # the actor's horizontal velocity
+    assert abs(commanded[2]) <= train_env.config.action.climb_rate_limit_mps  # the altitude hold's climb rate
+
+
 def test_shallow_and_deep_depth_differ_as_expected() -> None:
     start = (2.0, 0.0, 5.0)
     envs = {mode: NavEnv(mission="train", sensor_noise=False, rewards=RewardConfig(depth_mode=mode))

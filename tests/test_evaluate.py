@@ -58,6 +58,14 @@ def test_straight_flight_in_an_empty_container_succeeds_with_a_smooth_path() -> 
     assert report["success_ci95_low"] < 1.0 <= report["success_ci95_high"]
     assert report["avg_acceleration_mps2_n"] == 2 and report["avg_acceleration_mps2"] > 0.0
     assert report["outcomes"] == {"arrived": 2}
+    # A constant action: the horizontal setpoint never changes, so the setpoint metrics are all zero.
+    for r in results:
+        assert r.setpoints is not None and r.setpoints.steps == r.steps
+        np.testing.assert_allclose(r.setpoints.t_s, r.trajectory.t_s[:-1])  # each stamped at its step's start
+        np.testing.assert_allclose(r.setpoints.velocity_mps, [[2.0, 0.0]] * r.steps, atol=1e-9)
+        assert r.as_dict()["mean_setpoint_change_mps"] == pytest.approx(0.0, abs=1e-9)
+    for key in ("mean_setpoint_change_mps", "p95_setpoint_change_mps", "lateral_power_above_1hz"):
+        assert report[key] == pytest.approx(0.0, abs=1e-9) and report[f"{key}_n"] == 2  # every trial counts
 
 
 def test_straight_flight_on_the_training_scene_collides_and_cac_counts_the_progress() -> None:

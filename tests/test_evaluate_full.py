@@ -57,6 +57,11 @@ def test_four_trials_on_two_workers(setup: tuple[Path, Path, Path]) -> None:
                 "avg_curvature_per_m", "cac_percent", "path_length_m", "min_clearance_m", "outcomes"):
         assert key in per
     assert per["avg_acceleration_mps2_n"] == sum(successes)
+    # The setpoint metrics (of the bridge's policy log): a column per trial, a mean over all trials.
+    for key in ("mean_setpoint_change_mps", "p95_setpoint_change_mps", "lateral_power_above_1hz"):
+        assert all(r[key] != "" for r in rows), key
+        assert per[f"{key}_n"] == 4 and report[key] == per[key]
+    assert all(float(r["mean_setpoint_change_mps"]) < 0.05 for r in rows)  # a constant action
     assert "| trial | seed |" in (out / MARKDOWN_NAME).read_text()
     # Each trial's logs are a real flight's: its truth log measured it, and it replays exactly.
     log_dir = Path(rows[2]["log_dir"])

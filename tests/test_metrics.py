@@ -275,7 +275,8 @@ def test_compute_metrics_collects_everything_with_units_in_keys():
     d = m.as_dict()
     assert set(d) == {"success", "collided", "arrival_time_s", "avg_acceleration_mps2", "avg_curvature_per_m",
                       "cac_percent", "path_length_m", "min_clearance_m", "mean_route_deviation_m",
-                      "max_route_deviation_m", "duration_s"}
+                      "max_route_deviation_m", "duration_s", "mean_setpoint_change_mps", "p95_setpoint_change_mps",
+                      "lateral_power_above_1hz"}
     assert d["success"] is True and d["collided"] is False
     assert d["path_length_m"] == pytest.approx(18.0)
     assert d["duration_s"] == pytest.approx(9.0)

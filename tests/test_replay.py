@@ -84,6 +84,10 @@ def test_replay_reproduces_every_setpoint_of_a_fly_flight(forward_flight: Path, 
     flown = json.loads((forward_flight / "summary.json").read_text())
     assert report.metrics.avg_acceleration_mps2 == pytest.approx(flown["avg_acceleration_mps2"], rel=1e-9)
     assert report.metrics_source.startswith("SITL ground truth")
+    # The setpoint metrics: of the recorded setpoints over the same segment, so the replay's equal the flight's.
+    for key in ("mean_setpoint_change_mps", "p95_setpoint_change_mps", "lateral_power_above_1hz"):
+        assert flown[key] is not None, key
+        assert getattr(report.metrics, key) == pytest.approx(flown[key], rel=1e-12, abs=1e-15), key
 
 
 def test_replay_command_writes_the_report(forward_flight: Path, workdir: Path) -> None:
@@ -99,6 +103,8 @@ def test_replay_command_writes_the_report(forward_flight: Path, workdir: Path) -
     assert "REPRODUCED" in md and "avg_acceleration_mps2" in md and "cac_percent" in md
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["reproduced"] is True and metrics["metrics"]["success"] is True
+    assert "mean_setpoint_change_mps" in md and metrics["metrics"]["mean_setpoint_change_mps"] is not None
+    assert any(ln.startswith("setpoints (bridge's policy log): change per step mean") for ln in stdout.splitlines())
 
 
 def test_replay_untrained_lstm_actor_in_ts1(workdir: Path) -> None:

@@ -33,6 +33,7 @@ from lab.reproduce.trials import EnvTrialRunner, EnvTrialSpec
 from policy.config import PAPER_VARIANTS
 from policy.shipped import ACTORS_DIR
 from sim.errors import UserInputError
+from sim.world.metrics import SETPOINT_METRICS
 from snakefly.cli import main
 
 SHIPPED_W_SMOOTH = ACTORS_DIR / "w_smooth.snakefly"
@@ -89,7 +90,9 @@ def recompute(rows: list[dict[str, str]]) -> dict[str, Any]:
     return {"success": (k / n, *wilson(k, n)), "n": n, "k": k,
             "avg_acceleration_mps2": t_mean(values("avg_acceleration_mps2", ok)),
             "avg_curvature_per_m": t_mean(values("avg_curvature_per_m", ok)),
-            "cac_percent": t_mean(values("cac_percent", rows))}
+            "cac_percent": t_mean(values("cac_percent", rows)),
+            # snakefly's setpoint metrics: means over all trials
+            **{name: t_mean(values(name, rows)) for name in SETPOINT_METRICS}}
 
 
 def assert_json_stat(stat: dict[str, Any], want: tuple[float | None, ...]) -> None:
@@ -169,6 +172,9 @@ def check_tables_against_csvs(out: Path, tables: tuple[str, ...]) -> int:
             assert cells[3] == ("NA" if acc is None else f"{acc:g}")
             assert cells[7] == f"{paper['success_percent']:g} %"
             assert cells[8] == f"{want['n']} ({paper['trials']})"
+            for i, name in enumerate(SETPOINT_METRICS):  # snakefly's columns, after the paper's
+                assert_json_stat(ours[name], want[name])
+                with_interval += assert_md_mean(cells[9 + i], want[name], 3)
     if "table2" in tables:
         md_rows = md_table(text, "| model | success rate |")
         per_scene_md = md_table(text, "| model | TS1 success |")

@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import numpy as np
 import pytest
 
 from sim.validation import (
@@ -62,3 +63,13 @@ def test_non_negative_and_whole_numbers() -> None:
 def test_is_finite_number_refuses_bools_and_non_finite() -> None:
     assert is_finite_number(3) and is_finite_number(-2.5)
     assert not any(is_finite_number(v) for v in (True, math.inf, math.nan, "3", None))
+
+
+def test_numpy_numbers_are_numbers_and_numpy_bools_are_not() -> None:
+    assert all(is_finite_number(v) for v in (np.float32(0.5), np.float64(2.0), np.int64(3), np.uint8(1)))
+    assert not any(is_finite_number(v) for v in (np.bool_(True), np.float64(np.inf), np.float32(np.nan)))
+    require_positive("Cfg", "x", np.float32(0.5))
+    require_whole_number("Cfg", "n", np.int64(3), minimum=1)
+    for bad in (np.bool_(True), np.float64(3.0), np.int32(0)):
+        with pytest.raises(ValueError, match=r"must be a whole number >= 1"):
+            require_whole_number("Cfg", "n", bad, minimum=1)

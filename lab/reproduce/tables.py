@@ -25,6 +25,7 @@ from lab.reproduce.paper import (
 )
 from lab.reproduce.plan import SAME_MODEL, ModelEntry, ReproduceConfig, display_path
 from lab.reproduce.stats import cell_stats
+from sim.world.metrics import SETPOINT_METRICS
 
 PLACEHOLDER = "TO WRITE (lead)"
 """Marks the prose of results.md that a person writes; the command never invents it."""
@@ -87,8 +88,10 @@ def _status_cell(row: Mapping[str, Any]) -> str:
 
 
 def _table1_markdown(table: Mapping[str, Any]) -> list[str]:
+    # The paper's columns first; the last three are snakefly's setpoint metrics, which the paper does not report.
     lines = ["| scene | model | avg. acceleration (m/s²) | paper | avg. curvature (1/m) | paper | success | paper | "
-             "trials (paper) |", "|---|---|---|---|---|---|---|---|---|"]
+             "trials (paper) | setpoint change (m/s)* | setpoint change p95 (m/s)* | lateral power > 1 Hz* |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for row in table["rows"]:
         paper = row["paper"]
         head = f"| {SCENE_TITLES[row['scene']]} | {MODEL_TITLES[row['model']]} |"
@@ -98,12 +101,18 @@ def _table1_markdown(table: Mapping[str, Any]) -> list[str]:
         if ours is None:
             status = _status_cell(row)
             lines.append(f"{head} {status} | {p_acc} | {status} | {p_cur} | {status} | {p_succ} | — "
-                         f"({paper['trials']}) |")
+                         f"({paper['trials']}) | {status} | {status} | {status} |")
             continue
         lines.append(f"{head} {fmt_mean(ours['avg_acceleration_mps2'])} | {p_acc} | "
                      f"{fmt_mean(ours['avg_curvature_per_m'])} | {p_cur} | {fmt_rate(ours['success_rate'])} | "
-                     f"{p_succ} | {ours['trials']} ({paper['trials']}) |")
+                     f"{p_succ} | {ours['trials']} ({paper['trials']}) | {_setpoint_cells(ours)} |")
     return lines
+
+
+def _setpoint_cells(ours: Mapping[str, Any]) -> str:
+    """The three setpoint-metric cells of a row; 'NA' where an older trials.csv has no such column."""
+    cells = [fmt_mean(ours[name]) if name in ours else "NA" for name in SETPOINT_METRICS]
+    return " | ".join(cells)
 
 
 def _table2_markdown(table: Mapping[str, Any]) -> list[str]:
@@ -188,7 +197,12 @@ def results_markdown(results: Mapping[str, Any]) -> str:
         lines += ["", "## Table I: with and without R_smooth", "",
                   "Average acceleration and curvature are means over the successful trials of the scene (NA: none "
                   "succeeded), with Student-t 95 % intervals; success is over all trials, with Wilson 95 % intervals. "
-                  "The paper ran 100 / 50 / 100 trials in TS1 / TS2 / TS3.", "", *_table1_markdown(tables["table1"])]
+                  "The paper ran 100 / 50 / 100 trials in TS1 / TS2 / TS3.", "",
+                  "Columns marked * are snakefly's additions, not the paper's (docs/metrics.md): the commanded "
+                  "velocity setpoints' mean and 95th-percentile change per policy step and the share of the lateral "
+                  "setpoint's power above 1 Hz, means over all trials of the scene. The vehicle's velocity loop "
+                  "filters an actor's chatter out of the flown path, so acceleration and curvature miss it.", "",
+                  *_table1_markdown(tables["table1"])]
     if "table2" in tables:
         lines += ["", "## Table II: generalization (no R_smooth), pooled over TS1-TS3", "",
                   "Success rate (Wilson 95 %) and CAC (mean over all trials, Student-t 95 %) over the three scenes "

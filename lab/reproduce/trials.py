@@ -159,7 +159,9 @@ def read_trials_csv(path: Path) -> list[dict[str, Any]]:
                 if name in ("success", "collided"):
                     row[name] = raw[name] == "True"
                 else:
-                    row[name] = math.nan if raw[name] == "" else float(raw[name])
+                    # .get: a trials.csv written before a metric column was added reads as NaN there
+                    value = raw.get(name)
+                    row[name] = math.nan if value in (None, "") else float(value)
             rows.append(row)
     return rows
 

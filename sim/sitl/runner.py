@@ -43,7 +43,7 @@ from sim.mavlink.instance import (
 )
 from sim.mavlink.signing import SigningSetup
 from sim.mavlink.streams import MAVLINK_MSG_ID_HEARTBEAT, MAVLINK_MSG_ID_TIMESYNC
-from sim.validation import is_finite_number, require_fields_positive, require_positive
+from sim.validation import is_finite_number, require_fields_positive, require_non_negative, require_positive
 from sim.vehicle.faults import Fault, FaultSchedule
 from sim.warmup import warm_up_flight_kernels
 
@@ -122,9 +122,8 @@ class SitlConfig:
         if not (self.speed == math.inf or (is_finite_number(self.speed) and self.speed > 0)):
             raise ValueError(f"SitlConfig.speed = {self.speed!r}: must be a positive factor (1 = real time) "
                              f"or math.inf (as fast as possible; --speed max)")
-        if not (is_finite_number(self.noise_scale) and self.noise_scale >= 0):
-            raise ValueError(f"SitlConfig.noise_scale = {self.noise_scale!r}: must be a finite number >= 0 "
-                             f"(1 = default noise, 0 = perfect sensors)")
+        require_non_negative("SitlConfig", "noise_scale", self.noise_scale,
+                             zero_means="perfect sensors; 1: default noise")
         for name in ("offboard_local_port", "offboard_remote_port", "gcs_local_port", "gcs_remote_port"):
             if not (name == "gcs_local_port" and self.gcs_local_port is None):  # None: no ground-station link
                 require_udp_port("SitlConfig", name, getattr(self, name))

@@ -23,6 +23,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from sim import _fcu_kernels as _k
+from sim.validation import require_fields_positive, require_non_negative
 from sim.vehicle.faults import FaultSchedule
 from sim.vehicle.quadrotor import QuadrotorVehicle
 from sim.world.frames import GeodeticPoint, ned_to_geodetic
@@ -61,13 +62,11 @@ class SensorNoise:
     """Correlation time of the attitude estimation errors."""
 
     def __post_init__(self) -> None:
+        times = ("baro_drift_time_s", "gps_drift_time_s", "attitude_error_time_s")
         for f in fields(self):
-            value = getattr(self, f.name)
-            if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0.0):
-                raise ValueError(f"SensorNoise.{f.name} = {value!r}: must be a finite number >= 0")
-        for name in ("baro_drift_time_s", "gps_drift_time_s", "attitude_error_time_s"):
-            if getattr(self, name) <= 0.0:
-                raise ValueError(f"SensorNoise.{name} = {getattr(self, name)!r}: must be > 0 seconds")
+            if f.name not in times:
+                require_non_negative("SensorNoise", f.name, getattr(self, f.name))
+        require_fields_positive(self, times, unit="seconds")
 
     @classmethod
     def none(cls) -> SensorNoise:

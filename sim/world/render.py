@@ -27,6 +27,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.spatial.transform import Rotation
 
+from sim.validation import require_positive, require_whole_number
 from sim.world import _raycast as rk
 from sim.world.frames import mission_to_ned, ned_to_mission, yaw_mission_to_ned
 from sim.world.geometry import Scene
@@ -58,15 +59,11 @@ class CameraConfig:
 
     def __post_init__(self) -> None:
         for name in ("width_px", "height_px"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < 1:
-                raise ValueError(f"CameraConfig.{name} = {value!r}: must be a whole number of pixels >= 1")
+            require_whole_number("CameraConfig", name, getattr(self, name), minimum=1, unit="pixels")
         if not (_is_number(self.hfov_deg) and 0.0 < self.hfov_deg < 180.0):
             raise ValueError(f"CameraConfig.hfov_deg = {self.hfov_deg!r}: must be a number of degrees in "
                              f"(0, 180); a pinhole camera cannot see 180 degrees or more")
-        if not (_is_number(self.max_range_m) and self.max_range_m > 0.0):
-            raise ValueError(f"CameraConfig.max_range_m = {self.max_range_m!r}: must be a finite number of "
-                             f"metres > 0")
+        require_positive("CameraConfig", "max_range_m", self.max_range_m, unit="metres")
         for name in ("mount_offset_frd_m", "mount_rpy_deg"):
             value = getattr(self, name)
             if len(tuple(value)) != 3 or not all(_is_number(v) for v in value):

@@ -22,12 +22,13 @@ from __future__ import annotations
 
 import csv
 import io
-import math
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 from numpy.typing import NDArray
+
+from sim.validation import require_positive
 
 FORMAT_VERSION = 1
 COLUMNS = ("t_s", "x_ned_m", "y_ned_m", "z_ned_m", "vx_ned_mps", "vy_ned_mps", "vz_ned_mps",
@@ -40,8 +41,7 @@ class TruthLogWriter:
     """Writes truth rows to `path` (created or truncated); use as a context manager or call `close()`."""
 
     def __init__(self, path: str | Path, rate_hz: float = 50.0) -> None:
-        if not (math.isfinite(rate_hz) and rate_hz > 0):
-            raise ValueError(f"truth log rate_hz = {rate_hz!r}: must be a positive number of samples per second")
+        require_positive("TruthLogWriter", "rate_hz", rate_hz, unit="samples per second")
         self.path = Path(path)
         self.rate_hz = float(rate_hz)
         try:
