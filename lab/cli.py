@@ -1,5 +1,6 @@
 """The lab's commands: `snakefly fly` (start a local SITL and fly a mission with the actor), `snakefly replay`
-(re-run a flight's log and write a report) and the hooks of `snakefly evaluate --pipeline full`.
+(re-run a flight's log and write a report), `snakefly view` (open a flight's Rerun recording, written by
+`--record` of fly / replay: lab/recording.py) and the hooks of `snakefly evaluate --pipeline full`.
 
 `fly` checks its input exactly as `snakefly bridge` does (bridge/cli.py: mission, bundle, camera against
 the manifest, signing key; exit code 2 before anything is armed when one is wrong), then flies through
@@ -18,6 +19,7 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TextIO
 
 from bridge.cli import (
     SUMMARY_NAME,
@@ -70,6 +72,7 @@ class FlyOptions(FlightOptions):
 def run_fly(args: argparse.Namespace) -> int:
     """`snakefly fly`: start the SITL, fly the mission with the actor, print the metrics, write logs and plot."""
     options = FlyOptions.from_args(args)
+    record_path = _record_path(args)  # before the flight: a missing [view] extra is told before anything flies
     reporter: Reporter = QuietReporter() if options.json else ConsoleReporter()
     mission, log_dir, runtime, policy_note = prepare_inputs(options, "fly")
     reporter.step(f"policy: {policy_note}")
@@ -113,7 +116,27 @@ def run_fly(args: argparse.Namespace) -> int:
         "after_link_loss": flight.safety.after_link_loss, "scheduler": scheduler})
     (log_dir / SUMMARY_NAME).write_text(json.dumps(summary, indent=2, default=str), encoding="utf-8")
     print_summary(summary, options.json)
+    if record_path is not None:
+        _record(log_dir, record_path, sys.stderr if options.json else sys.stdout)  # --json: stdout is one line
     return 0 if summary["success"] else 1
+
+
+def _record_path(args: argparse.Namespace) -> Path | None:
+    """--record FILE.rrd, with the recording module imported now (ModuleNotFoundError 'rerun' without [view])."""
+    if getattr(args, "record", None) is None:
+        return None
+    import lab.recording  # noqa: F401
+
+    return Path(args.record)
+
+
+def _record(log_dir: Path, out_path: Path, stream: TextIO) -> None:
+    """Write the flight of `log_dir` as a Rerun recording and say where (lab.recording)."""
+    from lab.recording import record_flight
+
+    done = record_flight(log_dir, out_path)
+    print(f"recording: {done.out_path} ({done.steps} steps, {done.truth_rows} truth rows); open it with "
+          f"snakefly view {done.out_path}", file=stream)
 
 
 def register_fly(subparsers: argparse._SubParsersAction) -> None:
@@ -126,6 +149,9 @@ def register_fly(subparsers: argparse._SubParsersAction) -> None:
     fly.add_argument("--speed", type=parse_speed, default=math.inf, metavar="max|N",
                      help="SITL speed: max (default, with lockstep) or N times real time")
     fly.add_argument("--no-lockstep", action="store_true", help="let the SITL run without waiting for the bridge")
+    fly.add_argument("--record", default=None, metavar="FILE.rrd",
+                     help="after the flight, write its logs as a Rerun recording (needs the [view] extra; "
+                          "docs/viewer.md)")
     fly.set_defaults(func=run_fly)
 
 
@@ -148,6 +174,8 @@ class ReplayOptions:
     """--policy: the bundle that flew (LOG_DIR) or whose would-be commands to show (--tlog)."""
     out: Path | None
     """--out: the report folder; None: LOG_DIR/replay or FILE_replay beside the tlog."""
+    record: Path | None = None
+    """--record: with LOG_DIR, also write the flight as a Rerun recording (lab.recording)."""
 
     @classmethod
     def from_args(cls, args: argparse.Namespace) -> ReplayOptions:
@@ -155,7 +183,8 @@ class ReplayOptions:
         def path(value: str | None) -> Path | None:
             return None if value is None else Path(value)
 
-        options = cls(path(args.log_dir), path(args.tlog), args.mission, args.policy, path(args.out))
+        options = cls(path(args.log_dir), path(args.tlog), args.mission, args.policy, path(args.out),
+                      path(getattr(args, "record", None)))
         if (options.log_dir is None) == (options.tlog is None):
             raise UserInputError("replay: give either a LOG_DIR of snakefly fly/bridge or --tlog FILE --mission M, "
                                  "not both and not neither")
@@ -165,6 +194,8 @@ class ReplayOptions:
         if options.log_dir is not None and options.mission is not None:
             raise UserInputError("replay LOG_DIR: the mission is the one the log recorded; drop --mission (it is "
                                  "for --tlog)")
+        if options.tlog is not None and options.record is not None:
+            raise UserInputError("replay --tlog: --record needs a LOG_DIR of snakefly fly/bridge (its policy log)")
         return options
 
 
@@ -179,6 +210,7 @@ def run_replay(args: argparse.Namespace) -> int:
     from lab.report import write_log_report, write_tlog_report
 
     options = ReplayOptions.from_args(args)
+    _record_path(args)  # a missing [view] extra is told before the replay runs
     if options.tlog is not None:
         assert options.mission is not None  # from_args checked it
         mission = load_mission(options.mission)  # MissionError is a UserInputError naming the file and the field
@@ -198,6 +230,8 @@ def run_replay(args: argparse.Namespace) -> int:
         print(f"largest setpoint difference: {replay.max_setpoint_diff_mps:.3g} m/s over {len(replay.steps)} of "
               f"{replay.recorded_steps} steps (tolerance {SETPOINT_TOLERANCE_MPS:g}): "
               f"{'reproduced' if ok else 'NOT reproduced'}")
+        if options.record is not None:
+            _record(log_dir, options.record, sys.stdout)
     for line in report.lines:
         print(line)
     if report.metrics is not None:
@@ -205,6 +239,10 @@ def run_replay(args: argparse.Namespace) -> int:
         print(f"metrics ({report.metrics_source}): success {m.success}, collided {m.collided}, avg acceleration "
               f"{m.avg_acceleration_mps2:.4g} m/s^2, avg curvature {m.avg_curvature_per_m:.4g} 1/m, CAC "
               f"{m.cac_percent:.4g} %")
+        if not math.isnan(m.mean_setpoint_change_mps):
+            print(f"setpoints (bridge's policy log): change per step mean {m.mean_setpoint_change_mps:.4g} m/s, p95 "
+                  f"{m.p95_setpoint_change_mps:.4g} m/s, lateral power above 1 Hz "
+                  f"{m.lateral_power_above_1hz:.4g}")
     print(f"report: {report.files['report']}")
     return 0 if ok else 1
 
@@ -226,7 +264,48 @@ def register_replay(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--policy", default=None, metavar="FILE",
                    help="with LOG_DIR: the bundle that flew, if it is no longer where the log says; with --tlog: "
                         "the actor whose would-be commands to show")
+    p.add_argument("--record", default=None, metavar="FILE.rrd",
+                   help="with LOG_DIR: also write the flight as a Rerun recording (needs the [view] extra; "
+                        "docs/viewer.md)")
     p.set_defaults(func=run_replay)
+
+
+# ---------------------------------------------------------------------------------------------------
+# view
+# ---------------------------------------------------------------------------------------------------
+
+
+def run_view(args: argparse.Namespace) -> int:
+    """`snakefly view FILE.rrd`: open a recording in Rerun's viewer, or say how to without a display.
+
+    Exit code 2: no such file; without the [view] extra, one line naming it (snakefly.cli).
+    """
+    import importlib.util
+    import os
+    import subprocess
+
+    if importlib.util.find_spec("rerun") is None:  # the viewer comes with the [view] extra's rerun-sdk
+        raise ModuleNotFoundError("No module named 'rerun'", name="rerun")
+    path = Path(args.file)
+    if not path.is_file():
+        raise UserInputError(f"view: {path}: no such recording; make one with snakefly fly/replay ... --record "
+                             f"{path.name}")
+    if not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+        print(f"no display here: open it with `rerun {path}` on a machine with a display, or serve it to a "
+              f"browser with `rerun --web-viewer {path}`")
+        return 0
+    # The viewer ships with the rerun-sdk wheel; run through this interpreter so the venv's copy is used.
+    return subprocess.call([sys.executable, "-m", "rerun", str(path)])
+
+
+def register_view(subparsers: argparse._SubParsersAction) -> None:
+    """Add `view` to the `snakefly` command line."""
+    p = subparsers.add_parser("view", help="open a flight's Rerun recording (.rrd) in the viewer",
+                              description="Open a recording written by --record of snakefly fly / replay in "
+                                          "Rerun's viewer; without a display, print how to open it. Needs the "
+                                          "[view] extra. See docs/viewer.md.")
+    p.add_argument("file", metavar="FILE.rrd", help="the recording")
+    p.set_defaults(func=run_view)
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -258,13 +337,14 @@ def register_evaluate_full_options(parser: argparse.ArgumentParser) -> None:
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    """Add `fly` and `replay` (for `python -m lab.cli`; `snakefly` registers them around `bridge`)."""
+    """Add `fly`, `replay` and `view` (for `python -m lab.cli`; `snakefly` registers them around `bridge`)."""
     register_fly(subparsers)
     register_replay(subparsers)
+    register_view(subparsers)
 
 
 def main(argv: list[str] | None = None) -> int:
-    """`python -m lab.cli fly|replay ...`: the same commands without the snakefly entry point."""
+    """`python -m lab.cli fly|replay|view ...`: the same commands without the snakefly entry point."""
     return module_main("python -m lab.cli", register, argv)
 
 

@@ -20,8 +20,9 @@ from sim.errors import EXIT_USER_ERROR, run_command_line
 
 # The optional extras of pyproject.toml, by the top-level packages they bring (mavsdk, pytest and the rest of
 # `[test]` are needed by the tests only).
-EXTRA_OF_PACKAGE = {"jsbsim": "sim", "gymnasium": "sim", "torch": "train", "onnx": "train", "tensorboard": "train"}
-_EXTRA_TITLES = {"sim": "the simulator extra", "train": "the training extra"}
+EXTRA_OF_PACKAGE = {"jsbsim": "sim", "gymnasium": "sim", "torch": "train", "onnx": "train", "tensorboard": "train",
+                    "rerun": "view"}
+_EXTRA_TITLES = {"sim": "the simulator extra", "train": "the training extra", "view": "the viewer extra"}
 # Commands whose parser imports the extra's code while it parses: `train` takes its options from config
 # classes that live beside torch. They are imported before parsing, where `main` sees what is missing.
 _IMPORTED_BEFORE_PARSING = {"train": "policy.train"}
@@ -53,6 +54,7 @@ def build_parser() -> argparse.ArgumentParser:
     lab_cli.register_fly(sub)
     bridge_cli.register(sub)
     lab_cli.register_replay(sub)
+    lab_cli.register_view(sub)
     # `evaluate` spans two layers: --pipeline env runs in the policy's env, --pipeline full through SITL,
     # MAVLink and the bridge (the lab). Only this top level knows both.
     evaluate = sub.choices["evaluate"]

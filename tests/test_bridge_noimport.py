@@ -15,7 +15,7 @@ from pathlib import Path
 from test_bridge_flight import write_constant_bundle
 
 ROOT = Path(__file__).resolve().parent.parent
-FORBIDDEN_PACKAGES = ("torch", "jsbsim", "gymnasium", "lab", "harness")
+FORBIDDEN_PACKAGES = ("torch", "jsbsim", "gymnasium", "lab", "harness", "rerun")
 # The simulated vehicle and its firmware, the SITL and its MAVLink side, and the trainer: with each its
 # sub-modules. Of sim.mavlink the companion computer may use the PX4 vocabulary and signing only.
 FORBIDDEN_MODULES = ("sim.vehicle", "sim.autopilot", "sim.sitl", "sim.sitl.cli", "sim.warmup", "policy.env",

@@ -1,6 +1,6 @@
 """Without the optional extras, a command that needs one says so in one line and exits with code 2.
 
-The companion computer's install (`pip install .`) has no JSBSim, Gymnasium, torch, onnx or TensorBoard.
+The companion computer's install (`pip install .`) has no JSBSim, Gymnasium, torch, onnx, TensorBoard or Rerun.
 Building such a venv here would take minutes, so the real command line (`python -m snakefly`, the same
 `snakefly.cli:main` as the `snakefly` entry point) runs in a child process with an import blocker in
 front: a directory first on PYTHONPATH whose `sitecustomize.py` (run by every interpreter at start-up)
@@ -20,7 +20,7 @@ import pytest
 from sitl_fixtures import free_udp_port
 
 ROOT = Path(__file__).resolve().parent.parent
-EXTRA_PACKAGES = ("gymnasium", "jsbsim", "torch", "onnx", "tensorboard")
+EXTRA_PACKAGES = ("gymnasium", "jsbsim", "torch", "onnx", "tensorboard", "rerun")
 
 _BLOCKER = '''\
 """Simulate the companion install: the optional extras' packages cannot be imported."""
@@ -76,11 +76,14 @@ NEEDS_AN_EXTRA = [
     (["fly", "--mission", "ts1"], "sim", "jsbsim"),
     (["export", "run", "-o", "actor.snakefly"], "train", "torch"),
     (["reproduce", "table1", "--out", "repro", "--use-shipped", "--trials", "1"], "sim", "jsbsim"),
+    (["view", "flight.rrd"], "view", "rerun"),
+    (["replay", "some_log_dir", "--record", "flight.rrd"], "view", "rerun"),  # told before the replay runs
 ]
 
 
 @pytest.mark.parametrize(("argv", "extra", "package"), NEEDS_AN_EXTRA,
-                         ids=["evaluate", "evaluate-full", "train", "train-help", "sitl", "fly", "export", "reproduce"])
+                         ids=["evaluate", "evaluate-full", "train", "train-help", "sitl", "fly", "export", "reproduce",
+                              "view", "replay-record"])
 def test_a_command_without_its_extra_says_which_in_one_line(companion: Path, tmp_path: Path, argv: list[str],
                                                             extra: str, package: str) -> None:
     argv = [a.replace("{port}", str(free_udp_port())) for a in argv]
