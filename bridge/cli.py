@@ -172,14 +172,14 @@ def estimate_segment(log_dir: Path, result: FlightResult) -> Any:
 def logged_setpoints(steps: Sequence[Mapping[str, Any]], until_s: float | None = None) -> Any:
     """The velocity setpoints the bridge sent in the route-following segment, from policy-log step records.
 
-    A `sim.world.metrics.SetpointSequence`: each record's `setpoint.velocity_ned_mps` at its `t_vehicle_s`
+    A `sim.world.setpoint_metrics.SetpointSequence`: each record's `setpoint.velocity_ned_mps` at its `t_vehicle_s`
     (mission frame). Left out: a record whose step ended the route phase (an arrival or a guard trip: the
     bridge then sends zero velocity to stop the actor, a command the actor did not choose; the env's episode
     has no such step), and records after `until_s` (the measured segment's end, e.g. the truth's arrival in
     the goal ball), so the setpoints cover the segment the other metrics measure. Zero setpoints of rejected
     actions within the segment stay: they were commanded.
     """
-    from sim.world.metrics import SetpointSequence
+    from sim.world.setpoint_metrics import SetpointSequence
 
     kept = [s for s in steps if s.get("arrival") is None and (s.get("watchdog") or {}).get("trip_reason") is None
             and (until_s is None or float(s["t_vehicle_s"]) <= until_s + 1e-9)]
@@ -205,7 +205,8 @@ def summarize_flight(mission: Mission, result: FlightResult, trajectory: Any, lo
     from the policy log's setpoints over the measured segment (`flight_setpoints`), with or without a trajectory.
     """
     from sim.world.geometry import Scene
-    from sim.world.metrics import compute_metrics, setpoint_metrics
+    from sim.world.metrics import compute_metrics
+    from sim.world.setpoint_metrics import setpoint_metrics
 
     setpoints = flight_setpoints(log_dir, trajectory)
     metrics: dict[str, Any] = {"success": False, "collided": result.collided, "avg_acceleration_mps2": None,

@@ -52,8 +52,9 @@ from lab.full_trial import METRIC_FIELDS, TrialSpec, empty_row, run_trial, worke
 from sim.errors import UserInputError, run_command_line
 from sim.machine import usable_cores
 from sim.validation import require_fields_positive
-from sim.world.metrics import SETPOINT_METRICS, FlightMetrics, summarize
+from sim.world.metrics import FlightMetrics, summarize
 from sim.world.mission import load_mission, resolve_mission_path
+from sim.world.setpoint_metrics import SETPOINT_METRICS
 from sim.world.trials import trial_seed, trial_start
 
 # Callers that build or fly single trials import them from here.

@@ -170,7 +170,8 @@ def _fly_trial(spec: TrialSpec, state: WorkerState, log_dir: Path, t0: float) ->
     from lab.local_flight import SITL_OUTPUT_NAME, LocalSitlConfig, LocalSitlFlight
     from lab.truth import truth_segment
     from sim.world.geometry import Scene
-    from sim.world.metrics import compute_metrics, setpoint_metrics
+    from sim.world.metrics import compute_metrics
+    from sim.world.setpoint_metrics import setpoint_metrics
 
     mission = load_mission(spec.mission_path)
     if spec.time_limit_s is not None:

@@ -34,17 +34,10 @@ from policy.bundle import ActorBundle
 from policy.config import RewardConfig
 from policy.contract import camera_config
 from policy.env import EnvConfig, NavEnv
-from sim.world.metrics import (
-    SETPOINT_METRICS,
-    FlightMetrics,
-    MetricsSummary,
-    SetpointSequence,
-    Trajectory,
-    compute_metrics,
-    summarize,
-)
+from sim.world.metrics import FlightMetrics, MetricsSummary, Trajectory, compute_metrics, summarize
 from sim.world.mission import Mission, load_mission
 from sim.world.scenegen import GENERATED_MISSION_NAME
+from sim.world.setpoint_metrics import SETPOINT_METRICS, SetpointSequence
 from sim.world.trials import trial_seed
 
 

@@ -182,8 +182,8 @@ def test_fly_json_has_the_setpoint_metrics_of_the_logged_setpoints(success_fligh
     """The three setpoint metrics of --json: of the setpoints the policy log recorded, over the truth's segment."""
     from bridge.flight_result import FlightResult
     from lab.truth import truth_segment
-    from sim.world.metrics import SETPOINT_METRICS, setpoint_metrics
     from sim.world.mission import Route
+    from sim.world.setpoint_metrics import SETPOINT_METRICS, setpoint_metrics
 
     _, summary, log_dir = success_flight
     plog = read_policy_log(log_dir)

@@ -33,7 +33,7 @@ from lab.reproduce.trials import EnvTrialRunner, EnvTrialSpec
 from policy.config import PAPER_VARIANTS
 from policy.shipped import ACTORS_DIR
 from sim.errors import UserInputError
-from sim.world.metrics import SETPOINT_METRICS
+from sim.world.setpoint_metrics import SETPOINT_METRICS
 from snakefly.cli import main
 
 SHIPPED_W_SMOOTH = ACTORS_DIR / "w_smooth.snakefly"

@@ -9,22 +9,18 @@ import numpy as np
 import pytest
 
 from sim.world.frames import mission_to_ned
-from sim.world.metrics import (
-    AGGREGATE_TRIALS,
+from sim.world.metrics import AGGREGATE_TRIALS, FlightMetrics, Trajectory, compute_metrics, summarize
+from sim.world.mission import Mission, Route
+from sim.world.setpoint_metrics import (
     SETPOINT_METRICS,
-    FlightMetrics,
     SetpointSequence,
-    Trajectory,
-    compute_metrics,
     lateral_power_above_1hz,
     lateral_setpoint_mps,
     mean_setpoint_change_mps,
     p95_setpoint_change_mps,
     setpoint_changes_mps,
     setpoint_metrics,
-    summarize,
 )
-from sim.world.mission import Mission, Route
 
 RATE_HZ = 10.0
 ALONG_X = Route(start=(1.0, 0.0, 5.0), goal=(19.0, 0.0, 5.0), goal_radius_m=1.0)

@@ -15,7 +15,8 @@ from collections.abc import Mapping, Sequence
 from typing import Any
 
 from lab.evaluate_full import outcome_counts, row_metrics
-from sim.world.metrics import SETPOINT_METRICS, summarize
+from sim.world.metrics import summarize
+from sim.world.setpoint_metrics import SETPOINT_METRICS
 
 MEAN_FIELDS = ("avg_acceleration_mps2", "avg_curvature_per_m", "cac_percent", *SETPOINT_METRICS)
 """The metrics whose means the tables show: the paper's, then snakefly's setpoint metrics (means over all trials)."""

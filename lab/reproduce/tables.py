@@ -25,7 +25,7 @@ from lab.reproduce.paper import (
 )
 from lab.reproduce.plan import SAME_MODEL, ModelEntry, ReproduceConfig, display_path
 from lab.reproduce.stats import cell_stats
-from sim.world.metrics import SETPOINT_METRICS
+from sim.world.setpoint_metrics import SETPOINT_METRICS
 
 PLACEHOLDER = "TO WRITE (lead)"
 """Marks the prose of results.md that a person writes; the command never invents it."""

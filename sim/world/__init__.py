@@ -5,5 +5,6 @@ mission file (`mission`, `mission_model`), its compiled geometry (`geometry`, ke
 depth renderer (`render`), generated training scenes (`scenegen`), the mission <-> NED conversion (`frames`)
 and the route frame (`route`), the margin zones (`margins`) and geofence box (`geofence`) derived from a
 scene, the trial rules every pipeline shares (`trials`: the jittered start draw, arrival in the goal ball),
-the paper's metrics (`metrics`), the ground-truth log (`truth_log`) and the top-view plot (`scene_plot`).
+the paper's metrics (`metrics`) and the roughness of the commanded setpoints beside them
+(`setpoint_metrics`), the ground-truth log (`truth_log`) and the top-view plot (`scene_plot`).
 """
