@@ -17,6 +17,7 @@ import json
 import math
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TextIO
@@ -325,10 +326,19 @@ def evaluate_full_command(args: argparse.Namespace) -> int:
 
 
 def register_evaluate_full_options(parser: argparse.ArgumentParser) -> None:
-    """The options only the full pipeline uses, for `snakefly evaluate` (the top level hooks them in)."""
+    """The options only the full pipeline uses, for `snakefly evaluate` (the top level hooks them in), and the env
+    pipeline's recorder of `--view-trial N --record FILE.rrd` (the options themselves are policy/cli.py's)."""
     from lab.evaluate_full import add_full_pipeline_arguments
 
     add_full_pipeline_arguments(parser)
+    parser.set_defaults(env_trial_recorder=load_env_trial_recorder)
+
+
+def load_env_trial_recorder() -> Callable[..., str]:
+    """The env pipeline's recorder (lab.env_recording), imported now: ModuleNotFoundError 'rerun' without [view]."""
+    from lab.env_recording import record_env_trial_line
+
+    return record_env_trial_line
 
 
 # ---------------------------------------------------------------------------------------------------

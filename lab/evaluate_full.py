@@ -420,6 +420,7 @@ def run_command(args: argparse.Namespace) -> int:
         bundle = resolve_actor(args.policy)
     except ImportError:
         bundle = Path(args.policy)
+    view_trial = _view_trial(args)
     timeout = getattr(args, "trial_timeout_s", FullEvalConfig.trial_timeout_s)
     try:
         config = FullEvalConfig(trial_timeout_s=timeout, fork_sitl=not getattr(args, "fresh_sitl", False))
@@ -436,7 +437,37 @@ def run_command(args: argparse.Namespace) -> int:
     else:
         print(evaluation.markdown_path.read_text(encoding="utf-8").split("\n## Trials")[0].rstrip())
         print(f"\ntrials: {evaluation.csv_path}\ntables: {evaluation.markdown_path}")
+    if view_trial is not None:
+        stream = sys.stderr if args.json else sys.stdout  # --json: stdout stays the one JSON line
+        _record_trial(evaluation, args.mission[0], view_trial, Path(args.record), stream)
     return 0
+
+
+def _view_trial(args: argparse.Namespace) -> int | None:
+    """--view-trial N / --record FILE.rrd (policy/cli.py's options), checked before any trial flies: N or None.
+
+    Imports the recorder now, so that without the [view] extra Rerun's ModuleNotFoundError comes first.
+    """
+    if getattr(args, "view_trial", None) is None and getattr(args, "record", None) is None:
+        return None
+    from policy.cli import check_view_trial
+
+    first = args.mission[0]
+    count = args.trials if args.trials is not None else load_mission(first).trials.count
+    view_trial = check_view_trial(args, count)
+    import lab.recording  # noqa: F401  (rerun)
+
+    return view_trial
+
+
+def _record_trial(evaluation: FullEvaluation, mission: str, trial: int, out_path: Path, stream: Any) -> None:
+    """Record trial `trial` of `mission` from its log directory (lab.recording.record_flight) and say where."""
+    from lab.recording import record_flight
+
+    row = next(r for r in evaluation.rows if r["mission"] == mission and int(r["trial"]) == trial)
+    done = record_flight(Path(row["log_dir"]), out_path)
+    print(f"recording: {done.out_path} (trial {trial}, seed {row['seed']}, {row['outcome']}, {done.steps} steps, "
+          f"{done.truth_rows} truth rows); open it with snakefly view {done.out_path}", file=stream, flush=True)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -85,9 +85,9 @@ _CONTAINER_COLOR = (160, 160, 160, 255)
 _OBSTACLE_COLOR = (200, 120, 60, 255)
 _ROUTE_COLOR = (80, 160, 255, 255)
 _GOAL_COLOR = (60, 200, 90, 255)
-_TRUTH_COLOR = (240, 240, 240, 255)
+TRUTH_COLOR = (240, 240, 240, 255)
 _ESTIMATE_COLOR = (255, 200, 0, 255)
-_SETPOINT_COLOR = (255, 60, 200, 255)
+SETPOINT_COLOR = (255, 60, 200, 255)
 
 
 @dataclass(frozen=True)
@@ -141,7 +141,7 @@ def record_flight(log_dir: Path, out_path: Path) -> RecordingSummary:
     rec = rr.RecordingStream(APPLICATION_ID, recording_id=f"{mission.name}:{log_dir.resolve()}")
     rec.save(out_path)  # a file sink before the first log call, so that nothing is buffered for a viewer
     try:
-        _log_mission(rec, mission)
+        log_mission(rec, mission)
         truth_rows = _log_truth(rec, truth) if truth is not None else 0
         depth_frames = _log_steps(rec, plog, mission, camera)
         events = _log_events(rec, plog.events, truth)
@@ -157,7 +157,8 @@ def record_flight(log_dir: Path, out_path: Path) -> RecordingSummary:
 # ---------------------------------------------------------------------------------------------------
 
 
-def _log_mission(rec: rr.RecordingStream, mission: Mission) -> None:
+def log_mission(rec: rr.RecordingStream, mission: Mission) -> None:
+    """Log the mission's static geometry: the `world` view coordinates, container, obstacles, route and goal."""
     rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
     scene = Scene.from_mission(mission)
     lo, hi = scene.container_box
@@ -233,10 +234,10 @@ def _log_truth(rec: rr.RecordingStream, truth: TruthLog) -> int:
         quat = body_quaternion_mission_xyzw(q) if np.all(np.isfinite(q)) and float(q @ q) > 1e-12 else None
         rec.log(ENTITY_TRUTH_VEHICLE, rr.Transform3D(translation=position,
                                                      quaternion=None if quat is None else rr.Quaternion(xyzw=quat)))
-        rec.log(ENTITY_TRUTH_POSITION, rr.Points3D([position], colors=[_TRUTH_COLOR], radii=[0.08]))
+        rec.log(ENTITY_TRUTH_POSITION, rr.Points3D([position], colors=[TRUTH_COLOR], radii=[0.08]))
         rec.log(ENTITY_TRUTH_SCALARS, rr.Scalars(position))
     if len(positions) >= 2:
-        rec.log(ENTITY_TRUTH_TRAIL, rr.LineStrips3D([positions], colors=[_TRUTH_COLOR], radii=[0.02]), static=True)
+        rec.log(ENTITY_TRUTH_TRAIL, rr.LineStrips3D([positions], colors=[TRUTH_COLOR], radii=[0.02]), static=True)
     return len(positions)
 
 
@@ -287,7 +288,7 @@ def _log_steps(rec: rr.RecordingStream, plog: PolicyLog, mission: Mission, camer
         rec.log(ENTITY_EKF_VELOCITY, rr.Scalars(velocity))
         if has_pose and np.all(np.isfinite(setpoint_velocity)):
             rec.log(ENTITY_SETPOINT_ARROW, rr.Arrows3D(vectors=[setpoint_velocity], origins=[position],
-                                                       colors=[_SETPOINT_COLOR]))
+                                                       colors=[SETPOINT_COLOR]))
     if len(trail) >= 2:
         rec.log(ENTITY_ESTIMATE_TRAIL, rr.LineStrips3D([np.asarray(trail)], colors=[_ESTIMATE_COLOR], radii=[0.02]),
                 static=True)

@@ -50,6 +50,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--pipeline", choices=PIPELINES, default="env",
                    help="env: the Gymnasium env in process (default); full: the SITL and the bridge over MAVLink "
                         "(docs/replay.md)")
+    # Both pipelines act on these (each records its own way: lab/env_recording.py, lab/evaluate_full.py); they are
+    # registered here, once, so that both see them. Recording needs the [view] extra (Rerun).
+    p.add_argument("--view-trial", type=int, default=None, metavar="N",
+                   help="with --record: record trial N (0-based, of the first mission given) as a Rerun recording "
+                        "(docs/viewer.md); env: the trial flown again in the env, full: the trial's log directory")
+    p.add_argument("--record", default=None, metavar="FILE.rrd",
+                   help="with --view-trial: the Rerun recording to write after the evaluation (needs the [view] "
+                        "extra)")
     p.set_defaults(func=_guarded(_cmd_evaluate))
 
     p = subparsers.add_parser("export", help="export a training run's actor to a bundle file",
@@ -240,6 +248,24 @@ def _print_report(title: str, report: dict[str, Any]) -> None:
     print("  outcomes          " + ", ".join(f"{k} {v}" for k, v in report["outcomes"].items()))
 
 
+def check_view_trial(args: argparse.Namespace, first_mission_trials: int) -> int | None:
+    """--view-trial N / --record FILE.rrd of `snakefly evaluate`: N, or None when neither is given.
+
+    Raises UserInputError when only one is given or N is not a trial of the first mission (0 <= N < its trials).
+    """
+    view_trial, record = getattr(args, "view_trial", None), getattr(args, "record", None)
+    if view_trial is None and record is None:
+        return None
+    if view_trial is None:
+        raise UserInputError(f"--record {record}: say which trial to record with --view-trial N (0-based)")
+    if record is None:
+        raise UserInputError(f"--view-trial {view_trial}: give the recording to write with --record FILE.rrd")
+    if not 0 <= view_trial < first_mission_trials:
+        raise UserInputError(f"--view-trial {view_trial}: the first mission has {first_mission_trials} trial(s); "
+                             f"give N from 0 to {first_mission_trials - 1}")
+    return int(view_trial)
+
+
 def _cmd_evaluate(args: argparse.Namespace) -> int:
     """`snakefly evaluate`."""
     if args.pipeline == "full":
@@ -255,6 +281,19 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     path = resolve_actor(args.policy)
     bundle = ActorBundle.load(path)
     missions = load_missions(args.mission)
+    first = next(iter(missions.values()))
+    first_trials = args.trials if args.trials is not None else \
+        GENERATED_TRIALS_DEFAULT if isinstance(first, str) else first.trials.count
+    view_trial = check_view_trial(args, first_trials)
+    recorder = None
+    if view_trial is not None:
+        # The recorder is the lab's (lab/env_recording.py), a layer above this one: `snakefly evaluate`
+        # (snakefly/cli.py) hands it in as the default `env_trial_recorder`, a callable that imports it (and Rerun:
+        # without the [view] extra, ModuleNotFoundError before any trial flies) and returns its record function.
+        load_recorder = getattr(args, "env_trial_recorder", None)
+        if load_recorder is None:
+            raise UserInputError("--view-trial/--record need the lab's recorder: run them as `snakefly evaluate`")
+        recorder = load_recorder()
     all_results = []
     per_mission: dict[str, dict[str, Any]] = {}
     for name, mission in missions.items():
@@ -267,12 +306,16 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps({"policy": args.policy, "bundle": str(path), "pipeline": args.pipeline, "seed": args.seed,
                           **pooled, "missions": per_mission}, sort_keys=False))
-        return 0
-    print(f"policy {args.policy} ({path}), pipeline {args.pipeline}, seed {args.seed}")
-    for name, report in per_mission.items():
-        _print_report(f"mission {name}", report)
-    if len(per_mission) > 1:
-        _print_report("all missions pooled", pooled)
+    else:
+        print(f"policy {args.policy} ({path}), pipeline {args.pipeline}, seed {args.seed}")
+        for name, report in per_mission.items():
+            _print_report(f"mission {name}", report)
+        if len(per_mission) > 1:
+            _print_report("all missions pooled", pooled)
+    if recorder is not None:
+        sys.stdout.flush()
+        line = recorder(bundle, first, args.seed, view_trial, Path(args.record))
+        print(line, file=sys.stderr if args.json else sys.stdout)  # --json: stdout stays the one JSON line
     return 0
 
 

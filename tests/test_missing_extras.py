@@ -131,3 +131,17 @@ def test_a_missing_module_that_is_no_extra_is_a_bug_with_its_traceback(tmp_path:
     assert proc.returncode == 1, proc.stderr
     assert "Traceback" in proc.stderr and "ModuleNotFoundError: No module named 'matplotlib'" in proc.stderr
     assert "pip install" not in proc.stderr
+
+
+@pytest.mark.parametrize("pipeline", ["env", "full"])
+def test_evaluate_view_trial_without_the_viewer_extra_is_told_before_any_trial(tmp_path: Path, pipeline: str) -> None:
+    blocker = _blocker_dir(tmp_path / "no_rerun", ("rerun",))
+    work = tmp_path / "work"
+    work.mkdir()
+    proc = _run(blocker, work, "evaluate", "--policy", "w_smooth", "--mission", "ts1", "--trials", "1",
+                "--pipeline", pipeline, "--view-trial", "0", "--record", "trial.rrd")
+    assert proc.returncode == 2, (proc.stdout, proc.stderr)
+    assert proc.stderr.strip().splitlines() == [
+        "snakefly: error: `snakefly evaluate` needs the viewer extra (rerun is not installed): "
+        "pip install 'snakefly[view]' (from a clone: pip install '.[view]')"]
+    assert proc.stdout == "" and list(work.iterdir()) == [], "a trial flew without the viewer extra"

@@ -1,0 +1,151 @@
+"""One trial of `snakefly evaluate --pipeline env` flown again in the env and written as a Rerun recording.
+
+`record_env_trial(bundle, mission, seed, trial, out_path)` re-flies trial `trial` exactly as `snakefly evaluate`
+flies it (`policy.evaluate.run_trial` with env seed `sim.world.trials.trial_seed(seed, trial)`, in the env the
+bundle's manifest describes) and logs, on lab/recording.py's `vehicle_time` timeline (here the env's clock,
+seconds since the episode's start), with lab/recording.py's entity paths where the meaning is the same:
+
+* the mission's static geometry (`lab.recording.log_mission`);
+* `world/truth/vehicle`, `world/truth/position`, `truth/position_m`: the true pose and position
+  (`info["true_position_m"]`) after the reset and after every step; `world/truth/trail` (static): the path;
+* `actor/action`: the action the env was given (two scalars in [-1, 1]), and `setpoint/velocity_mps`: the velocity
+  setpoint it commanded (`info["setpoint_velocity_mps"]`, mission frame), at each step's start;
+  `world/setpoint`: that setpoint as an arrow from the true position;
+* `reward/<term>`: each of the paper's reward terms of the step (`info["reward_<term>"]`, policy/rewards.py:
+  margin, towards, smooth, goal, collision, forward, and total), at the step's end;
+* `world/camera` (at the true pose) and `world/camera/depth`: the newest frame of the observation's depth stack,
+  in metres, after the reset and after every step.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import rerun as rr
+from numpy.typing import NDArray
+
+from lab.recording import (
+    APPLICATION_ID,
+    ENTITY_ACTION,
+    ENTITY_CAMERA,
+    ENTITY_DEPTH,
+    ENTITY_SETPOINT,
+    ENTITY_SETPOINT_ARROW,
+    ENTITY_TRUTH_POSITION,
+    ENTITY_TRUTH_SCALARS,
+    ENTITY_TRUTH_TRAIL,
+    ENTITY_TRUTH_VEHICLE,
+    SETPOINT_COLOR,
+    TIMELINE,
+    TRUTH_COLOR,
+    body_quaternion_mission_xyzw,
+    log_mission,
+)
+from policy.bundle import ActorBundle
+from policy.env import NavEnv
+from policy.evaluate import TrialResult, evaluation_env, run_trial
+from policy.observation import DEPTH_KEY
+from sim.world.frames import mission_to_ned
+from sim.world.mission import Mission
+from sim.world.render import uint8_to_depth
+from sim.world.trials import trial_seed
+
+ENTITY_REWARD = "reward"
+"""`reward/<term>`: one scalar per step for each reward term."""
+_REWARD_PREFIX = "reward_"
+
+
+class _RecordingEnv:
+    """The env as `run_trial` flies it, logging every reset and step to a recording stream."""
+
+    def __init__(self, env: NavEnv, rec: rr.RecordingStream) -> None:
+        self._env = env
+        self._rec = rec
+        self._full_scale_m = float(env.observation_spec.depth_full_scale_m)
+        self._time_s = 0.0
+        self.trail: list[NDArray[np.float64]] = []
+        self.steps = 0
+
+    def __getattr__(self, name: str) -> Any:  # mission, scene, ... for run_trial
+        return getattr(self._env, name)
+
+    def reset(self, **kwargs: Any) -> tuple[dict[str, Any], dict[str, Any]]:
+        obs, info = self._env.reset(**kwargs)
+        log_mission(self._rec, self._env.mission)
+        camera = self._env.config.camera
+        self._rec.log(ENTITY_CAMERA, rr.Pinhole(focal_length=camera.focal_px, width=camera.width_px,
+                                                height=camera.height_px, camera_xyz=rr.ViewCoordinates.FRD,
+                                                image_plane_distance=0.5), static=True)
+        self._log_state(obs, info)
+        return obs, info
+
+    def step(self, action: NDArray[np.float32]) -> tuple[dict[str, Any], float, bool, bool, dict[str, Any]]:
+        obs, reward, terminated, truncated, info = self._env.step(action)
+        rec = self._rec
+        rec.set_time(TIMELINE, duration=self._time_s)  # the step's start: when its setpoint was commanded
+        setpoint = np.asarray(info["setpoint_velocity_mps"], dtype=np.float64)
+        rec.log(ENTITY_ACTION, rr.Scalars(np.asarray(action, dtype=np.float64)))
+        rec.log(ENTITY_SETPOINT, rr.Scalars(setpoint))
+        rec.log(ENTITY_SETPOINT_ARROW, rr.Arrows3D(vectors=[setpoint], origins=[self.trail[-1]],
+                                                   colors=[SETPOINT_COLOR]))
+        self._log_state(obs, info)
+        for key, value in info.items():
+            if key.startswith(_REWARD_PREFIX):
+                rec.log(f"{ENTITY_REWARD}/{key[len(_REWARD_PREFIX):]}", rr.Scalars([float(value)]))
+        self.steps += 1
+        return obs, reward, terminated, truncated, info
+
+    def _log_state(self, obs: Mapping[str, Any], info: Mapping[str, Any]) -> None:
+        """The true pose and position, the camera and the newest depth frame, at the env's time after a step."""
+        rec = self._rec
+        self._time_s = float(info["time_s"])
+        rec.set_time(TIMELINE, duration=self._time_s)
+        position = np.array(info["true_position_m"], dtype=np.float64)
+        self.trail.append(position)
+        vehicle = self._env.autopilot.vehicle
+        q_wxyz = np.asarray(vehicle.quaternion_wxyz(), dtype=np.float64)
+        rec.log(ENTITY_TRUTH_VEHICLE, rr.Transform3D(translation=position,
+                                                     quaternion=rr.Quaternion(xyzw=body_quaternion_mission_xyzw(q_wxyz))))
+        rec.log(ENTITY_TRUTH_POSITION, rr.Points3D([position], colors=[TRUTH_COLOR], radii=[0.08]))
+        rec.log(ENTITY_TRUTH_SCALARS, rr.Scalars(position))
+        origin, axes = self._env.renderer.camera_pose_mission(mission_to_ned(position), q_wxyz)
+        rec.log(ENTITY_CAMERA, rr.Transform3D(translation=origin, mat3x3=axes))
+        newest = np.asarray(obs[DEPTH_KEY])[-1]  # the stack is oldest first, newest last
+        rec.log(ENTITY_DEPTH, rr.DepthImage(uint8_to_depth(newest, self._full_scale_m), meter=1.0,
+                                            depth_range=(0.0, self._full_scale_m)))
+
+
+def record_env_trial(bundle: ActorBundle, mission: str | Mission, seed: int, trial: int, out_path: Path) \
+        -> tuple[TrialResult, Path]:
+    """Fly trial `trial` of `snakefly evaluate --seed seed` again in the env and write it to `out_path`.
+
+    Returns the trial's result (the same as `evaluate`'s for that trial) and the recording's path.
+    """
+    out_path = Path(out_path)
+    if out_path.parent and not out_path.parent.exists():
+        out_path.parent.mkdir(parents=True, exist_ok=True)
+    env = evaluation_env(bundle, mission)
+    label = mission if isinstance(mission, str) else mission.name
+    s = trial_seed(seed, trial)
+    rec = rr.RecordingStream(APPLICATION_ID, recording_id=f"{label}:env:seed{seed}:trial{trial}")
+    rec.save(out_path)  # a file sink before the first log call
+    try:
+        recording_env = _RecordingEnv(env, rec)
+        result = run_trial(bundle, recording_env, s, label)  # type: ignore[arg-type]  # a NavEnv that records
+        if len(recording_env.trail) >= 2:
+            rec.log(ENTITY_TRUTH_TRAIL, rr.LineStrips3D([np.asarray(recording_env.trail)], colors=[TRUTH_COLOR],
+                                                        radii=[0.02]), static=True)
+    finally:
+        rec.flush()
+        rec.disconnect()
+    return result, out_path
+
+
+def record_env_trial_line(bundle: ActorBundle, mission: str | Mission, seed: int, trial: int, out_path: Path) -> str:
+    """`record_env_trial`, and the one line `snakefly evaluate` prints about it."""
+    result, path = record_env_trial(bundle, mission, seed, trial, out_path)
+    return (f"recording: {path} (trial {trial}, seed {result.seed}, {result.steps} steps, {result.outcome}); "
+            f"open it with snakefly view {path}")
