@@ -197,10 +197,11 @@ def trial_gap(log_dir: str | Path, bundle: ActorBundle | None = None) -> TrialGa
             truth_stack.reset(true_frame)
         else:
             truth_stack.push(true_frame)
-        obs_true = {DEPTH_KEY: truth_stack.array(),
-                    VELOCITY_KEY: velocity_observation(v_true[i], runtime.route, spec),
-                    TARGET_KEY: target_observation(p_true[i], runtime.route, spec)}
         logged_v = np.asarray(s["actor"]["velocity"], dtype=np.float64)
+        previous = logged_v[2:] if spec.previous_setpoint else None  # the pipeline's state as the flight had it
+        obs_true = {DEPTH_KEY: truth_stack.array(),
+                    VELOCITY_KEY: velocity_observation(v_true[i], runtime.route, spec, previous),
+                    TARGET_KEY: target_observation(p_true[i], runtime.route, spec)}
         vel_err.append(float(np.linalg.norm(logged_v - obs_true[VELOCITY_KEY])))
         tgt_true.append(np.asarray(obs_true[TARGET_KEY], dtype=np.float64))
         tgt_logged.append(np.asarray(s["actor"]["target"], dtype=np.float64))
@@ -208,6 +209,8 @@ def trial_gap(log_dir: str | Path, bundle: ActorBundle | None = None) -> TrialGa
         if action is not None:
             action_gaps.append(float(np.linalg.norm(np.asarray(action) - bundle.act(obs_true))))
         if s["setpoint"]["kind"] == "actor" and action is not None:
+            if previous is not None:
+                runtime.shaper.sent(previous)
             raw = runtime.setpoint(action, s["ekf"]["position_ned_m"]).velocity_ned_mps
             d = float(np.linalg.norm(np.asarray(s["setpoint"]["velocity_ned_mps"]) - raw))
             change.append(d)

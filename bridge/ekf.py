@@ -25,6 +25,14 @@ grows with the time since the last accepted fix, and keeps the filter's variance
 variance far below the error it really has. So the position uncertainty the watchdog checks
 (`SafetyConfig.max_position_sigma_m`) grows while the vehicle dead-reckons.
 
+Frames: the filter works in the mission's NED frame, whose geodetic origin is the reference given to
+`TelemetryFusion` (the mission's home). GPS fixes are mapped around that reference. LOCAL_POSITION_NED is in
+the vehicle's own local frame, whose origin is where the vehicle's estimator put it: the built-in autopilot
+puts it at the mission's origin, real PX4 where the vehicle was at its first GPS fix. The vehicle says where
+in HOME_POSITION (its home in geodetic and in local coordinates, so origin = home - (x, y, z)) and in
+GPS_GLOBAL_ORIGIN; `TelemetryFusion` keeps that origin's offset in the mission frame (`local_offset_ned_m`),
+adds it to every LOCAL_POSITION_NED and `to_vehicle_local` takes it off position setpoints.
+
 Clock: vehicle time in seconds (time_usec / time_boot_ms). The filter is deterministic: the same inputs
 give bit-identical outputs. docs/bridge-ekf.md documents states, noise, gates and health rules.
 """
@@ -43,7 +51,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from bridge.config import DEFAULT_EKF_CONFIG, EkfConfig
 from bridge.vehicle_clock import message_vehicle_time_s
-from sim.world.frames import GeodeticPoint, geodetic_to_ned
+from sim.world.frames import GeodeticPoint, geodetic_to_ned, ned_to_geodetic
 
 STANDARD_GRAVITY_MPS2 = 9.80665
 _GRAVITY_NED = np.array([0.0, 0.0, STANDARD_GRAVITY_MPS2])
@@ -443,6 +451,23 @@ _GPS_FIX_3D = 3
 SENSOR_LOCAL_POSITION = "local_position"
 SENSOR_GPS = "gps"
 SENSOR_GLOBAL_POSITION = "global_position"
+ORIGIN_RESET_M = 0.05
+"""A vehicle origin this far (any axis) from the one assumed before it was told drops the estimate made on it."""
+
+
+def vehicle_local_origin(msg: mavlink2.MAVLink_message) -> GeodeticPoint | None:
+    """The geodetic origin of the vehicle's local frame that a message tells: GPS_GLOBAL_ORIGIN directly, or
+    HOME_POSITION (the home in geodetic and in local coordinates: origin = home - (x, y, z)); else None."""
+    msg_id = msg.get_msgId()
+    if msg_id == M.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN:
+        return GeodeticPoint(msg.latitude * 1e-7, msg.longitude * 1e-7, msg.altitude * 1e-3)
+    if msg_id != M.MAVLINK_MSG_ID_HOME_POSITION:
+        return None
+    local = (float(msg.x), float(msg.y), float(msg.z))
+    if not all(math.isfinite(c) for c in local):
+        return None
+    home = GeodeticPoint(msg.latitude * 1e-7, msg.longitude * 1e-7, msg.altitude * 1e-3)
+    return ned_to_geodetic(tuple(-c for c in local), home)
 
 
 class TelemetryFusion:
@@ -450,14 +475,28 @@ class TelemetryFusion:
 
     HIGHRES_IMU predicts (with the newest ATTITUDE_QUATERNION, or ATTITUDE when no quaternion came);
     LOCAL_POSITION_NED, GPS_RAW_INT (3D fix) and, if enabled in `EkfConfig.sources`, GLOBAL_POSITION_INT
-    update. Geodetic positions need the home: HOME_POSITION, or the `home` given here (the mission's).
+    update. `home` is the geodetic origin of the filter's frame (the mission's home; the module docstring):
+    GPS positions are mapped around it, and LOCAL_POSITION_NED is moved into it by the offset of the
+    vehicle's local origin, which HOME_POSITION and GPS_GLOBAL_ORIGIN tell. Until the vehicle has told it,
+    its local origin is taken to be `home`; when it then turns out to lie elsewhere, an estimate made before
+    is dropped (`reset` of the EKF, only ever before arming: the bridge arms once HOME_POSITION came).
+    Without `home`, the vehicle's local origin, once told, is the frame's origin (offset zero).
     Call `handle(msg)` for every message of the autopilot and `reset()` after a vehicle restart.
     """
 
     def __init__(self, ekf: PositionVelocityEkf | None = None, *, home: GeodeticPoint | None = None) -> None:
         self.ekf = ekf if ekf is not None else PositionVelocityEkf()
         self.home = home
+        """The geodetic origin of the filter's (the mission's) frame; None until known."""
         self._initial_home = home
+        self.vehicle_home: GeodeticPoint | None = None
+        """The vehicle's home from its HOME_POSITION (where real PX4 armed; the built-in autopilot's mission home)."""
+        self.vehicle_origin: GeodeticPoint | None = None
+        """The geodetic origin of the vehicle's local frame (LOCAL_POSITION_NED 0, 0, 0), once the vehicle told it."""
+        self.local_offset_ned_m = np.zeros(3)
+        """Where the vehicle's local origin is in the filter's frame (NED, m): added to LOCAL_POSITION_NED."""
+        self.origin_resets = 0
+        """Times an estimate was dropped because the vehicle's local origin turned out elsewhere than assumed."""
         self.quaternion_wxyz: NDArray[np.float64] | None = None
         self._has_quaternion_message = False
         self.skipped = {"imu_without_attitude": 0, "gps_without_home": 0, "gps_no_3d_fix": 0}
@@ -465,12 +504,36 @@ class TelemetryFusion:
         """Vehicle time of the newest GPS_RAW_INT position the gate accepted (-inf: none yet)."""
 
     def reset(self) -> None:
-        """Reset the EKF and the attitude; the home is re-learnt from HOME_POSITION (or the given one)."""
+        """Reset the EKF and the attitude; the vehicle's home and local origin are learnt again."""
         self.ekf.reset()
         self.quaternion_wxyz = None
         self._has_quaternion_message = False
         self.home = self._initial_home
+        self.vehicle_home = None
+        self.vehicle_origin = None
+        self.local_offset_ned_m = np.zeros(3)
         self.last_gps_accepted_s = -math.inf
+
+    @property
+    def origin_known(self) -> bool:
+        """Whether the vehicle has told where its local frame's origin is (HOME_POSITION or GPS_GLOBAL_ORIGIN)."""
+        return self.vehicle_origin is not None
+
+    def to_vehicle_local(self, position_ned_m: ArrayLike) -> NDArray[np.float64]:
+        """A position of the filter's (the mission's) NED frame in the vehicle's local frame, for a setpoint."""
+        return np.asarray(position_ned_m, dtype=np.float64) - self.local_offset_ned_m
+
+    def _set_vehicle_origin(self, origin: GeodeticPoint) -> None:
+        """The vehicle's local origin is `origin`: set the offset (and drop an estimate made on a wrong guess)."""
+        if self.home is None:
+            self.home = origin
+        offset = geodetic_to_ned(origin, self.home)
+        if self.vehicle_origin is None and self.ekf.initialized \
+                and float(np.max(np.abs(offset - self.local_offset_ned_m))) > ORIGIN_RESET_M:
+            self.ekf.reset()  # it fused local positions as if the origin were the reference
+            self.origin_resets += 1
+        self.vehicle_origin = origin
+        self.local_offset_ned_m = offset
 
     def dead_reckoning_s(self, time_s: float) -> float:
         """Vehicle seconds the vehicle has been dead-reckoning at `time_s` (0 while GPS-aided, see the module).
@@ -502,8 +565,12 @@ class TelemetryFusion:
         elif msg_id == M.MAVLINK_MSG_ID_ATTITUDE:
             if not self._has_quaternion_message:
                 self.quaternion_wxyz = euler_to_quaternion(msg.roll, msg.pitch, msg.yaw)
-        elif msg_id == M.MAVLINK_MSG_ID_HOME_POSITION:
-            self.home = GeodeticPoint(msg.latitude * 1e-7, msg.longitude * 1e-7, msg.altitude * 1e-3)
+        elif msg_id in (M.MAVLINK_MSG_ID_HOME_POSITION, M.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN):
+            if msg_id == M.MAVLINK_MSG_ID_HOME_POSITION:
+                self.vehicle_home = GeodeticPoint(msg.latitude * 1e-7, msg.longitude * 1e-7, msg.altitude * 1e-3)
+            origin = vehicle_local_origin(msg)
+            if origin is not None:
+                self._set_vehicle_origin(origin)
         elif msg_id == M.MAVLINK_MSG_ID_HIGHRES_IMU:
             if self.quaternion_wxyz is None:
                 self.skipped["imu_without_attitude"] += 1
@@ -517,7 +584,8 @@ class TelemetryFusion:
                 return
             sigma_p, sigma_v = self.local_sigmas(t)
             dead_reckoning = self.dead_reckoning_s(t) > 0.0
-            self.ekf.update_position(SENSOR_LOCAL_POSITION, t, (msg.x, msg.y, msg.z), np.full(3, sigma_p),
+            position = self.local_offset_ned_m + np.array([msg.x, msg.y, msg.z], dtype=np.float64)
+            self.ekf.update_position(SENSOR_LOCAL_POSITION, t, position, np.full(3, sigma_p),
                                      floor_variance=dead_reckoning)
             self.ekf.update_velocity(SENSOR_LOCAL_POSITION, t, (msg.vx, msg.vy, msg.vz), np.full(3, sigma_v),
                                      floor_variance=dead_reckoning)

@@ -9,7 +9,10 @@ process-wide dialect or protocol-version state is involved. It
 * discovers the autopilot (first HEARTBEAT whose autopilot is not INVALID) and records its ids;
 * asks for the message rates the bridge needs with SET_MESSAGE_INTERVAL, again after a vehicle restart;
 * runs TIMESYNC as PX4 does (offset between the vehicle's boot clock and the local monotonic clock) and
-  answers the vehicle's TIMESYNC requests;
+  answers the vehicle's TIMESYNC requests, holding an answer back (at most `TIMESYNC_HOLD_MAX_S`) while a
+  command it sent waits for its COMMAND_ACK: a lockstep SITL reads the answer as "the bridge has seen
+  this time", so the commands (the rate requests after discovery go out one after another, each on the
+  previous one's ACK) all take effect while it holds, at simulated times that do not depend on the wall clock;
 * watches link health (time since the last vehicle HEARTBEAT; lost after 3 s as MAVSDK);
 * detects a vehicle restart (its boot-time stamps jump back), resets the time sync, re-requests the rates
   and reports it as a `LinkEvent`;
@@ -72,6 +75,9 @@ MAVMessage = mavlink2.MAVLink_message
 TlogHook = Callable[[int, bytes], None]
 """Called with (Unix time in microseconds, one raw MAVLink frame) for every packet sent and received."""
 _NAN7 = (math.nan,) * 7
+TIMESYNC_HOLD_MAX_S = 0.1
+"""Local seconds the answer to a vehicle's TIMESYNC request is held back at most while a command awaits its ACK
+(well under the lockstep SITL's default 0.5 s timeout; a vehicle acknowledges in milliseconds)."""
 # ---------------------------------------------------------------------------------------------------
 # The link
 # ---------------------------------------------------------------------------------------------------
@@ -120,6 +126,7 @@ class MavlinkLink:
         self._backlog: deque[MAVMessage] = deque()
         self._events: list[LinkEvent] = []
         self._timesync_sent: deque[int] = deque(maxlen=16)  # ts1 (local ns) of our recent requests
+        self._held_timesync: tuple[int, float] | None = None  # (ts1, local time) of a request not answered yet
         self._last_heartbeat_sent_s = -math.inf
         self._last_timesync_sent_s = -math.inf
         self._last_vehicle_heartbeat_s: float | None = None
@@ -367,13 +374,27 @@ class MavlinkLink:
                 self.timesync.add_round_trip(ts1 * 1e-9, tc1 * 1e-9, now_s)
         elif tc1 == 0:
             # The vehicle asks for our clock (PX4 estimates its offset to us this way; the SITL's
-            # lockstep reads it as "the bridge has seen this time").
-            self.send(self._mav.timesync_encode(round(now_s * 1e9), ts1))
+            # lockstep reads it as "the bridge has seen this time": held while a command awaits its ACK).
+            self._held_timesync = (ts1, now_s)
+            self._answer_timesync(now_s)
+
+    def _awaiting_ack(self) -> bool:
+        """Whether a command sent has had no COMMAND_ACK yet (IN_PROGRESS counts as one)."""
+        return any(c.attempts > 0 and c.progress is None for c in self._commands)
+
+    def _answer_timesync(self, now_s: float) -> None:
+        """Answer the newest held TIMESYNC request once no command awaits its ACK (or it was held long enough)."""
+        held = self._held_timesync
+        if held is None or (self._awaiting_ack() and now_s - held[1] < TIMESYNC_HOLD_MAX_S):
+            return
+        self._held_timesync = None
+        self.send(self._mav.timesync_encode(round(now_s * 1e9), held[0]))
 
     def _on_restart(self, now_s: float, detail: str) -> None:
         self.counters.restarts += 1
         self.timesync.reset()
         self._timesync_sent.clear()
+        self._held_timesync = None
         self.status.latest_vehicle_time_s = None
         self.status.home = None
         self._emit(LinkEventKind.VEHICLE_RESTARTED, now_s, detail)
@@ -402,6 +423,7 @@ class MavlinkLink:
             # Sign with the clock's time, save the timestamp when due, report late rejections (all cheap).
             self.signing.refresh()
             self._rejection_log.update(self.signing.counters, time.monotonic())  # type: ignore[union-attr]
+        self._answer_timesync(now_s)
         if now_s - self._last_heartbeat_sent_s >= cfg.heartbeat_period_s:
             self._last_heartbeat_sent_s = now_s
             self._send_heartbeat()
@@ -544,6 +566,7 @@ class MavlinkLink:
                     cmd.result = int(msg.result)
                     self._finish(cmd)
                     self._service_commands(now_s)  # the next command of this id goes out at once
+                self._answer_timesync(now_s)
                 return
 
     def set_mode_px4(self, main_mode: int, sub_mode: int = 0, *, wait_ack: bool = True) -> PendingCommand:

@@ -10,7 +10,8 @@
   `DepthStack`, `velocity_observation`, `target_observation`) and the env's `ObservationSpec` rules,
   so the actor sees in flight what it saw in training;
 * it times the inference and turns the action into the velocity setpoint with `policy.action`'s
-  `action_to_setpoint`, the env's mapping.
+  `SetpointShaper` and `route_setpoint` under the bundle's action config, the env's pipeline, and keeps the
+  pipeline's state to what was actually sent (`sent`).
 
 Neither torch nor jsbsim is imported here (tests/test_bridge_noimport.py).
 """
@@ -25,7 +26,7 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from policy.action import ActionConfig, VelocitySetpoint, action_to_setpoint
+from policy.action import SetpointShaper, VelocitySetpoint, route_setpoint
 from policy.bundle import ActorBundle, BundleError
 from policy.contract import camera_config, observation_spec
 from policy.observation import (
@@ -34,6 +35,7 @@ from policy.observation import (
     VELOCITY_KEY,
     DepthStack,
     encode_depth,
+    route_velocity,
     target_observation,
     velocity_observation,
 )
@@ -68,7 +70,8 @@ class PolicyRuntime:
     """The actor for one mission and camera; see the module docstring.
 
     Per policy step: `observe(depth_m, position, velocity)` (the first call after `reset()` fills the
-    stack with its frame, as the env's reset does), `act(obs)`, `setpoint(action, position)`.
+    stack with its frame, as the env's reset does), `act(obs)`, `setpoint(action, position)`, and
+    `sent(velocity)` with what went to the vehicle.
     """
 
     def __init__(self, bundle: ActorBundle, mission: Mission, camera: CameraConfig) -> None:
@@ -81,11 +84,12 @@ class PolicyRuntime:
         self.mission = mission
         self.camera = camera
         self.route = RouteFrame.from_route(mission.route)
-        k, height, width = bundle.depth_shape
+        _, height, width = bundle.depth_shape
         c = mission.container
         self.deployment = bundle.deployment
-        self.spec = observation_spec(self.deployment, k, math.hypot(c.length_m, c.width_m, c.height_m))
-        self.action_config = ActionConfig(speed_limit_mps=self.deployment.speed_limit_mps)
+        self.spec = observation_spec(self.deployment, math.hypot(c.length_m, c.width_m, c.height_m))
+        self.action_config = self.deployment.action
+        self.shaper = SetpointShaper(self.action_config, 1.0 / self.deployment.policy_rate_hz)
         self._stack = DepthStack(self.spec)
         self._started = False
         # One inference now, before anything is armed: onnxruntime builds its kernels on the first run, which
@@ -105,8 +109,10 @@ class PolicyRuntime:
         return bool(self.bundle.manifest.get("training", {}).get("untrained", False))
 
     def reset(self) -> None:
-        """Forget the depth history: the next `observe` starts a new stack."""
+        """Forget the depth history and the action pipeline's state: the next `observe` starts a new stack, from
+        hover (as the env's reset)."""
         self._started = False
+        self.shaper.reset()
 
     def observe(self, depth_m: ArrayLike, position_ned_m: ArrayLike, velocity_ned_mps: ArrayLike) \
             -> dict[str, NDArray[np.generic]]:
@@ -118,7 +124,7 @@ class PolicyRuntime:
             self._stack.reset(frame)
             self._started = True
         return {DEPTH_KEY: self._stack.array(),
-                VELOCITY_KEY: velocity_observation(velocity_ned_mps, self.route, self.spec),
+                VELOCITY_KEY: velocity_observation(velocity_ned_mps, self.route, self.spec, self.shaper.previous_mps),
                 TARGET_KEY: target_observation(position_ned_m, self.route, self.spec)}
 
     def act(self, observation: dict[str, NDArray[np.generic]]) -> ActorOutput:
@@ -131,8 +137,19 @@ class PolicyRuntime:
         return ActorOutput(action, time.perf_counter() - t0)
 
     def setpoint(self, action: ArrayLike, position_ned_m: ArrayLike) -> VelocitySetpoint:
-        """The env's velocity setpoint for an action at the estimated position (altitude hold, yaw along route)."""
-        return action_to_setpoint(action, position_ned_m, self.route, self.action_config)
+        """The env's velocity setpoint for an action at the estimated position: the contract's action pipeline
+        (which keeps it as its state), altitude hold, yaw along the route. ValueError on a bad action."""
+        return route_setpoint(self.shaper.shape(action), position_ned_m, self.route, self.action_config)
+
+    def hold_setpoint(self, position_ned_m: ArrayLike) -> VelocitySetpoint:
+        """Zero horizontal velocity with the altitude hold and yaw of an actor's setpoint; the pipeline's state
+        is left alone (`sent` records what was sent)."""
+        return route_setpoint(np.zeros(2), position_ned_m, self.route, self.action_config)
+
+    def sent(self, velocity_ned_mps: ArrayLike) -> None:
+        """The velocity setpoint actually sent this step (after guards and limiter): the action pipeline's next
+        previous setpoint, so that the actor always sees, and starts from, the vehicle's last command."""
+        self.shaper.sent(route_velocity(velocity_ned_mps, self.route))
 
     @property
     def route_yaw_ned_rad(self) -> float:

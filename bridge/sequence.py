@@ -112,6 +112,9 @@ SITL this also keeps the simulation within about one lockstep period of the brid
 _TAKEOFF_MODE_NAME = px4_mode_name(px4_custom_mode(PX4_MAIN_AUTO, PX4_SUB_AUTO_TAKEOFF))
 _REFUSAL_TEXT_WAIT_S = 0.5
 """Local seconds to wait for the STATUSTEXT that says why a command was refused."""
+_OFFBOARD_AFTER_SETPOINT_S = 0.1
+"""Local seconds at most between the first go-to-start setpoint and the OFFBOARD command (which waits for a newer
+vehicle message, see `go_to_start`)."""
 _MAX_CATCH_UP_READS = 1000
 """Reads at most before a stale state is judged anyway (a vehicle flooding messages the EKF rejects)."""
 PROGRESS_PERIOD_S = 2.0
@@ -255,6 +258,8 @@ class MissionFlight:
                 out.extend(health.reasons)
             if self._link.status.home is None:
                 out.append("no HOME_POSITION yet")
+            elif not self.fusion.origin_known:
+                out.append("the vehicle's local frame origin is not known yet (HOME_POSITION x/y/z, GPS_GLOBAL_ORIGIN)")
             if self.monitor.sensor_healthy(_SENSOR_GPS) is not True:
                 out.append("SYS_STATUS: GPS not healthy")
             if self.monitor.sensor_healthy(_SENSOR_PREARM) is not True:
@@ -292,7 +297,11 @@ class MissionFlight:
         """Take off to the route start's altitude and wait until the vehicle holds there."""
         altitude_m = float(self.runtime.route.start_m[2])
         modes_before = len(self.monitor.mode_changes)
-        cmd = self._command(self._link.takeoff(altitude_m, wait_ack=False), "take-off")
+        # NAV_TAKEOFF's altitude is above the vehicle's home, which real PX4 sets where it armed: the mission
+        # frame's heights are above the mission's origin.
+        home, reference = self._link.status.home, self.fusion.home
+        above_home_m = altitude_m if home is None or reference is None else altitude_m + reference.alt_m - home.alt_m
+        cmd = self._command(self._link.takeoff(above_home_m, wait_ack=False), "take-off")
         if not cmd.accepted:
             raise _PhaseEnd("stopped", f"take-off refused ({cmd.result_name})")
 
@@ -322,10 +331,17 @@ class MissionFlight:
             t = self._vehicle_time()
             if t is not None and t - last_sent[0] >= period:
                 last_sent[0] = t
-                n, e, d = self._start_ned
+                n, e, d = self.fusion.to_vehicle_local(self._start_ned)  # the vehicle's local frame
                 self._link.send_position_setpoint_ned(n, e, d, yaw_rad=self._yaw_ned_rad)
 
         stream()
+        # That setpoint is stamped with the vehicle time, so it may release a lockstep SITL's boundary; a command
+        # sent right after it would race the SITL stepping on (it took effect at that boundary or the next, by
+        # the wall clock). So the command goes out once a newer vehicle message came: in the next lockstep
+        # period, which then holds until it is handled.
+        sent_at, deadline = self._vehicle_time(), self._clock() + _OFFBOARD_AFTER_SETPOINT_S
+        while sent_at is not None and (self._vehicle_time() or 0.0) <= sent_at and self._clock() < deadline:
+            self._pump(self.flight.loop_wake_s)
         self._command(self._link.start_offboard(wait_ack=False), "OFFBOARD", stream=stream)
         self._wait(lambda: self.monitor.in_offboard, 5.0, "OFFBOARD", stream=stream)
         self.monitor.expect_offboard(True)

@@ -16,7 +16,8 @@ A step at vehicle time t, right after the EKF took the message whose stamp reach
    within it);
 5. the setpoint: zero after a trip, a rejected action or arrival (the limiter restarts from zero);
    inside the goal ball short of the acceptance radius, straight at the goal (capture); else the actor's
-   velocity (`policy.action.action_to_setpoint`); both through the `VelocityLimiter`.
+   velocity (the bundle's action pipeline, `PolicyRuntime.setpoint`); both through the `VelocityLimiter`,
+   and what leaves it is the pipeline's previous setpoint of the next step (`PolicyRuntime.sent`).
 
 What the caller does with the result -- send it, command HOLD, log it -- is the caller's: the flight
 sends first and logs after (`step_record`), so logging never adds to the setpoint's latency.
@@ -276,10 +277,11 @@ class PolicyStep:
                 commanded = self.runtime.setpoint(out.action, pos).velocity_ned_mps
                 kind = SETPOINT_ACTOR
             else:  # altitude hold and yaw as the actor's setpoint has them, the horizontal straight at the goal
-                commanded = self.runtime.setpoint(np.zeros(2), pos).velocity_ned_mps.copy()
+                commanded = self.runtime.hold_setpoint(pos).velocity_ned_mps.copy()
                 commanded[:2] = mission_to_ned(capture_mps)[:2]
                 kind = SETPOINT_CAPTURE
             velocity, clamped = self.limiter.limit(commanded, self.period_s)
+        self.runtime.sent(velocity)
         return StepResult(t_s, now_local_s, state, health, quaternion, obs, out, rejected, trip, arrival, kind,
                           velocity, clamped, self.yaw_ned_rad)
 

@@ -146,6 +146,7 @@ def tiny_bundle_bytes() -> bytes | None:
         from onnx import TensorProto, helper
     except ImportError:
         return None
+    from policy.action import ActionConfig
     from policy.bundle import build_manifest, write_bundle
     from policy.contract import CameraSpec, DeploymentSpec
 
@@ -163,8 +164,9 @@ def tiny_bundle_bytes() -> bytes | None:
     model.ir_version = 8
     onnx_bytes = model.SerializeToString()
     deployment = DeploymentSpec(camera=camera, depth_mode="shallow", shallow_truncate_m=3.0, depth_full_scale_m=3.0,
-                                target_encoding="unit_vector", speed_limit_mps=2.0, policy_rate_hz=10.0)
-    manifest = build_manifest(deployment, stack_k=2, velocity_dim=2, target_dim=2, velocity_scale_mps=2.0,
+                                target_encoding="unit_vector", policy_rate_hz=10.0,
+                                action=ActionConfig(speed_limit_mps=2.0), stack_size=2)
+    manifest = build_manifest(deployment, velocity_scale_mps=2.0,
                               target_scale=1.0, onnx_bytes=onnx_bytes, onnx_opset=17, versions={"snakefly": "fuzz"},
                               training={"note": "fuzz example"})
     with tempfile.TemporaryDirectory() as tmp:

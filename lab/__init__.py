@@ -14,6 +14,9 @@ in `sim`, `policy` or `bridge` imports it, so the companion computer's install n
   --pipeline full`.
 * `lab.evaluate_full`: seeded trials through SITL + MAVLink + bridge, spread over worker processes;
   `lab.full_trial` is one such trial, as a worker process flies it.
+* `lab.cluster`: where trials and training runs execute: worker processes here, or tasks on a Ray cluster
+  (`--cluster`); `lab.evaluate_env` sends `snakefly evaluate --pipeline env` there.
+* `lab.sweep`: `snakefly sweep`, one training run per seed in parallel, chosen on validation scenes.
 * `lab.sitl_fork`: SITL processes forked from a warm server (each trial's SITL without the start-up cost).
 * `lab.replay`, `lab.replay_inputs`, `lab.report`: re-running a flight's EKF, depth and actor on its log (and
   reading what the log holds); the report folder.

@@ -18,11 +18,13 @@ uses seed `seed + i` (`sim.world.trials.trial_seed`):
 Metrics are `sim.world.metrics.compute_metrics` on the SITL's ground truth over the route-following segment
 (as `snakefly fly` measures), and the setpoint metrics on the setpoints the bridge sent over it (its policy
 log); arrival on the truth is `sim.world.trials`' rule, as in the env. One trial in
-a worker is `lab.full_trial`; this module is the parent's side: the trials' specs, the pool of worker
-processes, the aggregation and the outputs. A trial that fails (an exception, the vehicle never ready) or hangs
-(its wall-clock limit passes: a timer in the worker, and a harder one in the parent that kills the
-worker and its SITL) is a row with outcome `failed` / `hung`, its seed and its log directory, and
-counts in every rate's denominator as a trial that did not succeed.
+a worker is `lab.full_trial`; this module is the parent's side: the trials' specs, the aggregation and the
+outputs. The trials run on `lab.cluster`'s executors: worker processes on this machine, or, with `--cluster
+ADDRESS` (or RAY_ADDRESS), a Ray cluster, with the same rows (docs/cluster.md). A trial that fails (an exception,
+the vehicle never ready, its worker dying twice) or hangs (its wall-clock limit passes: a timer in the worker, and
+a harder one in the parent that kills the worker and its SITL) is a row with outcome `failed` / `hung`, its seed
+and its log directory, and counts in every rate's denominator as a trial that did not succeed. Ctrl-C keeps the
+finished trials: trials.csv holds their rows (and nothing else is written).
 
 Outputs in `out_dir`: `trials.csv` (one row per trial), `results.md` (a table per mission and one row
 per trial), `results.json` (per mission, the keys of `snakefly evaluate --json`), and `trials/<mission>_
@@ -36,21 +38,16 @@ import contextlib
 import csv
 import json
 import math
-import os
-import signal
 import sys
 import time
-from collections import deque
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass
-from multiprocessing import get_context
-from multiprocessing.connection import Connection, wait
 from pathlib import Path
 from typing import Any
 
-from lab.full_trial import METRIC_FIELDS, TrialSpec, empty_row, run_trial, worker_main
+from lab.cluster import Executor, Interrupted, add_cluster_argument, executor_for
+from lab.full_trial import METRIC_FIELDS, FullTrialJob, TrialSpec, run_trial
 from sim.errors import UserInputError, run_command_line
-from sim.machine import usable_cores
 from sim.validation import require_fields_positive
 from sim.world.metrics import FlightMetrics, summarize
 from sim.world.mission import load_mission, resolve_mission_path
@@ -95,6 +92,11 @@ class FullEvalConfig:
     the flight's limits (0.35 s, 0.1 s) such stalls ended trials as 'stopped'. Every other guard is the
     flight's. The trial's policy log records the safety configuration it flew with."""
 
+    autopilot: str = "builtin"
+    """`--autopilot`: the trials' autopilot, "builtin" or "px4" (real PX4 SITL in real time, docs/px4.md)."""
+    px4_dir: str | None = None
+    """`--px4 DIR`: with px4, the PX4 SITL build (None: $SNAKEFLY_PX4_DIR)."""
+
     def __post_init__(self) -> None:
         require_fields_positive(self, ("trial_timeout_s", "kill_grace_s", "sitl_startup_timeout_s",
                                        "lockstep_timeout_s", "local_clock_limit_s"), unit="seconds")
@@ -115,106 +117,14 @@ def trial_specs(missions: Mapping[str, str], trials: int | None, seed: int, bund
             specs.append(TrialSpec(label, path, i, s, trial_start(mission, s), str(Path(bundle_path).resolve()),
                                    str(log_dir.resolve()), config.trial_timeout_s, time_limit_s,
                                    config.sitl_startup_timeout_s, config.fork_sitl, config.lockstep_timeout_s,
-                                   config.local_clock_limit_s))
+                                   config.local_clock_limit_s, autopilot=config.autopilot, px4_dir=config.px4_dir))
     return specs
 
 
 
 # ---------------------------------------------------------------------------------------------------
-# The parent: workers, progress, outputs
+# The parent: outputs
 # ---------------------------------------------------------------------------------------------------
-
-
-@dataclass
-class _Worker:
-    process: Any
-    conn: Connection
-    spec: TrialSpec | None = None
-    started_s: float = 0.0
-
-
-class _Pool:
-    """Worker processes (spawned), each running one trial at a time; a hung or dead one is replaced."""
-
-    def __init__(self, count: int, kill_grace_s: float) -> None:
-        self._ctx = get_context("spawn")
-        self.kill_grace_s = kill_grace_s
-        self.workers = [self._start() for _ in range(count)]
-
-    def _start(self) -> _Worker:
-        parent, child = self._ctx.Pipe()
-        process = self._ctx.Process(target=worker_main, args=(child,), daemon=True)
-        process.start()
-        child.close()
-        return _Worker(process, parent)
-
-    def _kill(self, worker: _Worker) -> None:
-        with contextlib.suppress(ProcessLookupError, PermissionError):
-            os.killpg(worker.process.pid, signal.SIGKILL)
-        worker.process.join(5.0)
-        worker.conn.close()
-
-    def run(self, specs: Sequence[TrialSpec], on_row: Callable[[dict[str, Any]], None]) -> list[dict[str, Any]]:
-        """Every trial's row, in the order of `specs`."""
-        pending = deque(specs)
-        rows: dict[tuple[str, int], dict[str, Any]] = {}
-        try:
-            while pending or any(w.spec is not None for w in self.workers):
-                for w in self.workers:
-                    if w.spec is None and pending:
-                        w.spec, w.started_s = pending.popleft(), time.monotonic()
-                        w.conn.send(w.spec)
-                busy = [w for w in self.workers if w.spec is not None]
-                ready = wait([w.conn for w in busy] + [w.process.sentinel for w in busy], timeout=0.5)
-                for i, w in enumerate(self.workers):
-                    if w.spec is None:
-                        continue
-                    row = self._collect(w, ready)
-                    if row is not None:
-                        rows[(row["mission"], row["trial"])] = row
-                        on_row(row)
-                        if w.spec is None and not w.process.is_alive():
-                            self.workers[i] = self._start()
-        finally:
-            self.close()
-        return [rows[(s.mission, s.index)] for s in specs]
-
-    def _collect(self, w: _Worker, ready: list[Any]) -> dict[str, Any] | None:
-        spec = w.spec
-        assert spec is not None
-        if w.conn in ready:
-            try:
-                kind, payload = w.conn.recv()
-            except (EOFError, OSError):
-                kind, payload = "died", None
-            if kind == "done":
-                w.spec = None
-                return payload
-            if kind == "started":
-                return None
-        elapsed = time.monotonic() - w.started_s
-        died = not w.process.is_alive()
-        if died or elapsed > spec.timeout_s + self.kill_grace_s:
-            code = w.process.exitcode
-            self._kill(w)
-            w.spec = None
-            outcome, reason = ("failed", f"the worker process died (exit code {code})") if died else \
-                ("hung", f"no result within {spec.timeout_s:g} s + {self.kill_grace_s:g} s: worker and SITL killed")
-            row = empty_row(spec, outcome, reason, elapsed)
-            return row
-        return None
-
-    def close(self) -> None:
-        """Stop every worker (politely, then by killing its process group)."""
-        for w in self.workers:
-            if w.process is None:
-                continue
-            if w.spec is None and w.process.is_alive():
-                with contextlib.suppress(OSError, BrokenPipeError):
-                    w.conn.send(None)
-                w.process.join(2.0)
-            if w.process.is_alive():
-                self._kill(w)
 
 
 def row_metrics(row: Mapping[str, Any]) -> FlightMetrics:
@@ -270,6 +180,11 @@ class FullEvaluation:
     out_dir: Path
     wall_s: float
     workers: int
+    """How many trials ran at once."""
+    where: str = ""
+    """Where they ran (`lab.cluster.Executor.description`)."""
+    retried: tuple[str, ...] = ()
+    """Trials run once more because their worker died."""
 
     @property
     def csv_path(self) -> Path:
@@ -292,8 +207,10 @@ def _fmt(value: Any, digits: int = 3) -> str:
 
 def markdown_tables(evaluation: FullEvaluation, title: str) -> str:
     """The per-mission table and the per-trial table, as Markdown."""
-    lines = [f"# {title}", "", f"{len(evaluation.rows)} trials, {evaluation.workers} workers, "
-             f"{evaluation.wall_s:.1f} s wall. Hung and failed trials count as unsuccessful.", "",
+    where = f" ({evaluation.where})" if evaluation.where else ""
+    retried = f" Run again after their worker died: {', '.join(evaluation.retried)}." if evaluation.retried else ""
+    lines = [f"# {title}", "", f"{len(evaluation.rows)} trials, {evaluation.workers} workers{where}, "
+             f"{evaluation.wall_s:.1f} s wall. Hung and failed trials count as unsuccessful.{retried}", "",
              "| mission | trials | success (95 % CI) | collisions | hung | failed | avg accel (m/s²) | "
              "avg curvature (1/m) | CAC (%) | path length (m) | setpoint change (m/s) | p95 (m/s) | "
              "lateral > 1 Hz |", "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
@@ -321,19 +238,21 @@ def markdown_tables(evaluation: FullEvaluation, title: str) -> str:
 def evaluate_full(policy: str | Path, missions: Sequence[str], trials: int | None = None, seed: int = 0,
                   workers: int | None = None, out_dir: str | Path | None = None,
                   config: FullEvalConfig = FullEvalConfig(), time_limit_s: float | None = None,
-                  progress: bool = True) -> FullEvaluation:
+                  progress: bool = True, cluster: str | None = None, executor: Executor | None = None) \
+        -> FullEvaluation:
     """Run the seeded trials of `policy` (a bundle file) on `missions` through SITL + MAVLink + bridge.
 
-    workers: worker processes (default: the usable cores). out_dir: default runs/evaluate/<policy>_<time>.
-    time_limit_s: overrides every mission's trials.time_limit_s (route timeout and success limit).
-    Writes trials.csv, results.md and results.json into out_dir (module docstring).
+    workers: worker processes (default: the usable cores; on a cluster, the most trials in flight, default its
+    CPUs). cluster: a Ray cluster's address (default RAY_ADDRESS; None and unset: this machine); or give the
+    `executor` itself. out_dir: default runs/evaluate/<policy>_<time>. time_limit_s: overrides every mission's
+    trials.time_limit_s (route timeout and success limit). Writes trials.csv, results.md and results.json into
+    out_dir (module docstring).
     """
     from policy.bundle import ActorBundle
 
     if trials is not None and (isinstance(trials, bool) or not isinstance(trials, int) or trials < 1):
         raise UserInputError(f"--trials {trials!r}: give a whole number of trials >= 1")
-    workers = usable_cores() if workers is None else workers
-    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
+    if workers is not None and (isinstance(workers, bool) or not isinstance(workers, int) or workers < 1):
         raise UserInputError(f"--workers {workers!r}: give a whole number of worker processes >= 1")
     if time_limit_s is not None and not (time_limit_s > 0 and math.isfinite(time_limit_s)):
         raise UserInputError(f"--time-limit-s {time_limit_s!r}: give a positive number of seconds")
@@ -342,30 +261,44 @@ def evaluate_full(policy: str | Path, missions: Sequence[str], trials: int | Non
     named = {name: name for name in missions}
     for name in named:
         load_mission(name)
+    if executor is None:  # a cluster is connected to (or refused) before anything is written
+        executor = executor_for(cluster, workers, kill_grace_s=config.kill_grace_s)
     out = Path(out_dir) if out_dir is not None else \
         DEFAULT_OUT_ROOT / f"{bundle_path.stem}_{time.strftime('%Y%m%d-%H%M%S')}"
     out.mkdir(parents=True, exist_ok=True)
     specs = trial_specs(named, trials, seed, bundle_path, out, config, time_limit_s)
-    t0 = time.monotonic()
-    pool = _Pool(min(workers, len(specs)), config.kill_grace_s)
+    t0, retried_before = time.monotonic(), len(executor.retried)
     with progress_bar(progress, len(specs)) as advance:
-        rows = pool.run(specs, advance)
+        try:
+            rows = executor.map(FullTrialJob(), specs, lambda i, row: advance(row))
+        except Interrupted as stop:  # Ctrl-C: the finished trials' rows are kept
+            done = [stop.results[i] for i in sorted(stop.results)]
+            _write_csv(out / CSV_NAME, done)
+            print(f"interrupted: {len(done)} of {len(specs)} trials finished; their rows are in {out / CSV_NAME}",
+                  file=sys.stderr, flush=True)
+            raise
     per_mission = {name: summarize_rows([r for r in rows if r["mission"] == name]) for name in named}
     evaluation = FullEvaluation(rows, per_mission, summarize_rows(rows), out, time.monotonic() - t0,
-                                min(workers, len(specs)))
-    with (out / CSV_NAME).open("w", newline="", encoding="utf-8") as f:
-        writer = csv.DictWriter(f, fieldnames=CSV_FIELDS)
-        writer.writeheader()
-        for r in rows:
-            writer.writerow({k: ("" if r.get(k) is None else r.get(k)) for k in CSV_FIELDS})
+                                min(executor.slots, len(specs)), executor.description,
+                                tuple(executor.retried[retried_before:]))
+    _write_csv(out / CSV_NAME, rows)
     (out / MARKDOWN_NAME).write_text(markdown_tables(evaluation, f"Full-pipeline evaluation of {bundle_path.name}"),
                                      encoding="utf-8")
     (out / JSON_NAME).write_text(json.dumps({"policy": str(policy), "bundle": str(bundle_path), "pipeline": "full",
                                              "seed": seed, **evaluation.pooled, "missions": per_mission,
                                              "wall_s": evaluation.wall_s, "workers": evaluation.workers,
+                                             "where": evaluation.where, "retried": list(evaluation.retried),
                                              "config": asdict(config), "time_limit_s": time_limit_s}, indent=2),
                                  encoding="utf-8")
     return evaluation
+
+
+def _write_csv(path: Path, rows: Sequence[Mapping[str, Any]]) -> None:
+    with path.open("w", newline="", encoding="utf-8") as f:
+        writer = csv.DictWriter(f, fieldnames=CSV_FIELDS)
+        writer.writeheader()
+        for r in rows:
+            writer.writerow({k: ("" if r.get(k) is None else r.get(k)) for k in CSV_FIELDS})
 
 
 @contextlib.contextmanager
@@ -394,10 +327,13 @@ def progress_bar(enabled: bool, total: int, label: str = "") -> Any:
 
 
 def add_full_pipeline_arguments(parser: argparse.ArgumentParser) -> None:
-    """--workers, --out, --trial-timeout-s, --time-limit-s (used by `--pipeline full` only)."""
+    """--workers, --out, --trial-timeout-s, --fresh-sitl, --time-limit-s (used by `--pipeline full` only) and
+    --cluster (both pipelines)."""
     parser.add_argument("--workers", type=int, default=None, metavar="N",
                         help="full pipeline: worker processes, each running one SITL + bridge trial at a time "
-                             "(default: the usable cores)")
+                             "(default: the usable cores; with --cluster, the most trials at once, default the "
+                             "cluster's CPUs)")
+    add_cluster_argument(parser)
     parser.add_argument("--out", default=None, metavar="DIR",
                         help="full pipeline: where trials.csv, results.md, results.json and the trial logs go "
                              "(default runs/evaluate/<policy>_<time>)")
@@ -410,6 +346,10 @@ def add_full_pipeline_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--time-limit-s", type=float, default=None, metavar="S",
                         help="full pipeline: simulated seconds of route following per trial (default: the mission's "
                              "trials.time_limit_s)")
+    parser.add_argument("--autopilot", choices=("builtin", "px4"), default="builtin",
+                        help="full pipeline: builtin (default) or px4: real PX4 SITL flies each trial, in real time "
+                             "(--px4 DIR or SNAKEFLY_PX4_DIR; docs/px4.md)")
+    parser.add_argument("--px4", default=None, metavar="DIR", help="full pipeline with --autopilot px4: the PX4 build")
 
 
 def run_command(args: argparse.Namespace) -> int:
@@ -423,32 +363,36 @@ def run_command(args: argparse.Namespace) -> int:
     view_trial = _view_trial(args)
     timeout = getattr(args, "trial_timeout_s", FullEvalConfig.trial_timeout_s)
     try:
-        config = FullEvalConfig(trial_timeout_s=timeout, fork_sitl=not getattr(args, "fresh_sitl", False))
+        config = FullEvalConfig(trial_timeout_s=timeout, fork_sitl=not getattr(args, "fresh_sitl", False),
+                                autopilot=getattr(args, "autopilot", "builtin"), px4_dir=getattr(args, "px4", None))
     except ValueError as exc:
         raise UserInputError(f"--trial-timeout-s {timeout!r}: {exc}") from None
     evaluation = evaluate_full(bundle, list(args.mission), args.trials, args.seed, getattr(args, "workers", None),
                                getattr(args, "out", None), config, getattr(args, "time_limit_s", None),
-                               progress=not args.json)
+                               progress=not args.json, cluster=getattr(args, "cluster", None))
     if args.json:
         print(json.dumps({"policy": args.policy, "bundle": str(bundle), "pipeline": "full", "seed": args.seed,
                           **evaluation.pooled, "missions": evaluation.per_mission, "csv": str(evaluation.csv_path),
                           "markdown": str(evaluation.markdown_path), "out_dir": str(evaluation.out_dir),
-                          "wall_s": evaluation.wall_s, "workers": evaluation.workers}))
+                          "wall_s": evaluation.wall_s, "workers": evaluation.workers, "where": evaluation.where}))
     else:
         print(evaluation.markdown_path.read_text(encoding="utf-8").split("\n## Trials")[0].rstrip())
         print(f"\ntrials: {evaluation.csv_path}\ntables: {evaluation.markdown_path}")
     if view_trial is not None:
         stream = sys.stderr if args.json else sys.stdout  # --json: stdout stays the one JSON line
-        _record_trial(evaluation, args.mission[0], view_trial, Path(args.record), stream)
+        _record_trial(evaluation, args.mission[0], view_trial, args, stream)
     return 0
 
 
 def _view_trial(args: argparse.Namespace) -> int | None:
-    """--view-trial N / --record FILE.rrd (policy/cli.py's options), checked before any trial flies: N or None.
+    """--view-trial N / --record FILE.rrd / --view (policy/cli.py's options), checked before any trial flies: N or
+    None.
 
-    Imports the recorder now, so that without the [view] extra Rerun's ModuleNotFoundError comes first.
+    Imports the recorder now, so that without the [view] extra Rerun's ModuleNotFoundError comes first, and checks
+    a --view-url (lab.viewer).
     """
-    if getattr(args, "view_trial", None) is None and getattr(args, "record", None) is None:
+    if getattr(args, "view_trial", None) is None and getattr(args, "record", None) is None \
+            and not getattr(args, "view", False) and getattr(args, "view_url", None) is None:
         return None
     from policy.cli import check_view_trial
 
@@ -456,18 +400,26 @@ def _view_trial(args: argparse.Namespace) -> int | None:
     count = args.trials if args.trials is not None else load_mission(first).trials.count
     view_trial = check_view_trial(args, count)
     import lab.recording  # noqa: F401  (rerun)
+    from lab.viewer import view_target
 
+    view_target(args)  # a --view-url that nothing answers: told now
     return view_trial
 
 
-def _record_trial(evaluation: FullEvaluation, mission: str, trial: int, out_path: Path, stream: Any) -> None:
-    """Record trial `trial` of `mission` from its log directory (lab.recording.record_flight) and say where."""
+def _record_trial(evaluation: FullEvaluation, mission: str, trial: int, args: argparse.Namespace,
+                  stream: Any) -> None:
+    """Record trial `trial` of `mission` from its log directory (lab.recording.record_flight) to --record and/or
+    stream it to --view, and say where (a web viewer served for --view stays up until Ctrl-C)."""
     from lab.recording import record_flight
+    from lab.viewer import view_target
 
+    view = view_target(args, stream)
     row = next(r for r in evaluation.rows if r["mission"] == mission and int(r["trial"]) == trial)
-    done = record_flight(Path(row["log_dir"]), out_path)
-    print(f"recording: {done.out_path} (trial {trial}, seed {row['seed']}, {row['outcome']}, {done.steps} steps, "
-          f"{done.truth_rows} truth rows); open it with snakefly view {done.out_path}", file=stream, flush=True)
+    done = record_flight(Path(row["log_dir"]), None if args.record is None else Path(args.record), view)
+    print(done.line(f"trial {trial}, seed {row['seed']}, {row['outcome']}, "), file=stream, flush=True)
+    if view is not None:
+        view.hold()
+        view.close()
 
 
 def main(argv: Sequence[str] | None = None) -> int:

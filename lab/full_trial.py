@@ -5,25 +5,27 @@ jittered start (`TrialSpec.start_m`, `sim.world.trials.trial_start`) and returns
 bridge's outcome and the metrics of the SITL's ground truth over the route-following segment
 (`lab.truth.truth_segment`, `sim.world.metrics.compute_metrics`), with the setpoint metrics of the setpoints
 the bridge sent over that segment (its policy log: `bridge.cli.flight_setpoints`). It never raises: a trial
-that fails or passes its wall-clock limit is a row with outcome `failed` / `hung`. `worker_main` is a worker process's
-loop; the parent's side (the pool of workers, the aggregation and the outputs) is `lab.evaluate_full`'s.
+that fails or passes its wall-clock limit is a row with outcome `failed` / `hung`. `FullTrialJob` is a trial as a
+task of `lab.cluster`'s executors (worker processes here, or a Ray cluster: its files are the bundle and the
+mission it reads and the log directory it writes); the parent's side (the aggregation and the outputs) is
+`lab.evaluate_full`'s.
 """
 
 from __future__ import annotations
 
 import json
 import math
-import os
 import signal
 import time
 import traceback
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from dataclasses import replace as dataclass_replace
 from functools import partial
-from multiprocessing.connection import Connection
 from pathlib import Path
 from typing import Any
 
+from lab.cluster import Job
 from sim.world.mission import load_mission
 
 SITL_STOP_TIMEOUT_S = 5.0
@@ -56,6 +58,12 @@ class TrialSpec:
     fork_sitl: bool = True
     lockstep_timeout_s: float = 5.0
     local_clock_limit_s: float = 2.0
+    autopilot: str = "builtin"
+    """"builtin", or "px4": real PX4 SITL (docs/px4.md), a fresh process on a claimed PX4 instance, in real time."""
+    px4_dir: str | None = None
+    """With px4: the PX4 SITL build (None: $SNAKEFLY_PX4_DIR)."""
+    px4_speed: float = 1.0
+    """With px4: the SITL's speed (PX4 does not wait for the bridge, so it is finite; 1 is real time)."""
 
 
 class TrialTimeout(BaseException):
@@ -182,10 +190,12 @@ def _fly_trial(spec: TrialSpec, state: WorkerState, log_dir: Path, t0: float) ->
     depth = RenderedDepthSource(mission, runtime.camera)
     mission_log = MissionLog(log_dir)
     try:
-        launcher, launch = state.sitl_launcher(spec)
-        local = LocalSitlFlight(LocalSitlConfig(mission=spec.mission_path, log_dir=log_dir, speed=math.inf,
-                                                lockstep=True, lockstep_timeout_s=spec.lockstep_timeout_s,
-                                                seed=spec.seed),
+        px4 = spec.autopilot == "px4"
+        launcher, launch = state.sitl_launcher(dataclass_replace(spec, fork_sitl=spec.fork_sitl and not px4))
+        local = LocalSitlFlight(LocalSitlConfig(mission=spec.mission_path, log_dir=log_dir,
+                                                speed=spec.px4_speed if px4 else math.inf, lockstep=not px4,
+                                                lockstep_timeout_s=spec.lockstep_timeout_s, seed=spec.seed,
+                                                autopilot=spec.autopilot, px4_dir=spec.px4_dir),
                                 launcher=launcher, stop_timeout_s=SITL_STOP_TIMEOUT_S,
                                 output_path=log_dir / SITL_OUTPUT_NAME, start_failure_is_user_error=False)
         safety = replace(DEFAULT_SAFETY_CONFIG,
@@ -195,7 +205,7 @@ def _fly_trial(spec: TrialSpec, state: WorkerState, log_dir: Path, t0: float) ->
                                flight=FlightConfig(route_timeout_s=spec.time_limit_s), start_m=spec.start_m)
         meta = flight_meta(mission, runtime, flight, spec.bundle_path)
         meta["trial"] = {"mission": spec.mission, "index": spec.index, "seed": spec.seed, "start_m": spec.start_m,
-                         "sitl_launch": launch, "sitl_args": list(local.sitl.args),
+                         "sitl_launch": launch, "sitl_args": list(local.sitl.args), "autopilot": spec.autopilot,
                          "fork_server_error": state.fork_server_error}
         mission_log.start_policy_log(meta, runtime.spec.depth_shape)
         flown = local.fly(flight, stopping=_disarm_timer)
@@ -222,24 +232,54 @@ def _fly_trial(spec: TrialSpec, state: WorkerState, log_dir: Path, t0: float) ->
     return row
 
 
-def worker_main(conn: Connection) -> None:
-    """A worker: its own process group (so the parent can kill it with its SITL), trials until told to stop."""
-    os.setpgrp()  # also keeps the terminal's Ctrl-C away from it: stopping workers is the parent's job
-    # Import the flight stack before the first trial's wall-clock timer starts: an import is not a trial's
-    # time, and onnxruntime turns a timer signal during its import into an ImportError.
+def import_flight_stack() -> None:
+    """Import the flight stack before the first trial's wall-clock timer starts: an import is not a trial's
+    time, and onnxruntime turns a timer signal during its import into an ImportError."""
     import bridge.cli  # noqa: F401
     import sim.sitl.runner  # noqa: F401
     from lab import local_flight, truth  # noqa: F401
 
-    state = WorkerState()
-    while True:
-        try:
-            spec = conn.recv()
-        except EOFError:
-            return
-        if spec is None:
-            state.close()
-            return
-        conn.send(("started", spec.index))
-        conn.send(("done", run_trial(spec, state)))
 
+class FullTrialRunner:
+    """A worker's runner of full-pipeline trials: the flight stack imported, and its `WorkerState` kept."""
+
+    def __init__(self) -> None:
+        import_flight_stack()
+        self.state = WorkerState()
+
+    def __call__(self, spec: TrialSpec) -> dict[str, Any]:
+        return run_trial(spec, self.state)
+
+    def close(self) -> None:
+        """Stop the worker's SITL fork server."""
+        self.state.close()
+
+
+@dataclass(frozen=True)
+class FullTrialJob(Job):
+    """A full-pipeline trial as a `lab.cluster` task: it reads its bundle and mission, writes its log directory."""
+
+    def runner(self) -> FullTrialRunner:
+        return FullTrialRunner()
+
+    def failed(self, spec: TrialSpec, outcome: str, reason: str, wall_s: float) -> dict[str, Any]:
+        return empty_row(spec, outcome, reason, wall_s)
+
+    def timeout_s(self, spec: TrialSpec) -> float:
+        return spec.timeout_s
+
+    def inputs(self, spec: TrialSpec) -> tuple[str, str]:
+        return spec.bundle_path, spec.mission_path
+
+    def output_dir(self, spec: TrialSpec) -> str:
+        return spec.log_dir
+
+    def relocate(self, spec: TrialSpec, files: Any, out_dir: str | None) -> TrialSpec:
+        return dataclass_replace(spec, bundle_path=files[spec.bundle_path], mission_path=files[spec.mission_path],
+                                 log_dir=out_dir if out_dir is not None else spec.log_dir)
+
+    def restore(self, spec: TrialSpec, row: dict[str, Any]) -> dict[str, Any]:
+        return {**row, "log_dir": spec.log_dir}
+
+    def label(self, spec: TrialSpec) -> str:
+        return f"{spec.mission} trial {spec.index} (seed {spec.seed})"

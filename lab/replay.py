@@ -42,7 +42,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from bridge.config import DEFAULT_LINK_CONFIG, FlightConfig, SafetyConfig
 from bridge.depth_source import RenderedDepthSource
-from bridge.ekf import PositionVelocityEkf, TelemetryFusion
+from bridge.ekf import PositionVelocityEkf, TelemetryFusion, vehicle_local_origin
 from bridge.link import RestartDetector, message_vehicle_time_s
 from bridge.mission_log import LogError, PolicyLog, read_policy_log
 from bridge.runtime import PolicyRuntime, bundle_camera
@@ -123,6 +123,11 @@ class Track:
         self.t_s.append(float(t_s))
         self.position_ned_m.append(np.asarray(position_ned_m, dtype=np.float64).copy())
         self.velocity_ned_mps.append(np.asarray(velocity_ned_mps, dtype=np.float64).copy())
+
+    def shift(self, offset_ned_m: Any) -> None:
+        """Move every position by `offset_ned_m` (a vehicle's local frame into the mission's)."""
+        offset = np.asarray(offset_ned_m, dtype=np.float64)
+        self.position_ned_m = [p + offset for p in self.position_ned_m]
 
     def arrays(self, t0_s: float = -math.inf, t1_s: float = math.inf) \
             -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
@@ -223,9 +228,12 @@ def replay_log(log_dir: str | Path, policy: str | Path | None = None) -> LogRepl
     problems: list[str] = []
     logged_spec = meta.get("observation_spec")
     if logged_spec is not None:
-        from dataclasses import asdict
+        from dataclasses import MISSING, asdict, fields
 
-        if json.loads(json.dumps(asdict(runtime.spec))) != logged_spec:
+        # Fields the spec gained since a log was written read as their defaults (what those flights flew).
+        defaults = {f.name: f.default for f in fields(type(runtime.spec)) if f.default is not MISSING}
+        if isinstance(logged_spec, dict) and json.loads(json.dumps(asdict(runtime.spec))) != {**defaults,
+                                                                                              **logged_spec}:
             problems.append(f"the observation spec differs from the flight's: {asdict(runtime.spec)} vs {logged_spec}")
     bridge_ids = tuple(meta.get("bridge_ids", (1, 191)))
     messages = read_received_messages(log_dir / meta.get("tlog_file", "flight.tlog"), exclude_source=bridge_ids)
@@ -342,9 +350,11 @@ def replay_tlog(path: str | Path, mission: Mission, bundle: ActorBundle | None =
     """Rebuild a flight from a tlog of any tool; with a bundle, what its actor would have commanded.
 
     The measured segment is the first OFFBOARD period if the vehicle was ever in OFFBOARD (PX4
-    custom_mode of its HEARTBEAT), else the first armed period, else the whole log. The actor runs at
+    custom_mode of its HEARTBEAT), else the first armed period, else the whole log. LOCAL_POSITION_NED is moved
+    into the mission frame through the vehicle's local origin (HOME_POSITION, GPS_GLOBAL_ORIGIN: real PX4 puts it
+    at its first GPS fix), GLOBAL_POSITION_INT is mapped around the mission's home. The actor runs at
     its rate over that segment, on messages of the vehicle as the bridge would have seen them: EKF
-    (`TelemetryFusion`, home = HOME_POSITION or the mission's), depth rendered from the mission's map
+    (`TelemetryFusion`, in the mission's frame), depth rendered from the mission's map
     at the EKF pose, `action_to_setpoint`, the velocity limiter.
     """
     path = Path(path)
@@ -357,6 +367,7 @@ def replay_tlog(path: str | Path, mission: Mission, bundle: ActorBundle | None =
     if autopilot is None:
         problems.append("no autopilot HEARTBEAT in the log: nothing to replay")
     home = mission.home.geodetic()
+    origin: GeodeticPoint | None = None  # the vehicle's local origin (real PX4: its first GPS fix), once told
     local, global_ = Track(), Track()
     mode_samples: list[tuple[float, bool, bool]] = []  # (vehicle time, in OFFBOARD, armed)
     collision_time_s = None
@@ -374,14 +385,16 @@ def replay_tlog(path: str | Path, mission: Mission, bundle: ActorBundle | None =
         elif msg_id == M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT:
             pos = geodetic_to_ned(GeodeticPoint(msg.lat * 1e-7, msg.lon * 1e-7, msg.alt * 1e-3), home)
             global_.add(stamp, pos, (msg.vx * 0.01, msg.vy * 0.01, msg.vz * 0.01))
-        elif msg_id == M.MAVLINK_MSG_ID_HOME_POSITION:
-            home = GeodeticPoint(msg.latitude * 1e-7, msg.longitude * 1e-7, msg.altitude * 1e-3)
+        elif msg_id in (M.MAVLINK_MSG_ID_HOME_POSITION, M.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN):
+            origin = vehicle_local_origin(msg) or origin
         elif msg_id == M.MAVLINK_MSG_ID_HEARTBEAT and latest_s is not None:
             offboard = px4_mode_parts(int(msg.custom_mode))[0] == PX4_MAIN_OFFBOARD
             mode_samples.append((latest_s, offboard, bool(int(msg.base_mode) & M.MAV_MODE_FLAG_SAFETY_ARMED)))
         elif msg_id == M.MAVLINK_MSG_ID_STATUSTEXT and collision_time_s is None and latest_s is not None \
                 and "crash" in str(msg.text).lower():
             collision_time_s = latest_s
+    if local.t_s and origin is not None:  # the vehicle's local frame into the mission's (bridge.ekf)
+        local.shift(geodetic_to_ned(origin, mission.home.geodetic()))
     if local.t_s:
         track, position_source = local, "LOCAL_POSITION_NED"
     elif global_.t_s:
@@ -462,6 +475,7 @@ def _would_be_commands(messages: Sequence[ReceivedMessage], autopilot: tuple[int
         else:
             command = np.zeros(3)
             limiter.reset(command)
+        runtime.sent(command)
         out.append(WouldBeStep(stamp, state.position_ned_m, state.velocity_ned_mps, command, act.action,
                                np.asarray(obs["depth"])[-1].copy()))
     return out

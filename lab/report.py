@@ -237,7 +237,7 @@ def plot_setpoints(series: Sequence[tuple[str, NDArray[np.float64], NDArray[np.f
 # ---------------------------------------------------------------------------------------------------
 
 
-def _metrics_table(metrics: FlightMetrics | None, source: str) -> list[str]:
+def metrics_table(metrics: FlightMetrics | None, source: str) -> list[str]:
     if metrics is None:
         return [f"No metrics: the measured segment has fewer than two samples ({source})."]
     lines = [f"Metrics source: {source}.", "", "| metric | value |", "|---|---|"]
@@ -247,7 +247,7 @@ def _metrics_table(metrics: FlightMetrics | None, source: str) -> list[str]:
     return lines
 
 
-def _figures(report: Report, traj: Trajectory | None, whole: NDArray[np.float64] | None, mission: Mission,
+def report_figures(report: Report, traj: Trajectory | None, whole: NDArray[np.float64] | None, mission: Mission,
              title: str, config: ReportConfig) -> None:
     from sim.world.scene_plot import plot_scene
 
@@ -260,7 +260,7 @@ def _figures(report: Report, traj: Trajectory | None, whole: NDArray[np.float64]
             report.files["speed, acceleration, curvature, clearance"] = path
 
 
-def _finish(report: Report, md: list[str], extra_json: dict[str, Any]) -> Report:
+def finish_report(report: Report, md: list[str], extra_json: dict[str, Any]) -> Report:
     md += ["", "## Files", ""] + [f"- {name}: [{path.name}]({path.name})" for name, path in report.files.items()]
     (report.out_dir / REPORT_NAME).write_text("\n".join(md) + "\n", encoding="utf-8")
     payload = {"metrics_source": report.metrics_source,
@@ -282,7 +282,7 @@ def write_log_report(replay: LogReplay, out_dir: str | Path, config: ReportConfi
     metrics = compute_metrics(traj, mission, Scene.from_mission(mission).distance, setpoints=setpoints) \
         if traj is not None else None
     report = Report(out, metrics, source)
-    _figures(report, traj, whole, mission, f"{mission.name}: {replay.outcome} (replay of {replay.log_dir.name})",
+    report_figures(report, traj, whole, mission, f"{mission.name}: {replay.outcome} (replay of {replay.log_dir.name})",
              config)
     plog = replay.policy_log
     frames = [(float(s["t_vehicle_s"]), plog.depth_of(s)[-1]) for s in plog.steps if plog.depth_of(s) is not None]
@@ -324,7 +324,7 @@ def write_log_report(replay: LogReplay, out_dir: str | Path, config: ReportConfi
           f"outcome: {replay.outcome}.", "", "## Setpoints recomputed from the recorded messages", "", *check]
     if replay.problems:
         md += ["", "## Problems", "", *(f"- {p}" for p in replay.problems)]
-    md += ["", "## Metrics (route-following segment)", "", *_metrics_table(metrics, source)]
+    md += ["", "## Metrics (route-following segment)", "", *metrics_table(metrics, source)]
     summary_path = replay.log_dir / "summary.json"
     if summary_path.is_file() and metrics is not None:
         try:
@@ -334,7 +334,7 @@ def write_log_report(replay: LogReplay, out_dir: str | Path, config: ReportConfi
                    f"{flown.get('cac_percent')} ({flown.get('metrics_source')})."]
         except (OSError, ValueError) as exc:
             md += ["", f"summary.json could not be read: {exc}"]
-    return _finish(report, md, {"max_setpoint_diff_mps": None if math.isnan(worst) else worst,
+    return finish_report(report, md, {"max_setpoint_diff_mps": None if math.isnan(worst) else worst,
                                 "reproduced": replay.reproduced, "steps_replayed": len(steps),
                                 "steps_recorded": replay.recorded_steps, "problems": replay.problems})
 
@@ -347,7 +347,7 @@ def write_tlog_report(replay: TlogReplay, out_dir: str | Path, config: ReportCon
     traj, whole, source = tlog_trajectories(replay)
     metrics = compute_metrics(traj, mission, Scene.from_mission(mission).distance) if traj is not None else None
     report = Report(out, metrics, source)
-    _figures(report, traj, whole, mission, f"{mission.name}: {replay.path.name}", config)
+    report_figures(report, traj, whole, mission, f"{mission.name}: {replay.path.name}", config)
     steps = replay.would_be
     if steps:
         t_steps = np.array([s.t_vehicle_s for s in steps])
@@ -382,8 +382,8 @@ def write_tlog_report(replay: TlogReplay, out_dir: str | Path, config: ReportCon
     md = [f"# Replay of {replay.path.name} (a tlog of another tool)", "", f"Mission `{mission.name}`.", "", *lines]
     if replay.problems:
         md += ["", "## Problems", "", *(f"- {p}" for p in replay.problems)]
-    md += ["", "## Metrics (measured segment)", "", *_metrics_table(metrics, source)]
-    return _finish(report, md, {"segment_kind": replay.segment_kind, "segment_s": seg,
+    md += ["", "## Metrics (measured segment)", "", *metrics_table(metrics, source)]
+    return finish_report(report, md, {"segment_kind": replay.segment_kind, "segment_s": seg,
                                 "would_be_commands": len(steps), "problems": replay.problems})
 
 

@@ -7,7 +7,8 @@ In the observation the reflection
 
     depth     flips left-right (the pixel grid is symmetric about the optical axis, the camera sits on
               the body's centreline and faces along the route)
-    velocity  negates its y component (route frame: x along the route, y to its left)
+    velocity  negates its y components (route frame: x along the route, y to its left; the previous
+              setpoint's too, where the action pipeline adds it)
     target    negates its y component ('unit_vector'); the 'distance' encoding is unchanged
 
 and the action (a_x, a_y) negates a_y. Training on both a transition and its mirror teaches the actor
@@ -34,6 +35,16 @@ def _negate_y(values: NDArray[np.float32], rows: NDArray[np.bool_]) -> NDArray[n
     return out
 
 
+def _negate_velocity_y(values: NDArray[np.float32], rows: NDArray[np.bool_]) -> NDArray[np.float32]:
+    """The velocity term holds route-frame (x, y) pairs (the estimate's, then the previous setpoint's)."""
+    out = values.copy()
+    if values.shape[1] % 2:
+        raise ValueError(f"mirror_rows: a velocity term of {values.shape[1]} components is not (x, y) pairs")
+    y_columns = slice(ROUTE_Y, None, 2)
+    out[rows, y_columns] = -out[rows, y_columns]
+    return out
+
+
 def mirror_rows(batch: Batch, rows: NDArray[np.bool_]) -> Batch:
     """`batch` with the transitions where `rows` is True reflected across the route's axis (y -> -y).
 
@@ -54,8 +65,9 @@ def mirror_rows(batch: Batch, rows: NDArray[np.bool_]) -> Batch:
     def mirror_target(target: NDArray[np.float32]) -> NDArray[np.float32]:
         return _negate_y(target, rows) if target.shape[1] > ROUTE_Y else target.copy()
 
-    return Batch(depth=flip_depth(batch.depth), velocity=_negate_y(batch.velocity, rows),
+    return Batch(depth=flip_depth(batch.depth), velocity=_negate_velocity_y(batch.velocity, rows),
                  target=mirror_target(batch.target), action=_negate_y(batch.action, rows),
                  reward=batch.reward.copy(), next_depth=flip_depth(batch.next_depth),
-                 next_velocity=_negate_y(batch.next_velocity, rows), next_target=mirror_target(batch.next_target),
+                 next_velocity=_negate_velocity_y(batch.next_velocity, rows),
+                 next_target=mirror_target(batch.next_target),
                  terminated=batch.terminated.copy())

@@ -1,10 +1,11 @@
 """An exported actor on the companion computer: one bundle file run with onnxruntime alone.
 
 A bundle (suffix `.snakefly` by convention) is a zip archive of exactly two members:
-`actor.onnx`, the actor network, and `manifest.json`, what the actor expects (observation spec and
-scaling, camera, depth mode and truncation, stack size, target encoding, action scaling, policy rate,
-versions, training info and the SHA-256 of the ONNX bytes). Format version 1 is described by
-`build_manifest`.
+`actor.onnx`, the actor network, and `manifest.json`, what the actor expects: the deployment contract
+whole (`policy.contract.DeploymentSpec`: camera, depth mode and truncation, stack, target encoding and
+bounds, the action config with its pipeline, policy rate), the inputs' shapes and scaling, versions,
+training info and the SHA-256 of the ONNX bytes. Format version 2 is described by `build_manifest`;
+format 1 bundles (the contract spread over sections of their own) still load.
 
 The actor is stateless across steps: each call runs the LSTM over the k-frame stack afresh (as in
 the paper), so no recurrent state goes in or out.
@@ -22,18 +23,21 @@ import math
 import zipfile
 import zlib
 from collections.abc import Mapping
-from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import onnxruntime as ort
 
-from policy.contract import CameraSpec, ContractError, DeploymentSpec
+from policy.action import ActionConfig
+from policy.contract import TARGET_DIMS, CameraSpec, ContractError, DeploymentSpec
 from sim.errors import UserInputError
 
 BUNDLE_FORMAT = "snakefly-actor-bundle"
-BUNDLE_FORMAT_VERSION = 1
+BUNDLE_FORMAT_VERSION = 2
+READABLE_FORMAT_VERSIONS = (1, 2)
+"""Format 1 spread the contract over sections of its own (camera, depth, target, action, policy_rate_hz) and
+recorded neither the action pipeline, the altitude hold nor the bounds; `manifest_deployment` reads both."""
 BUNDLE_SUFFIX = ".snakefly"
 ONNX_MEMBER = "actor.onnx"
 MANIFEST_MEMBER = "manifest.json"
@@ -66,48 +70,44 @@ def onnx_sha256(onnx_bytes: bytes) -> str:
     return hashlib.sha256(onnx_bytes).hexdigest()
 
 
-def build_manifest(deployment: DeploymentSpec, *, stack_k: int, velocity_dim: int, target_dim: int,
-                   velocity_scale_mps: float, target_scale: float, onnx_bytes: bytes, onnx_opset: int,
-                   versions: Mapping[str, str], training: Mapping[str, Any]) -> dict[str, Any]:
-    """The manifest (format version 1) for an actor's ONNX bytes."""
+def build_manifest(deployment: DeploymentSpec, *, velocity_scale_mps: float, target_scale: float, onnx_bytes: bytes,
+                   onnx_opset: int, versions: Mapping[str, str], training: Mapping[str, Any]) -> dict[str, Any]:
+    """The manifest (format version 2) for an actor's ONNX bytes: the contract whole, the inputs described."""
     cam = deployment.camera
+    velocity_components = ["estimate_vx", "estimate_vy"]
+    if deployment.action.stateful:
+        velocity_components += ["previous_setpoint_vx", "previous_setpoint_vy"]
     return {
         "format": BUNDLE_FORMAT,
         "format_version": BUNDLE_FORMAT_VERSION,
         "onnx": {"file": ONNX_MEMBER, "sha256": onnx_sha256(onnx_bytes), "opset": onnx_opset,
                  "inputs": list(INPUT_NAMES), "output": OUTPUT_NAME,
                  "batch_axis": "every input and the output have a leading batch axis; act() adds it"},
+        "contract": deployment.as_dict(),
         "inputs": {
-            "depth": {"shape": [stack_k, cam.height_px, cam.width_px], "dtype": "uint8",
+            "depth": {"shape": [deployment.stack_size, cam.height_px, cam.width_px], "dtype": "uint8",
                       "order": "oldest frame first, newest last",
                       "scaling": f"depth_m = code * {deployment.depth_full_scale_m} / 255; code 255 means "
                                  f"{deployment.depth_full_scale_m} m or further; the network divides by 255"},
-            "velocity": {"shape": [velocity_dim], "dtype": "float32", "units": "m/s",
-                         "frame": deployment.action_frame,
+            "velocity": {"shape": [deployment.velocity_dim], "dtype": "float32", "units": "m/s",
+                         "frame": deployment.action_frame, "components": velocity_components,
                          "scaling": f"the network divides by {velocity_scale_mps}"},
-            "target": {"shape": [target_dim], "dtype": "float32", "encoding": deployment.target_encoding,
+            "target": {"shape": [deployment.target_dim], "dtype": "float32", "encoding": deployment.target_encoding,
                        "frame": deployment.action_frame,
                        "scaling": f"the network multiplies by {target_scale}"},
         },
         "output": {"name": OUTPUT_NAME, "shape": [ACTION_DIM], "dtype": "float32", "names": ["vx", "vy"],
-                   "range": [-1.0, 1.0]},
-        "camera": {**asdict(cam), "mount_offset_frd_m": list(cam.mount_offset_frd_m),
-                   "mount_rpy_deg": list(cam.mount_rpy_deg)},
-        "depth": {"mode": deployment.depth_mode, "truncate_m": deployment.shallow_truncate_m,
-                  "uint8_full_scale_m": deployment.depth_full_scale_m, "stack_k": stack_k,
-                  "stack_stride": deployment.stack_stride},
-        "target": {"encoding": deployment.target_encoding, "dim": target_dim},
-        "action": {"speed_limit_mps": deployment.speed_limit_mps, "frame": deployment.action_frame,
-                   "scaling": "velocity setpoint (m/s) = action * speed_limit_mps, per axis"},
-        "policy_rate_hz": deployment.policy_rate_hz,
+                   "range": [-1.0, 1.0],
+                   "meaning": f"the wanted route-frame velocity / speed limit; the '{deployment.action.pipeline}' "
+                              f"action pipeline (contract.action) turns it into the setpoint"},
         "recurrent_state": "none: the LSTM runs over the k-frame stack at every step",
         "versions": dict(versions),
         "training": dict(training),
     }
 
 
-# (path in the manifest, accepted types) of every field this reader relies on.
-_REQUIRED: tuple[tuple[tuple[str, ...], tuple[type, ...]], ...] = (
+# (path in the manifest, accepted types) of every field this reader relies on, in both format versions.
+_REQUIRED_COMMON: tuple[tuple[tuple[str, ...], tuple[type, ...]], ...] = (
     (("onnx", "file"), (str,)),
     (("onnx", "sha256"), (str,)),
     (("onnx", "opset"), (int,)),
@@ -115,6 +115,11 @@ _REQUIRED: tuple[tuple[tuple[str, ...], tuple[type, ...]], ...] = (
     (("inputs", "depth", "dtype"), (str,)),
     (("inputs", "velocity", "shape"), (list,)),
     (("inputs", "target", "shape"), (list,)),
+    (("versions", "snakefly"), (str,)),
+    (("training",), (dict,)),
+)
+# ... and those of format version 1, which spread the contract over sections of its own.
+_REQUIRED_V1: tuple[tuple[tuple[str, ...], tuple[type, ...]], ...] = (
     (("camera", "width_px"), (int,)),
     (("camera", "height_px"), (int,)),
     (("camera", "hfov_deg"), (int, float)),
@@ -131,8 +136,6 @@ _REQUIRED: tuple[tuple[tuple[str, ...], tuple[type, ...]], ...] = (
     (("action", "speed_limit_mps"), (int, float)),
     (("action", "frame"), (str,)),
     (("policy_rate_hz",), (int, float)),
-    (("versions", "snakefly"), (str,)),
-    (("training",), (dict,)),
 )
 
 
@@ -151,23 +154,67 @@ def _field(manifest: Mapping[str, Any], path: tuple[str, ...], source: str) -> A
     return node
 
 
-def validate_manifest(manifest: Any, source: str) -> None:
-    """Raise BundleError naming `source`, the field and the value if the manifest cannot be used."""
+def _check_types(manifest: Mapping[str, Any], required: tuple[tuple[tuple[str, ...], tuple[type, ...]], ...],
+                 source: str) -> None:
+    for path, types in required:
+        value = _field(manifest, path, source)
+        if isinstance(value, bool) or not isinstance(value, types):
+            raise BundleError(f"{source}: manifest field '{'.'.join(path)}' = {_short(repr(value))} must be of type "
+                              f"{' or '.join(t.__name__ for t in types)}")
+
+
+def manifest_deployment(manifest: Any, source: str) -> DeploymentSpec:
+    """The deployment contract of a manifest (format 2: its `contract`; format 1: rebuilt from its sections),
+    after every check `validate_manifest` makes; BundleError names `source`, the field and the value."""
     if not isinstance(manifest, Mapping):
         raise BundleError(f"{source}: {MANIFEST_MEMBER} must hold a JSON object, got {type(manifest).__name__}")
     if manifest.get("format") != BUNDLE_FORMAT:
-        raise BundleError(f"{source}: manifest field 'format' = {manifest.get('format')!r}, expected "
+        raise BundleError(f"{source}: manifest field 'format' = {_short(repr(manifest.get('format')))}, expected "
                           f"{BUNDLE_FORMAT!r}: this is not a snakefly actor bundle")
     version = manifest.get("format_version")
-    if version != BUNDLE_FORMAT_VERSION:
-        raise BundleError(f"{source}: manifest field 'format_version' = {version!r} is not supported; this "
-                          f"snakefly reads version {BUNDLE_FORMAT_VERSION}: re-export the actor with this "
-                          f"snakefly or upgrade snakefly")
-    for path, types in _REQUIRED:
-        value = _field(manifest, path, source)
-        if isinstance(value, bool) or not isinstance(value, types):
-            raise BundleError(f"{source}: manifest field '{'.'.join(path)}' = {value!r} must be of type "
-                              f"{' or '.join(t.__name__ for t in types)}")
+    if isinstance(version, bool) or version not in READABLE_FORMAT_VERSIONS:
+        raise BundleError(f"{source}: manifest field 'format_version' = {_short(repr(version))} is not supported; "
+                          f"this snakefly reads versions {', '.join(map(str, READABLE_FORMAT_VERSIONS))}: re-export "
+                          f"the actor with this snakefly or upgrade snakefly")
+    _check_types(manifest, _REQUIRED_COMMON, source)
+    if version == 1:
+        deployment = _v1_deployment(manifest, source)
+    else:
+        try:
+            deployment = DeploymentSpec.from_mapping(_field(manifest, ("contract",), source))
+        except ContractError as exc:
+            raise BundleError(f"{source}: manifest field {exc}; re-export the actor with `snakefly export`") from None
+    _check_inputs(manifest, deployment, source)
+    if manifest["onnx"]["file"] != ONNX_MEMBER:
+        raise BundleError(f"{source}: manifest field 'onnx.file' = {_short(repr(manifest['onnx']['file']))}, "
+                          f"expected {ONNX_MEMBER!r}")
+    return deployment
+
+
+def validate_manifest(manifest: Any, source: str) -> None:
+    """Raise BundleError naming `source`, the field and the value if the manifest cannot be used."""
+    manifest_deployment(manifest, source)
+
+
+def _check_inputs(manifest: Mapping[str, Any], deployment: DeploymentSpec, source: str) -> None:
+    """The inputs' shapes must be what the contract says."""
+    cam = deployment.camera
+    expected = {"depth": [deployment.stack_size, cam.height_px, cam.width_px],
+                "velocity": [deployment.velocity_dim], "target": [deployment.target_dim]}
+    why = {"depth": "the contract's stack size x camera height x width", "velocity": "the contract's velocity "
+           "input (2, or 4 with an action pipeline that keeps the previous setpoint)",
+           "target": "the contract's target encoding (unit_vector: 2, distance: 1)"}
+    for name, shape in expected.items():
+        have = manifest["inputs"][name]["shape"]
+        if have != shape:
+            raise BundleError(f"{source}: manifest field 'inputs.{name}.shape' = {_short(repr(have))} does not fit "
+                              f"{why[name]}: {shape}")
+
+
+def _v1_deployment(manifest: Mapping[str, Any], source: str) -> DeploymentSpec:
+    """The contract of a format-1 manifest: the direct action pipeline, the default altitude hold, the bounds
+    by the contract's rules (these bundles recorded none of them)."""
+    _check_types(manifest, _REQUIRED_V1, source)
     for path in (("camera", "hfov_deg"), ("camera", "max_range_m"), ("depth", "truncate_m"),
                  ("depth", "uint8_full_scale_m"), ("action", "speed_limit_mps"), ("policy_rate_hz",)):
         value = _field(manifest, path, source)
@@ -188,24 +235,26 @@ def validate_manifest(manifest: Any, source: str) -> None:
         raise BundleError(f"{source}: manifest field 'depth.stack_stride' = {_short(repr(stride))} must be a whole "
                           f"number >= 1 (policy steps between the stacked frames)")
     if manifest["depth"]["mode"] not in ("shallow", "deep"):
-        raise BundleError(f"{source}: manifest field 'depth.mode' = {manifest['depth']['mode']!r}: expected "
-                          f"'shallow' or 'deep'")
-    expected_dim = {"unit_vector": 2, "distance": 1}.get(manifest["target"]["encoding"])
+        raise BundleError(f"{source}: manifest field 'depth.mode' = {_short(repr(manifest['depth']['mode']))}: "
+                          f"expected 'shallow' or 'deep'")
+    expected_dim = TARGET_DIMS.get(manifest["target"]["encoding"])
     if expected_dim is None or manifest["target"]["dim"] != expected_dim:
-        raise BundleError(f"{source}: manifest fields 'target.encoding' = {manifest['target']['encoding']!r} and "
-                          f"'target.dim' = {manifest['target']['dim']!r} do not fit (unit_vector: 2, distance: 1)")
-    cam, depth = manifest["camera"], manifest["depth"]
-    depth_shape = [depth["stack_k"], cam["height_px"], cam["width_px"]]
-    if manifest["inputs"]["depth"]["shape"] != depth_shape:
-        raise BundleError(f"{source}: manifest field 'inputs.depth.shape' = {manifest['inputs']['depth']['shape']} "
-                          f"does not fit depth.stack_k x camera.height_px x camera.width_px = {depth_shape}")
-    if manifest["inputs"]["target"]["shape"] != [manifest["target"]["dim"]]:
-        raise BundleError(f"{source}: manifest field 'inputs.target.shape' = "
-                          f"{manifest['inputs']['target']['shape']} does not fit target.dim = "
-                          f"{manifest['target']['dim']}")
-    if manifest["onnx"]["file"] != ONNX_MEMBER:
-        raise BundleError(f"{source}: manifest field 'onnx.file' = {manifest['onnx']['file']!r}, expected "
-                          f"{ONNX_MEMBER!r}")
+        raise BundleError(f"{source}: manifest fields 'target.encoding' = "
+                          f"{_short(repr(manifest['target']['encoding']))} and 'target.dim' = "
+                          f"{manifest['target']['dim']!r} do not fit (unit_vector: 2, distance: 1)")
+    if manifest["action"]["frame"] != "route":
+        raise BundleError(f"{source}: manifest field 'action.frame' = {_short(repr(manifest['action']['frame']))}: "
+                          f"this snakefly flies 'route' only")
+    try:
+        return DeploymentSpec(camera=CameraSpec.from_any(manifest["camera"]), depth_mode=manifest["depth"]["mode"],
+                              shallow_truncate_m=float(manifest["depth"]["truncate_m"]),
+                              depth_full_scale_m=float(manifest["depth"]["uint8_full_scale_m"]),
+                              target_encoding=manifest["target"]["encoding"],
+                              policy_rate_hz=float(manifest["policy_rate_hz"]),
+                              action=ActionConfig(speed_limit_mps=float(manifest["action"]["speed_limit_mps"])),
+                              stack_size=manifest["depth"]["stack_k"], stack_stride=stride)
+    except ContractError as exc:
+        raise BundleError(f"{source}: manifest: {exc}") from None
 
 
 def write_bundle(path: str | Path, onnx_bytes: bytes, manifest: Mapping[str, Any]) -> Path:
@@ -274,6 +323,7 @@ class ActorBundle:
     def __init__(self, onnx_bytes: bytes, manifest: dict[str, Any], source: str) -> None:
         self.manifest = manifest
         self.source = source
+        self._deployment = manifest_deployment(manifest, source)
         options = ort.SessionOptions()
         options.intra_op_num_threads = 1  # batch-1 inference: more threads only add overhead
         options.inter_op_num_threads = 1
@@ -320,22 +370,14 @@ class ActorBundle:
     # ---- what the bundle expects ----------------------------------------------------------------------
 
     @property
-    def camera(self) -> CameraSpec:
-        """The camera the actor was trained with."""
-        try:
-            return CameraSpec.from_any(self.manifest["camera"])
-        except ContractError as exc:
-            raise BundleError(f"{self.source}: manifest field 'camera': {exc}") from None
-
-    @property
     def deployment(self) -> DeploymentSpec:
         """The deployment contract the manifest records (`policy.contract`)."""
-        return DeploymentSpec(camera=self.camera, depth_mode=self.depth_mode,
-                              shallow_truncate_m=self.shallow_truncate_m, depth_full_scale_m=self.depth_full_scale_m,
-                              target_encoding=self.target_encoding, speed_limit_mps=self.speed_limit_mps,
-                              policy_rate_hz=self.policy_rate_hz,
-                              action_frame=str(self.manifest["action"].get("frame", "route")),
-                              stack_stride=self.stack_stride)
+        return self._deployment
+
+    @property
+    def camera(self) -> CameraSpec:
+        """The camera the actor was trained with."""
+        return self._deployment.camera
 
     @property
     def depth_shape(self) -> tuple[int, int, int]:
@@ -345,37 +387,37 @@ class ActorBundle:
     @property
     def stack_stride(self) -> int:
         """Policy steps between the stacked frames; 1 for bundles written before the field existed."""
-        return int(self.manifest["depth"].get("stack_stride", 1))
+        return self._deployment.stack_stride
 
     @property
     def depth_mode(self) -> str:
         """'shallow' or 'deep'."""
-        return self.manifest["depth"]["mode"]
+        return self._deployment.depth_mode
 
     @property
     def shallow_truncate_m(self) -> float:
         """Shallow depth truncation, metres."""
-        return float(self.manifest["depth"]["truncate_m"])
+        return self._deployment.shallow_truncate_m
 
     @property
     def depth_full_scale_m(self) -> float:
         """Depth (m) of uint8 code 255: encode images with `sim.world.render.depth_to_uint8(depth, this)`."""
-        return float(self.manifest["depth"]["uint8_full_scale_m"])
+        return self._deployment.depth_full_scale_m
 
     @property
     def target_encoding(self) -> str:
         """'unit_vector' or 'distance'."""
-        return self.manifest["target"]["encoding"]
+        return self._deployment.target_encoding
 
     @property
     def speed_limit_mps(self) -> float:
-        """Velocity setpoint = action * this, per axis, in the route frame."""
-        return float(self.manifest["action"]["speed_limit_mps"])
+        """The wanted velocity is action * this, per axis, in the route frame."""
+        return self._deployment.speed_limit_mps
 
     @property
     def policy_rate_hz(self) -> float:
         """How often to ask for an action."""
-        return float(self.manifest["policy_rate_hz"])
+        return self._deployment.policy_rate_hz
 
     # ---- use ------------------------------------------------------------------------------------------
 

@@ -24,7 +24,7 @@ from sim.errors import UserInputError, run_command_line
 PIPELINES = ("env", "full")
 # Option names stay what users know: the stack size is --stack-k (the paper's k); camera and scene options are
 # prefixed, since their fields' names alone (width_px, door_probability) would not say what they set.
-_OPTION_ALIASES = {"train.steps": "--steps", "env.stack_size": "--stack-k"}
+_OPTION_ALIASES = {"train.steps": "--steps", "env.stack_size": "--stack-k", "action.pipeline": "--action-pipeline"}
 _OPTION_PREFIXES = {"camera": "camera-", "scenes": "scene-"}
 
 
@@ -58,6 +58,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--record", default=None, metavar="FILE.rrd",
                    help="with --view-trial: the Rerun recording to write after the evaluation (needs the [view] "
                         "extra)")
+    p.add_argument("--view", action="store_true",
+                   help="with --view-trial: stream the trial to a Rerun viewer (native where there is a display, "
+                        "else the web viewer served here) after the evaluation, besides or instead of --record")
+    p.add_argument("--view-url", default=None, metavar="URL",
+                   help="with --view-trial: stream to the viewer listening at URL (rerun+http://HOST:PORT/proxy); "
+                        "implies --view")
     p.set_defaults(func=_guarded(_cmd_evaluate))
 
     p = subparsers.add_parser("export", help="export a training run's actor to a bundle file",
@@ -141,16 +147,27 @@ def option_name(key: str) -> str:
 
 
 def _add_train_arguments(parser: argparse.ArgumentParser) -> None:
-    """Every settable field of the run's sections as an option; dest "section.field", absent unless given."""
-    from policy import run_config as rc
-
+    """--out, --resume, and `add_run_options`."""
     parser.add_argument("--out", type=Path, required=True, metavar="RUN_DIR",
                         help="run directory to create (or to continue with --resume), e.g. runs/w_smooth")
-    parser.add_argument("--config", type=Path, metavar="FILE.yaml",
-                        help=f"YAML file of settings: sections {', '.join(rc.SECTIONS)} (options given here win)")
     parser.add_argument("--resume", action="store_true",
                         help="continue the run in --out from its latest checkpoint, with its config.json (only "
                              "--steps may change)")
+    add_run_options(parser)
+
+
+LazyParser = _LazyParser
+"""An argument parser whose arguments are added on first use (for other commands' training options too)."""
+
+
+def add_run_options(parser: argparse.ArgumentParser) -> None:
+    """--config FILE.yaml and every settable field of the run's sections as an option (dest "section.field", absent
+    unless given): `snakefly train`'s settings, for it and for commands that start training runs (`snakefly
+    sweep`); `run_overrides` reads them."""
+    from policy import run_config as rc
+
+    parser.add_argument("--config", type=Path, metavar="FILE.yaml",
+                        help=f"YAML file of settings: sections {', '.join(rc.SECTIONS)} (options given here win)")
     seen: set[str] = set()
     for section, spec in rc.SECTIONS.items():
         group = parser.add_argument_group(_SECTION_TITLES[section])
@@ -177,20 +194,28 @@ def _add_train_arguments(parser: argparse.ArgumentParser) -> None:
                 group.add_argument(name, dest=key, default=argparse.SUPPRESS, metavar=metavar, help=help_text)
 
 
+def run_overrides(args: argparse.Namespace) -> dict[str, Any]:
+    """The "section.field" settings of parsed `add_run_options` options: the --config file's, then the options'."""
+    from policy import run_config as rc
+
+    given = {key: value for key, value in vars(args).items() if "." in key}
+    overrides: dict[str, Any] = {}
+    if args.config is not None:
+        overrides.update(rc.read_config_file(args.config))
+    for key, value in given.items():
+        section, _, name = key.partition(".")
+        overrides[key] = rc.coerce_value(section, name, value, f"option {option_name(key)}")
+    return overrides
+
+
 def _cmd_train(args: argparse.Namespace) -> int:
     """`snakefly train`."""
     from policy import run_config as rc
     from policy import train as tr
 
-    given = {key: value for key, value in vars(args).items() if "." in key}
-    overrides: dict[str, Any] = {}
-    if args.config is not None:
-        if args.resume:
-            raise UserInputError(f"--config {args.config}: a resumed run keeps its own config.json; drop --config")
-        overrides.update(rc.read_config_file(args.config))
-    for key, value in given.items():
-        section, _, name = key.partition(".")
-        overrides[key] = rc.coerce_value(section, name, value, f"option {option_name(key)}")
+    if args.config is not None and args.resume:
+        raise UserInputError(f"--config {args.config}: a resumed run keeps its own config.json; drop --config")
+    overrides = run_overrides(args)
     if args.resume:
         run = rc.resume_config(args.out, overrides)
     else:
@@ -249,17 +274,21 @@ def _print_report(title: str, report: dict[str, Any]) -> None:
 
 
 def check_view_trial(args: argparse.Namespace, first_mission_trials: int) -> int | None:
-    """--view-trial N / --record FILE.rrd of `snakefly evaluate`: N, or None when neither is given.
+    """--view-trial N / --record FILE.rrd / --view of `snakefly evaluate`: N, or None when none is given.
 
-    Raises UserInputError when only one is given or N is not a trial of the first mission (0 <= N < its trials).
+    Raises UserInputError when --view-trial comes without --record or --view (or they without it), or N is not a
+    trial of the first mission (0 <= N < its trials).
     """
     view_trial, record = getattr(args, "view_trial", None), getattr(args, "record", None)
-    if view_trial is None and record is None:
+    view = bool(getattr(args, "view", False)) or getattr(args, "view_url", None) is not None
+    if view_trial is None and record is None and not view:
         return None
     if view_trial is None:
-        raise UserInputError(f"--record {record}: say which trial to record with --view-trial N (0-based)")
-    if record is None:
-        raise UserInputError(f"--view-trial {view_trial}: give the recording to write with --record FILE.rrd")
+        what = f"--record {record}" if record is not None else "--view"
+        raise UserInputError(f"{what}: say which trial to record with --view-trial N (0-based)")
+    if record is None and not view:
+        raise UserInputError(f"--view-trial {view_trial}: give the recording to write with --record FILE.rrd, or "
+                             f"--view to stream it to a viewer")
     if not 0 <= view_trial < first_mission_trials:
         raise UserInputError(f"--view-trial {view_trial}: the first mission has {first_mission_trials} trial(s); "
                              f"give N from 0 to {first_mission_trials - 1}")
@@ -293,13 +322,20 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
         load_recorder = getattr(args, "env_trial_recorder", None)
         if load_recorder is None:
             raise UserInputError("--view-trial/--record need the lab's recorder: run them as `snakefly evaluate`")
-        recorder = load_recorder()
+        recorder = load_recorder(args)
+    # With --cluster (or RAY_ADDRESS) the trials run on a Ray cluster, the lab's (lab/evaluate_env.py): `snakefly
+    # evaluate` (snakefly/cli.py) hands in `env_trials_elsewhere`, which returns the function that runs them there.
+    elsewhere = getattr(args, "env_trials_elsewhere", None)
+    run_elsewhere = elsewhere(args) if elsewhere is not None else None
     all_results = []
     per_mission: dict[str, dict[str, Any]] = {}
     for name, mission in missions.items():
         default_trials = GENERATED_TRIALS_DEFAULT if isinstance(mission, str) else mission.trials.count
         trials = args.trials if args.trials is not None else default_trials
-        results = evaluate(bundle, mission, trials, args.seed, env=evaluation_env(bundle, mission))
+        if run_elsewhere is not None:
+            results = run_elsewhere(path, mission, trials, args.seed)
+        else:
+            results = evaluate(bundle, mission, trials, args.seed, env=evaluation_env(bundle, mission))
         all_results.extend(results)
         per_mission[name] = summarize_trials(results)
     pooled = summarize_trials(all_results)
@@ -314,7 +350,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
             _print_report("all missions pooled", pooled)
     if recorder is not None:
         sys.stdout.flush()
-        line = recorder(bundle, first, args.seed, view_trial, Path(args.record))
+        line = recorder(bundle, first, args.seed, view_trial, None if args.record is None else Path(args.record))
         print(line, file=sys.stderr if args.json else sys.stdout)  # --json: stdout stays the one JSON line
     return 0
 

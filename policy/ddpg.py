@@ -143,6 +143,13 @@ class DDPGConfig:
     """Env steps over which the noise decays, counted from learning_starts."""
     ou_theta: float = 0.15
     """OU noise mean reversion per env step (only for noise_kind 'ou')."""
+    caps_temporal_weight: float = 0.0
+    """lambda_T of CAPS (Mysore et al., 2021): actor loss + lambda_T * mean |mu(s_t) - mu(s_t+1)|; 0: off."""
+    caps_spatial_weight: float = 0.0
+    """lambda_S of CAPS: actor loss + lambda_S * mean |mu(s) - mu(s~)|, s~ = s + noise of caps_spatial_sigma; 0: off."""
+    caps_spatial_sigma: float = 0.05
+    """CAPS's perturbation: Gaussian std on the actor's inputs in the networks' units (feature, velocity / scale,
+    target * scale)."""
     max_grad_norm: float = 10.0
     """Gradient norm clip for actor and critic (0 turns clipping off); guards the LSTM against spikes."""
     update_threads: int = 2
@@ -160,7 +167,8 @@ class DDPGConfig:
             require_whole_number("DDPGConfig", name, getattr(self, name), minimum=0)
         require_fields_positive(self, ("velocity_scale_mps", "target_scale", "actor_lr", "critic_lr", "tau"))
         for name in ("update_to_data", "noise_sigma_start", "noise_sigma_end", "ou_theta", "max_grad_norm",
-                     "target_noise_sigma", "target_noise_clip", "actor_average_tau"):
+                     "target_noise_sigma", "target_noise_clip", "actor_average_tau", "caps_temporal_weight",
+                     "caps_spatial_weight", "caps_spatial_sigma"):
             require_non_negative("DDPGConfig", name, getattr(self, name))
         if not 0.0 <= self.gamma < 1.0:
             raise ValueError(f"DDPGConfig.gamma = {self.gamma!r}: must be in [0, 1)")
@@ -354,8 +362,14 @@ class DDPGAgent:
                 # The critic's feature is detached: the actor's loss trains only the actor's own weights.
                 critic_feature = feature.detach()
                 actor_feature = critic_feature if cfg.shared_encoder else self.actor.encoder(depth)
-                actor_loss = -self.critic.head(critic_feature, velocity, target,
-                                               self.actor.head(actor_feature, velocity, target)).mean()
+                mu = self.actor.head(actor_feature, velocity, target)
+                actor_loss = -self.critic.head(critic_feature, velocity, target, mu).mean()
+                if cfg.caps_temporal_weight > 0 or cfg.caps_spatial_weight > 0:
+                    smoothness = self._caps_losses(mu, actor_feature, velocity, target, next_depth, next_velocity,
+                                                   next_target)
+                    for name, (weight, loss) in smoothness.items():
+                        actor_loss = actor_loss + weight * loss
+                        info[name] = float(loss.detach())
                 self.actor_optimizer.zero_grad()
                 actor_loss.backward()
                 if cfg.max_grad_norm > 0:
@@ -365,6 +379,36 @@ class DDPGAgent:
                 info["actor_loss"] = float(actor_loss.detach())
         self.update_steps += 1
         return info
+
+    def _caps_losses(self, mu: torch.Tensor, feature: torch.Tensor, velocity: torch.Tensor, target: torch.Tensor,
+                     next_depth: torch.Tensor, next_velocity: torch.Tensor, next_target: torch.Tensor) \
+            -> dict[str, tuple[float, torch.Tensor]]:
+        """CAPS's regularisers of the actor (Mysore et al., ICRA 2021), each (weight, mean Euclidean distance).
+
+        Temporal L_T = |mu(s_t) - mu(s_t+1)|: consecutive states should get close actions (the depth feature of
+        s_t+1 comes from the online encoder without gradient, as the actor's own feature does). Spatial
+        L_S = |mu(s) - mu(s~)|: a state perturbed by Gaussian noise of caps_spatial_sigma in the networks'
+        input units (feature, velocity / velocity scale, target * target scale) should get a close action.
+        Noise is drawn from the agent's numpy generator, and only when the term is on.
+        """
+        cfg = self.cfg
+        losses: dict[str, tuple[float, torch.Tensor]] = {}
+        if cfg.caps_temporal_weight > 0:
+            with torch.no_grad():
+                encoder = self.critic.encoder if cfg.shared_encoder else self.actor.encoder
+                next_feature = encoder(next_depth)
+            mu_next = self.actor.head(next_feature, next_velocity, next_target)
+            losses["caps_temporal"] = (cfg.caps_temporal_weight, torch.linalg.vector_norm(mu - mu_next, dim=1).mean())
+        if cfg.caps_spatial_weight > 0:
+            def noise(like: torch.Tensor, unit: float) -> torch.Tensor:
+                draw = self.rng.normal(0.0, cfg.caps_spatial_sigma * unit, tuple(like.shape))
+                return torch.from_numpy(draw.astype(np.float32))
+
+            mu_near = self.actor.head(feature.detach() + noise(feature, 1.0),
+                                      velocity + noise(velocity, cfg.velocity_scale_mps),
+                                      target + noise(target, 1.0 / cfg.target_scale))
+            losses["caps_spatial"] = (cfg.caps_spatial_weight, torch.linalg.vector_norm(mu - mu_near, dim=1).mean())
+        return losses
 
     def td_target(self, reward: torch.Tensor, not_done: torch.Tensor, next_depth: torch.Tensor,
                   next_velocity: torch.Tensor, next_target: torch.Tensor) -> torch.Tensor:

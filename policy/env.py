@@ -5,15 +5,16 @@ dm_control style, the env only orchestrates; each concern lives elsewhere:
     physics      sim.autopilot.stack.Autopilot    JSBSim quadrotor, PX4-like controller, sensors, estimate, commander
     camera       sim.world.render.DepthRenderer   depth at the TRUE pose (what a camera sees)
     geometry     sim.world.geometry.Scene         exact d_obs for the margin reward
-    action       policy.action              action (vx, vy) in [-1, 1]^2 -> NED velocity setpoint (as the bridge)
+    action       policy.action              action (vx, vy) in [-1, 1]^2 -> action pipeline -> NED velocity setpoint
+                                            (as the bridge; the deployment contract, policy.contract, holds both)
     observation  policy.observation         depth stack, route-frame velocity and target, the spaces
     task         policy.rewards             the paper's reward terms (policy.config.RewardConfig)
 
-One step: action -> `action_to_setpoint` at the ESTIMATED position -> a trajectory setpoint (velocity + yaw,
-what the SITL decodes a SET_POSITION_TARGET_LOCAL_NED into) -> the autopilot runs 1 / policy_rate_hz seconds
-in lockstep (stopping at a crash) -> depth rendered at the true pose -> observation (velocity and target from
-the estimate) -> reward terms from the TRUE trajectory. Each episode starts airborne, hovering at the jittered
-route start in OFFBOARD (`Autopilot.reset_airborne`): no take-off per episode.
+One step: action -> the action pipeline (`SetpointShaper`) -> `route_setpoint` at the ESTIMATED position -> a
+trajectory setpoint (velocity + yaw, what the SITL decodes a SET_POSITION_TARGET_LOCAL_NED into) -> the autopilot
+runs 1 / policy_rate_hz seconds in lockstep (stopping at a crash) -> depth rendered at the true pose -> observation
+(velocity and target from the estimate) -> reward terms from the TRUE trajectory. Each episode starts airborne,
+hovering at the jittered route start in OFFBOARD (`Autopilot.reset_airborne`): no take-off per episode.
 
 Generated scenes (`EnvConfig.scene_generator`, or `mission="generated"`): every `reset()` draws a new
 mission from `sim.world.scenegen.generate_mission(self.np_random, ...)` and rebuilds what depends on it (route
@@ -41,9 +42,9 @@ import numpy as np
 from gymnasium import spaces
 from numpy.typing import NDArray
 
-from policy.action import ActionConfig, action_to_setpoint
+from policy.action import ActionConfig, SetpointShaper, route_setpoint
 from policy.config import RewardConfig
-from policy.contract import deployment_spec, observation_spec
+from policy.contract import DeploymentSpec, deployment_spec, observation_spec
 from policy.observation import (
     DEPTH_KEY,
     TARGET_KEY,
@@ -100,6 +101,8 @@ class EnvConfig:
     """Uniform start jitter, +- metres per mission axis (x, y, z); None: the mission's trials.start_jitter_m."""
     velocity_bound_mps: float | None = None
     """Bound of the velocity observation's Box (clipped to it); None: the contract's rule (policy.contract)."""
+    distance_bound_m: float | None = None
+    """Bound of the 'distance' target (clipped to it); None: the largest container diagonal the env flies."""
     scene_generator: SceneGenConfig | None = None
     """Draw a new scene (sim.world.scenegen) at every reset instead of flying `mission` ("train" or "generated")."""
 
@@ -121,6 +124,8 @@ class EnvConfig:
                                  f"(metres, mission x, y, z), or None for the mission's")
         require_positive("EnvConfig", "velocity_bound_mps", self.velocity_bound_mps, unit="m/s", allow_none=True,
                          none_means="the contract's rule")
+        require_positive("EnvConfig", "distance_bound_m", self.distance_bound_m, unit="m", allow_none=True,
+                         none_means="the largest container diagonal flown")
         if self.scene_generator is not None:
             if not isinstance(self.scene_generator, SceneGenConfig):
                 raise ValueError(f"EnvConfig.scene_generator = {self.scene_generator!r}: must be a SceneGenConfig "
@@ -137,6 +142,29 @@ class EnvConfig:
         return SceneGenConfig() if self.mission == GENERATED_MISSION_NAME else None
 
 
+def _largest_diagonal_m(config: EnvConfig, mission: Mission | None) -> float:
+    """The largest container diagonal the env flies: generated containers vary, the observation space must not."""
+    generator = config.generator
+    if generator is not None:
+        return generator.max_diagonal_m
+    assert mission is not None, "a mission env needs its mission"
+    c = mission.container
+    return math.hypot(c.length_m, c.width_m, c.height_m)
+
+
+def env_deployment(config: EnvConfig, mission: Mission | None = None) -> DeploymentSpec:
+    """The deployment contract of an env's settings, which `NavEnv(config).deployment` is and a bundle of an
+    actor trained in it records (`mission`: the loaded `config.mission`, if at hand)."""
+    if mission is None and config.generator is None:
+        mission = config.mission if isinstance(config.mission, Mission) else load_mission(config.mission)
+    diagonal_m = _largest_diagonal_m(config, mission)  # type: ignore[arg-type]
+    return deployment_spec(config.rewards, config.camera, config.action, config.policy_rate_hz,
+                           config.stack_stride, stack_size=config.stack_size,
+                           velocity_bound_mps=config.velocity_bound_mps,
+                           distance_bound_m=config.distance_bound_m if config.distance_bound_m is not None
+                           else diagonal_m)
+
+
 def _number(value: object) -> bool:
     return isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value)
 
@@ -144,14 +172,14 @@ def _number(value: object) -> bool:
 class NavEnv(gym.Env[dict[str, NDArray[Any]], NDArray[np.float32]]):
     """Fly from the route start to the goal around the mission's obstacles (see the module docstring).
 
-    Observation: Dict(depth uint8 (k, H, W), velocity float32 (2,) m/s, target float32 (2,) or (1,)), see
-    policy.observation. Action: float32 (2,) in [-1, 1], route-frame (vx, vy) as a fraction of the speed
-    limit. `info`: every reward term (`reward_margin`, `reward_towards`, `reward_smooth`, `reward_goal`,
-    `reward_collision`, `reward_forward`, `reward_total`), `d_obs_m`, `progress_m`, `deviation_m`,
-    `success`, `collided`, `geofence_hold`, `left_container`, `time_limit`, `true_position_m` (mission frame),
-    `true_velocity_mps`, `time_s` (since the episode's start); after a step also `setpoint_velocity_mps`, the
-    velocity setpoint that step commanded (mission frame, m/s, (3,): the actor's horizontal velocity and the
-    altitude hold's climb rate).
+    Observation: Dict(depth uint8 (k, H, W), velocity float32 (2,) m/s (4,: with the previous setpoint, for a
+    stateful action pipeline), target float32 (2,) or (1,)), see policy.observation. Action: float32 (2,) in [-1, 1],
+    route-frame (vx, vy) as a fraction of the speed limit. `info`: every reward term (`reward_margin`,
+    `reward_towards`, `reward_smooth`, `reward_goal`, `reward_collision`, `reward_forward`, `reward_total`),
+    `d_obs_m`, `progress_m`, `deviation_m`, `success`, `collided`, `geofence_hold`, `left_container`, `time_limit`,
+    `true_position_m` (mission frame), `true_velocity_mps`, `time_s` (since the episode's start); after a step also
+    `setpoint_velocity_mps`, the velocity setpoint that step commanded (mission frame, m/s, (3,): the actor's
+    horizontal velocity and the altitude hold's climb rate).
     reset(options={"start_m": (x, y, z)}) starts at a given mission-frame point instead of the jittered start.
     """
 
@@ -194,16 +222,10 @@ class NavEnv(gym.Env[dict[str, NDArray[Any]], NDArray[np.float32]]):
             raise ValueError(f"EnvConfig.policy_rate_hz = {config.policy_rate_hz!r}: setpoints would arrive "
                              f"less often than COM_OF_LOSS_T = {loss_s} s and trigger the offboard failsafe")
 
-        cam = config.camera
-        c = mission.container
-        # Generated containers vary; the space must not, so it is bounded by the largest one.
-        diagonal_m = self._generator.max_diagonal_m if self._generator is not None \
-            else math.hypot(c.length_m, c.width_m, c.height_m)
         # The deployment contract this env trains and evaluates under: the bundle records it, the bridge obeys it.
-        self.deployment = deployment_spec(config.rewards, cam, config.action.speed_limit_mps,
-                                          config.policy_rate_hz, config.stack_stride)
-        self.observation_spec = observation_spec(self.deployment, config.stack_size, diagonal_m,
-                                                 config.velocity_bound_mps)
+        self.deployment = env_deployment(config, mission)
+        self.observation_spec = observation_spec(self.deployment, _largest_diagonal_m(config, mission))
+        self._shaper = SetpointShaper(config.action, 1.0 / config.policy_rate_hz)
         self.observation_space = self.observation_spec.space()
         self.action_space = spaces.Box(-1.0, 1.0, (2,), np.float32)
 
@@ -263,6 +285,7 @@ class NavEnv(gym.Env[dict[str, NDArray[Any]], NDArray[np.float32]]):
         p = self._true_position_m()
         self._p_prev, self._p_now = p, p
         self._stack.reset(self._render_frame())
+        self._shaper.reset()
         info = self._base_info(p, self._true_velocity_m())
         info.update(success=False, collided=False, geofence_hold=False, left_container=False, time_limit=False,
                     start_m=start_m)
@@ -275,7 +298,7 @@ class NavEnv(gym.Env[dict[str, NDArray[Any]], NDArray[np.float32]]):
             raise RuntimeError("NavEnv.step: the episode has ended (or never started); call reset() first")
         ap = self.autopilot
         est = ap.estimator
-        setpoint = action_to_setpoint(action, est.pos, self.route, self.config.action)
+        setpoint = route_setpoint(self._shaper.shape(action), est.pos, self.route, self.config.action)
         vn, ve, vd = (float(v) for v in setpoint.velocity_ned_mps)
         if not ap.set_trajectory_setpoint(TrajectorySetpoint(velocity_ned_mps=(vn, ve, vd),
                                                              yaw_rad=float(setpoint.yaw_ned_rad))):
@@ -339,7 +362,8 @@ class NavEnv(gym.Env[dict[str, NDArray[Any]], NDArray[np.float32]]):
     def _observation(self) -> dict[str, NDArray[Any]]:
         est = self.autopilot.estimator
         return {DEPTH_KEY: self._stack.array(),
-                VELOCITY_KEY: velocity_observation(est.vel, self.route, self.observation_spec),
+                VELOCITY_KEY: velocity_observation(est.vel, self.route, self.observation_spec,
+                                                   self._shaper.previous_mps),
                 TARGET_KEY: target_observation(est.pos, self.route, self.observation_spec)}
 
     def _base_info(self, p_m: NDArray[np.float64], v_m: NDArray[np.float64], d_obs_m: float | None = None) \

@@ -29,7 +29,6 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from policy.action import ActionConfig
 from policy.bundle import ActorBundle
 from policy.config import RewardConfig
 from policy.contract import camera_config
@@ -70,7 +69,8 @@ class TrialResult:
 
 
 def env_config_for_bundle(bundle: ActorBundle, mission: str | Mission) -> EnvConfig:
-    """The env a bundle's manifest describes (camera, stack, depth mode and truncation, target, speed, rate).
+    """The env a bundle's contract describes (camera, stack, depth mode and truncation, target and its bound,
+    action config and pipeline, rate).
 
     Reward constants other than the ablation switches are the defaults: they change the reported
     return, never the flight or its metrics.
@@ -78,9 +78,10 @@ def env_config_for_bundle(bundle: ActorBundle, mission: str | Mission) -> EnvCon
     contract = bundle.deployment
     rewards = RewardConfig(depth_mode=contract.depth_mode, target_encoding=contract.target_encoding,
                            shallow_truncate_m=contract.shallow_truncate_m)
-    return EnvConfig(mission=mission, policy_rate_hz=contract.policy_rate_hz,
-                     action=ActionConfig(speed_limit_mps=contract.speed_limit_mps), stack_size=bundle.depth_shape[0],
-                     stack_stride=contract.stack_stride, camera=camera_config(contract.camera), rewards=rewards)
+    return EnvConfig(mission=mission, policy_rate_hz=contract.policy_rate_hz, action=contract.action,
+                     stack_size=contract.stack_size, stack_stride=contract.stack_stride,
+                     camera=camera_config(contract.camera), rewards=rewards,
+                     velocity_bound_mps=contract.velocity_bound_mps, distance_bound_m=contract.distance_bound_m)
 
 
 def evaluation_env(bundle: ActorBundle, mission: str | Mission) -> NavEnv:

@@ -23,6 +23,7 @@ import numpy as np
 import onnxruntime
 import torch
 
+from policy.action import ActionConfig
 from policy.bundle import ActorBundle, build_manifest, write_bundle
 from policy.config import RewardConfig
 from policy.contract import CameraSpec, DeploymentSpec, deployment_spec
@@ -82,17 +83,21 @@ def export_actor(source: DDPGAgent | str | Path, out_path: str | Path, manifest_
     if (cam.height_px, cam.width_px) != (cfg.depth_height_px, cfg.depth_width_px):
         raise ValueError(f"export_actor: camera {cam.width_px}x{cam.height_px} px does not fit the network's depth "
                          f"input {cfg.depth_width_px}x{cfg.depth_height_px} px; export with the training camera")
-    expected_dim = {"unit_vector": 2, "distance": 1}.get(manifest_fields.target_encoding)
-    if expected_dim != cfg.target_dim:
+    if manifest_fields.target_dim != cfg.target_dim:
         raise ValueError(f"export_actor: target_encoding {manifest_fields.target_encoding!r} does not fit the "
                          f"network's target input of length {cfg.target_dim}")
+    if manifest_fields.stack_size != cfg.stack_k:
+        raise ValueError(f"export_actor: the contract's stack_size {manifest_fields.stack_size} does not fit the "
+                         f"network's {cfg.stack_k} depth frames")
+    if manifest_fields.velocity_dim != cfg.velocity_dim:
+        raise ValueError(f"export_actor: the contract's velocity input has {manifest_fields.velocity_dim} components "
+                         f"(action pipeline {manifest_fields.action.pipeline!r}), the network's {cfg.velocity_dim}")
     onnx_bytes = actor_to_onnx(agent.deployed_actor, cfg)
     versions = {"snakefly": snakefly_version(), "torch": torch.__version__, "onnx_opset": str(ONNX_OPSET),
                 "onnxruntime_at_export": onnxruntime.__version__, "exporter": "torch.onnx.export(dynamo=False)"}
     info = {"env_steps": agent.env_steps, "update_steps": agent.update_steps, "seed": cfg.seed,
             "ddpg_config": asdict(cfg), **(dict(training) if training else {})}
-    manifest = build_manifest(manifest_fields, stack_k=cfg.stack_k, velocity_dim=cfg.velocity_dim,
-                              target_dim=cfg.target_dim, velocity_scale_mps=cfg.velocity_scale_mps,
+    manifest = build_manifest(manifest_fields, velocity_scale_mps=cfg.velocity_scale_mps,
                               target_scale=cfg.target_scale, onnx_bytes=onnx_bytes, onnx_opset=ONNX_OPSET,
                               versions=versions, training=info)
     path = write_bundle(out_path, onnx_bytes, manifest)
@@ -108,16 +113,20 @@ def export_actor(source: DDPGAgent | str | Path, out_path: str | Path, manifest_
 
 
 def make_untrained_bundle(path: str | Path, seed: int = 0, camera: Any = None, rewards: RewardConfig | None = None,
-                          stack_k: int = 4, speed_limit_mps: float = 2.0, policy_rate_hz: float = 10.0) -> Path:
+                          stack_k: int = 4, speed_limit_mps: float = 2.0, policy_rate_hz: float = 10.0,
+                          action: ActionConfig | None = None) -> Path:
     """A bundle of a freshly initialised actor, to test the bridge before a trained actor exists.
 
     camera: a mapping or `CameraConfig` (the network's input size follows it); default 32x24 px, 90 deg,
     20 m, planar depth. rewards: the variant (default the full model, shallow depth, unit vector).
+    action: the action config and pipeline (default: direct, at `speed_limit_mps`).
     """
     rewards = rewards if rewards is not None else RewardConfig()
     if camera is None:
         camera = CameraSpec(width_px=32, height_px=24, hfov_deg=90.0, max_range_m=20.0, depth_kind="planar")
-    spec = deployment_spec(rewards, camera, speed_limit_mps, policy_rate_hz)
+    action = action if action is not None else ActionConfig(speed_limit_mps=speed_limit_mps)
+    spec = deployment_spec(rewards, camera, action, policy_rate_hz, stack_size=stack_k)
     cfg = DDPGConfig.for_rewards(rewards, seed=seed, stack_k=stack_k, depth_height_px=spec.camera.height_px,
-                                 depth_width_px=spec.camera.width_px, velocity_scale_mps=speed_limit_mps)
+                                 depth_width_px=spec.camera.width_px, velocity_scale_mps=action.speed_limit_mps,
+                                 velocity_dim=spec.velocity_dim)
     return export_actor(DDPGAgent(cfg), path, spec, training={"untrained": True})

@@ -4,7 +4,9 @@
               over [0, truncate]) or deep depth (codes over [0, camera max range]); code 255 means the
               full scale (`RewardConfig.depth_full_scale_m`) or further
     velocity  float32 (2,), m/s: the horizontal velocity of the vehicle's ESTIMATE in the route frame
-              (x along the route, y to its left); the networks divide by their velocity scale
+              (x along the route, y to its left); float32 (4,) when the action pipeline keeps a state
+              (`policy.action`): then the previous horizontal setpoint u_{t-1} (route frame, m/s) follows;
+              the networks divide by their velocity scale
     target    float32 (2,): the route-frame horizontal unit vector to the destination, or
               float32 (1,): the horizontal distance to the destination in metres (the "dist" ablation)
 
@@ -58,6 +60,8 @@ class ObservationSpec:
     """Box upper bound of the 'distance' encoding (the container's diagonal); clipped to it."""
     stack_stride: int = 1
     """Policy steps between consecutive frames of the stack: the k frames span (k - 1) * stride steps."""
+    previous_setpoint: bool = False
+    """Whether the velocity term carries the previous horizontal setpoint after the estimate's velocity."""
 
     def __post_init__(self) -> None:
         for name in ("stack_size", "height_px", "width_px", "stack_stride"):
@@ -79,6 +83,11 @@ class ObservationSpec:
         """2 for the unit vector, 1 for the distance."""
         return 2 if self.target_encoding == "unit_vector" else 1
 
+    @property
+    def velocity_dim(self) -> int:
+        """2 (the estimate's vx, vy), or 4 with the previous setpoint's."""
+        return 2 * VELOCITY_DIM if self.previous_setpoint else VELOCITY_DIM
+
     def space(self) -> spaces.Dict:
         """The Gymnasium observation space: Dict(depth, velocity, target)."""
         from gymnasium import spaces
@@ -90,7 +99,7 @@ class ObservationSpec:
             target = spaces.Box(0.0, np.float32(self.distance_bound_m), (1,), np.float32)
         return spaces.Dict({
             DEPTH_KEY: spaces.Box(0, 255, self.depth_shape, np.uint8),
-            VELOCITY_KEY: spaces.Box(-v, v, (VELOCITY_DIM,), np.float32),
+            VELOCITY_KEY: spaces.Box(-v, v, (self.velocity_dim,), np.float32),
             TARGET_KEY: target,
         })
 
@@ -159,8 +168,14 @@ def target_observation(position_ned_m: ArrayLike, route: RouteFrame, spec: Obser
     return unit.astype(np.float32)
 
 
-def velocity_observation(velocity_ned_mps: ArrayLike, route: RouteFrame, spec: ObservationSpec) \
-        -> NDArray[np.float32]:
-    """The state's velocity term (2,) in m/s, route frame, clipped to the spec's bound."""
+def velocity_observation(velocity_ned_mps: ArrayLike, route: RouteFrame, spec: ObservationSpec,
+                         previous_setpoint_mps: ArrayLike | None = None) -> NDArray[np.float32]:
+    """The state's velocity term in m/s, route frame, clipped to the spec's bound: the estimate's (vx, vy),
+    then, where the spec has it, the previous horizontal setpoint (`policy.action.SetpointShaper.previous_mps`)."""
     v = route_velocity(velocity_ned_mps, route)
+    if spec.previous_setpoint:
+        if previous_setpoint_mps is None:
+            raise ValueError("velocity_observation: this spec's velocity term carries the previous setpoint; "
+                             "pass previous_setpoint_mps")
+        v = np.concatenate([v, np.asarray(previous_setpoint_mps, dtype=np.float64).reshape(2)])
     return np.clip(v, -spec.velocity_bound_mps, spec.velocity_bound_mps).astype(np.float32)

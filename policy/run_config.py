@@ -8,7 +8,7 @@ The sections, by the name used in config files and in "section.field" keys:
     train    TrainConfig (this module)    the run: mission, variant, steps, budgets, seeds, evaluation, logging
     env      policy.env.EnvConfig         the env's own settings: policy rate, stack size and stride, sensor noise
     camera   sim.world.render.CameraConfig   the depth camera (defaults: policy.env.TRAINING_CAMERA)
-    action   policy.action.ActionConfig   the speed limit of a full-scale action
+    action   policy.action.ActionConfig   the speed limit of a full-scale action and the action pipeline
     scenes   TrainingScenes (this module) the generated training scenes (train.mission = generated)
     rewards  policy.config.RewardConfig   the reward constants and switches, started from train.variant's
     ddpg     policy.ddpg.DDPGConfig       the agent
@@ -17,9 +17,10 @@ Each section's defaults are one default instance of its class (`Section.defaults
 once. env, camera, action and rewards are the parts of one `EnvConfig` (`RunConfig.env`); the agent's seed,
 input sizes and scales are derived from the other sections (`derived_ddpg_fields`), never given.
 
-Not settable, on purpose: EnvConfig's time_limit_s, start_jitter_m and velocity_bound_mps (None: the
-mission's own, which evaluation flies too) and ActionConfig's altitude hold (an actor bundle records only
-the speed limit, so evaluation and the bridge fly the default altitude hold; training must as well).
+Not settable, on purpose: EnvConfig's time_limit_s, start_jitter_m, velocity_bound_mps and distance_bound_m
+(None: the mission's own and the contract's rules, which evaluation flies too) and ActionConfig's altitude
+hold (bundles written before the contract was recorded whole carry only the speed limit, and evaluation and
+the bridge fly those with the default altitude hold).
 
 A run's config.json holds these sections (RUN_FORMAT_VERSION 2). Version 1 had one flat `train` section
 with the env's settings and the stack size in `ddpg`; `MOVED_KEYS` says where each of its keys lives now,
@@ -172,8 +173,9 @@ class Section:
 def derived_ddpg_fields(train: TrainConfig, env: EnvConfig) -> dict[str, Any]:
     """The DDPGConfig fields a run derives from its other sections: the seed, the input sizes and their scales."""
     target = DDPGConfig.for_rewards(env.rewards)  # unit vector or distance, by the variant
+    velocity_dim = 2 * target.velocity_dim if env.action.stateful else target.velocity_dim  # + previous setpoint
     return {"seed": train.seed, "stack_k": env.stack_size, "depth_height_px": env.camera.height_px,
-            "depth_width_px": env.camera.width_px, "velocity_dim": target.velocity_dim,
+            "depth_width_px": env.camera.width_px, "velocity_dim": velocity_dim,
             "target_dim": target.target_dim, "target_scale": target.target_scale,
             "velocity_scale_mps": env.action.speed_limit_mps}
 
@@ -189,7 +191,8 @@ SECTIONS: dict[str, Section] = {
     "train": Section(TrainConfig, TrainConfig(), _field_names(TrainConfig)),
     "env": Section(EnvConfig, EnvConfig(), ("policy_rate_hz", "stack_size", "stack_stride", "sensor_noise")),
     "camera": Section(CameraConfig, TRAINING_CAMERA, _field_names(CameraConfig)),
-    "action": Section(ActionConfig, ActionConfig(), ("speed_limit_mps",)),
+    "action": Section(ActionConfig, ActionConfig(), ("speed_limit_mps", "pipeline", "max_setpoint_change_mps",
+                                                      "setpoint_time_constant_s")),
     "scenes": Section(TrainingScenes, TrainingScenes(), _field_names(TrainingScenes)),
     "rewards": Section(RewardConfig, PAPER_VARIANTS[TrainConfig().variant], _field_names(RewardConfig)),
     "ddpg": Section(DDPGConfig, DDPGConfig(), _field_names(DDPGConfig, DERIVED_DDPG_FIELDS)),

@@ -51,9 +51,8 @@ from typing import Any
 
 import numpy as np
 
-from policy.contract import deployment_spec
 from policy.ddpg import DDPGAgent
-from policy.env import NavEnv
+from policy.env import NavEnv, env_deployment
 from policy.evaluate import evaluate, summarize_trials
 from policy.export import export_actor
 from policy.replay import ReplayBuffer
@@ -144,7 +143,7 @@ TRAIN_COLUMNS: tuple[str, ...] = (
     "critic_loss", "actor_loss", "q_mean", "noise_sigma", "eval_score",
 )
 EVAL_FIELDS: tuple[str, ...] = ("success_rate", "cac_percent", "mean_return", "avg_acceleration_mps2",
-                                "avg_curvature_per_m")
+                                "avg_curvature_per_m", "mean_setpoint_change_mps", "p95_setpoint_change_mps")
 
 
 def progress_columns(eval_labels: Sequence[str]) -> list[str]:
@@ -448,7 +447,7 @@ def train(run_dir: Path, run: RunConfig, resume: bool = False, command: Sequence
                     row["eval_score"] = score[0]
                     for label, report in reports.items():
                         for key in EVAL_FIELDS:
-                            row[f"eval_{label}_{key}"] = report[key]
+                            row[f"eval_{label}_{key}"] = report.get(key)
                     improved = state.best_score is None or score > state.best_score
                     if improved:
                         state.best_score, state.best_step = score, step
@@ -542,7 +541,7 @@ def export_run(run_dir: Path, out: Path, which: str = "auto", run: RunConfig | N
         raise UserInputError(f"run directory {run_dir}: has no checkpoints/{which}.pt (the run has not "
                              f"{'evaluated' if which == 'best' else 'checkpointed'} yet)")
     t, env = run.train, run.env_config()
-    spec = deployment_spec(env.rewards, env.camera, env.action.speed_limit_mps, env.policy_rate_hz, env.stack_stride)
+    spec = env_deployment(env)
     training: dict[str, Any] = {"run_dir": str(run_dir), "checkpoint": which, "mission": t.mission,
                                 "variant": t.variant, "command": list(command) or None}
     if paths.state(which).is_file():

@@ -21,11 +21,12 @@ from sim.errors import EXIT_USER_ERROR, run_command_line
 # The optional extras of pyproject.toml, by the top-level packages they bring (mavsdk, pytest and the rest of
 # `[test]` are needed by the tests only).
 EXTRA_OF_PACKAGE = {"jsbsim": "sim", "gymnasium": "sim", "torch": "train", "onnx": "train", "tensorboard": "train",
-                    "rerun": "view"}
-_EXTRA_TITLES = {"sim": "the simulator extra", "train": "the training extra", "view": "the viewer extra"}
+                    "rerun": "view", "ray": "cluster"}
+_EXTRA_TITLES = {"sim": "the simulator extra", "train": "the training extra", "view": "the viewer extra",
+                 "cluster": "the cluster extra (--cluster, RAY_ADDRESS)"}
 # Commands whose parser imports the extra's code while it parses: `train` takes its options from config
 # classes that live beside torch. They are imported before parsing, where `main` sees what is missing.
-_IMPORTED_BEFORE_PARSING = {"train": "policy.train"}
+_IMPORTED_BEFORE_PARSING = {"train": "policy.train", "sweep": "policy.train"}
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -33,6 +34,7 @@ def build_parser() -> argparse.ArgumentParser:
     from bridge import cli as bridge_cli
     from harness import cli as harness_cli
     from lab import cli as lab_cli
+    from lab import sweep as sweep_cli
     from lab.reproduce import cli as reproduce_cli
     from policy import cli as policy_cli
     from sim.mavlink import cli as mavlink_cli
@@ -53,6 +55,7 @@ def build_parser() -> argparse.ArgumentParser:
     # The lab's `fly` and `replay` around the companion computer's `bridge`: the order `snakefly --help` lists.
     lab_cli.register_fly(sub)
     bridge_cli.register(sub)
+    lab_cli.register_bridge_viewing(sub.choices["bridge"])  # --record / --view: the lab's, around the bridge
     lab_cli.register_replay(sub)
     lab_cli.register_view(sub)
     # `evaluate` spans two layers: --pipeline env runs in the policy's env, --pipeline full through SITL,
@@ -62,8 +65,10 @@ def build_parser() -> argparse.ArgumentParser:
     env_evaluate = evaluate.get_default("func")
     evaluate.set_defaults(func=lambda args: lab_cli.evaluate_full_command(args)
                           if args.pipeline == "full" else env_evaluate(args))
-    # `reproduce` trains (policy) and evaluates through the bridge: the lab's, registered last.
+    # `reproduce` trains (policy) and evaluates through the bridge: the lab's, registered last; `sweep` trains runs
+    # in parallel (here or on a Ray cluster).
     reproduce_cli.register(sub)
+    sweep_cli.register(sub)
     return parser
 
 

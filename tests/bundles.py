@@ -12,6 +12,7 @@ from pathlib import Path
 import onnx
 from onnx import TensorProto, helper
 
+from policy.action import ActionConfig
 from policy.bundle import build_manifest, write_bundle
 from policy.contract import CameraSpec, DeploymentSpec
 
@@ -55,9 +56,30 @@ def write_constant_bundle(path: str | Path, action: tuple[float, float], *, came
     onnx.checker.check_model(model)
     onnx_bytes = model.SerializeToString()
     deployment = DeploymentSpec(camera=camera, depth_mode="shallow", shallow_truncate_m=3.0, depth_full_scale_m=3.0,
-                                target_encoding="unit_vector", speed_limit_mps=2.0, policy_rate_hz=policy_rate_hz)
-    manifest = build_manifest(deployment, stack_k=stack_k, velocity_dim=2, target_dim=2, velocity_scale_mps=2.0,
+                                target_encoding="unit_vector", policy_rate_hz=policy_rate_hz,
+                                action=ActionConfig(speed_limit_mps=2.0), stack_size=stack_k)
+    manifest = build_manifest(deployment, velocity_scale_mps=2.0,
                               target_scale=1.0, onnx_bytes=onnx_bytes, onnx_opset=17,
                               versions={"snakefly": "test"},
                               training={"untrained": True, "note": f"test actor: constant action {action}"})
     return write_bundle(path, onnx_bytes, manifest)
+
+
+def format_1_manifest(manifest: dict) -> dict:
+    """A format-2 manifest as format 1 wrote it: the contract spread over camera, depth, target, action and
+    policy_rate_hz, with no pipeline, altitude hold or bounds (bundles written before the contract was whole)."""
+    contract = manifest["contract"]
+    if contract["action"]["pipeline"] != "direct":
+        raise ValueError("format 1 had the direct action pipeline only")
+    legacy = {k: v for k, v in manifest.items() if k != "contract"}
+    legacy["format_version"] = 1
+    legacy["camera"] = dict(contract["camera"])
+    legacy["depth"] = {"mode": contract["depth_mode"], "truncate_m": contract["shallow_truncate_m"],
+                       "uint8_full_scale_m": contract["depth_full_scale_m"], "stack_k": contract["stack_size"],
+                       "stack_stride": contract["stack_stride"]}
+    dim = {"unit_vector": 2, "distance": 1}[contract["target_encoding"]]
+    legacy["target"] = {"encoding": contract["target_encoding"], "dim": dim}
+    legacy["action"] = {"speed_limit_mps": contract["action"]["speed_limit_mps"], "frame": contract["action_frame"],
+                        "scaling": "velocity setpoint (m/s) = action * speed_limit_mps, per axis"}
+    legacy["policy_rate_hz"] = contract["policy_rate_hz"]
+    return legacy

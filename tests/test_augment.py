@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from policy.action import ActionConfig
 from policy.augment import mirror_rows
 from policy.env import EnvConfig, NavEnv
 from policy.replay import Batch
@@ -75,13 +76,18 @@ def test_mirror_rows_rejects_a_mask_of_the_wrong_shape() -> None:
         mirror_rows(batch, np.ones(3, dtype=bool))
 
 
-def test_a_mirrored_scene_flown_with_mirrored_actions_gives_mirrored_observations(tmp_path: Path) -> None:
+@pytest.mark.parametrize("pipeline", ["direct", "rate_limited"])
+def test_a_mirrored_scene_flown_with_mirrored_actions_gives_mirrored_observations(tmp_path: Path,
+                                                                                  pipeline: str) -> None:
+    """With a stateful action pipeline the velocity term carries the previous setpoint too, which mirrors alike."""
     scene = tmp_path / "scene.yaml"
     mirrored = tmp_path / "scene_mirrored.yaml"
     scene.write_text(MISSION_TEMPLATE.format(name="scene", box_y=0.9, box_yaw=20.0, cylinder_y=-2.0))
     mirrored.write_text(MISSION_TEMPLATE.format(name="scene_mirrored", box_y=-0.9, box_yaw=-20.0, cylinder_y=2.0))
-    env = NavEnv(EnvConfig(mission=str(scene), sensor_noise=False))
-    env_mirrored = NavEnv(EnvConfig(mission=str(mirrored), sensor_noise=False))
+    action_config = ActionConfig(pipeline=pipeline)
+    env = NavEnv(EnvConfig(mission=str(scene), sensor_noise=False, action=action_config))
+    env_mirrored = NavEnv(EnvConfig(mission=str(mirrored), sensor_noise=False, action=action_config))
+    assert env.observation_space["velocity"].shape == ((4,) if pipeline != "direct" else (2,))
     obs, _ = env.reset(seed=0, options={"start_m": (2.0, 0.4, 5.0)})
     obs_m, _ = env_mirrored.reset(seed=0, options={"start_m": (2.0, -0.4, 5.0)})
     rng = np.random.default_rng(0)

@@ -385,3 +385,55 @@ def test_load_weights_starts_a_fine_tune_from_another_runs_networks(tmp_path: Pa
 
     with pytest.raises(ValueError, match=r"lstm_hidden = 16.*32"):
         DDPGAgent(replace(TINY, lstm_hidden=32)).load_weights(path)
+
+
+def _paired_batch(cfg: DDPGConfig, n: int, rng: np.random.Generator) -> Batch:
+    """The one-step task, each transition's next observation another random one (what CAPS's L_T compares)."""
+    batch, _ = toy_batch(cfg, n, rng)
+    following, _ = toy_batch(cfg, n, rng)
+    return replace(batch, next_depth=following.depth, next_velocity=following.velocity,
+                   next_target=following.target)
+
+
+def _actions(agent: DDPGAgent, depth: np.ndarray, velocity: np.ndarray, target: np.ndarray) -> np.ndarray:
+    with torch.no_grad():
+        return agent.actor(torch.from_numpy(depth), torch.from_numpy(velocity), torch.from_numpy(target)).numpy()
+
+
+def test_caps_regularisers_make_the_actor_smoother() -> None:
+    """CAPS's temporal term pulls mu(s_t) and mu(s_t+1) together, its spatial term flattens mu around s; both
+    against the same seed's plain run, measured on held-out states."""
+    rng = np.random.default_rng(3)
+    train = _paired_batch(TINY, 1000, rng)
+    held_out = _paired_batch(TINY, 256, rng)
+
+    def trained(**caps: float) -> tuple[DDPGAgent, dict[str, float]]:
+        agent = DDPGAgent(replace(TINY, **caps))
+        draw = np.random.default_rng(4)
+        info: dict[str, float] = {}
+        for _ in range(300):
+            info = agent.update(subset(train, draw.integers(0, 1000, TINY.batch_size)))
+        return agent, info
+
+    def temporal_gap(agent: DDPGAgent) -> float:
+        now = _actions(agent, held_out.depth, held_out.velocity, held_out.target)
+        following = _actions(agent, held_out.next_depth, held_out.next_velocity, held_out.next_target)
+        return float(np.linalg.norm(now - following, axis=1).mean())
+
+    def sensitivity(agent: DDPGAgent) -> float:
+        nudged = held_out.target + np.float32(0.1) * np.random.default_rng(5).standard_normal(
+            held_out.target.shape).astype(np.float32)
+        return float(np.linalg.norm(_actions(agent, held_out.depth, held_out.velocity, nudged)
+                                    - _actions(agent, held_out.depth, held_out.velocity, held_out.target),
+                                    axis=1).mean())
+
+    plain, plain_info = trained()
+    temporal, temporal_info = trained(caps_temporal_weight=2.0)
+    spatial, spatial_info = trained(caps_spatial_weight=2.0, caps_spatial_sigma=0.1)
+    assert "caps_temporal" not in plain_info and "caps_spatial" not in plain_info
+    assert temporal_info["caps_temporal"] >= 0 and spatial_info["caps_spatial"] >= 0
+    assert temporal_gap(plain) > 0.2  # the task wants different actions for different states
+    assert temporal_gap(temporal) < 0.6 * temporal_gap(plain), (temporal_gap(temporal), temporal_gap(plain))
+    assert sensitivity(spatial) < 0.8 * sensitivity(plain), (sensitivity(spatial), sensitivity(plain))
+    with pytest.raises(ValueError, match="caps_temporal_weight"):
+        DDPGConfig(caps_temporal_weight=-1.0)

@@ -3,7 +3,8 @@
 The env pipeline flies the trial again in the env (the shipped w_smooth on ts1, one trial) and records it per env
 step (lab/env_recording.py); the full pipeline records the trial's log directory (lab/recording.py's
 `record_flight`), here the constant forward actor of tests/bundles.py on the open corridor. Both are read back
-with `rerun.chunk.RrdReader`. A bad N is refused in one line before anything flies.
+with `rerun.chunk.RrdReader`. `--view-url` streams the env's trial to a viewer stand-in (tests/viewer_servers.py)
+instead. A bad N, or --view without it, is refused in one line before anything flies.
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ from pathlib import Path
 import pytest
 from bundles import write_constant_bundle, write_open_mission
 from rerun.chunk import RrdReader
+from viewer_servers import SavingViewer
 
 from bridge.mission_log import read_policy_log
 from lab import recording as rec
@@ -53,6 +55,35 @@ def test_env_pipeline_records_the_trial_per_env_step(tmp_path: Path, capsys: pyt
     assert rows[f"/{rec.ENTITY_DEPTH}"] == expected.steps + 1
     for path in (rec.ENTITY_CONTAINER, rec.ENTITY_ROUTE, rec.ENTITY_GOAL, rec.ENTITY_TRUTH_TRAIL):
         assert rows[f"/{path}"] >= 1, path
+    assert rows[f"/{rec.ENTITY_TRUTH_PATH}"] == expected.steps  # the path so far, after every step
+    assert rows[f"/{rec.ENTITY_METRICS_FLIGHT}/success"] == 1 and rows[f"/{rec.ENTITY_METRICS_SUMMARY}"] == 1
+    assert len(RrdReader(rrd).blueprints()) == 1
+
+
+def test_env_pipeline_streams_the_trial_to_a_viewer(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    viewer = SavingViewer(tmp_path / "live.rrd")
+    try:
+        code = main(["evaluate", "--policy", "w_smooth", "--mission", "ts1", "--trials", "1", "--seed", "3",
+                     "--json", "--view-trial", "0", "--view-url", viewer.url])
+    finally:
+        live = viewer.stop()
+    out, err = capsys.readouterr()
+    assert code == 0, err
+    assert len(out.splitlines()) == 1 and json.loads(out)["trials"] == 1
+    assert f"viewer: streaming to {viewer.url}" in err and "viewer: streamed the trial (trial 0, seed 3" in err
+    (expected,) = evaluate(ActorBundle.load(resolve_actor("w_smooth")), load_missions(["ts1"])["ts1"], 1, seed=3)
+    rows = _rows(live)
+    assert rows[f"/{rec.ENTITY_ACTION}"] == expected.steps
+    assert rows[f"/{ENTITY_REWARD}/total"] == expected.steps
+    assert rows[f"/{rec.ENTITY_METRICS_FLIGHT}/path_length_m"] == 1
+
+
+def test_view_without_view_trial_is_refused(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    code = main(["evaluate", "--policy", "w_smooth", "--mission", "ts1", "--trials", "1", "--view"])
+    _, err = capsys.readouterr()
+    assert code == 2
+    assert err.strip().splitlines() == ["snakefly: error: --view: say which trial to record with --view-trial N "
+                                        "(0-based)"]
 
 
 @pytest.mark.parametrize("pipeline", ["env", "full"])

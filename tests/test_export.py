@@ -6,22 +6,30 @@ import json
 import subprocess
 import sys
 import zipfile
-from dataclasses import replace
+from dataclasses import asdict, replace
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 
+from policy.action import ActionConfig
 from policy.bundle import ActorBundle, BundleError, onnx_sha256
 from policy.config import PAPER_VARIANTS, RewardConfig
-from policy.contract import CameraSpec, deployment_spec
+from policy.contract import CameraSpec, DeploymentSpec, deployment_spec
 from policy.ddpg import DDPGAgent, DDPGConfig
 from policy.export import export_actor, make_untrained_bundle, random_observation
+from tests.bundles import format_1_manifest
 
 REPO = Path(__file__).resolve().parent.parent
 CAMERA = CameraSpec(width_px=16, height_px=12, hfov_deg=90.0, max_range_m=20.0, depth_kind="planar")
 SMALL = DDPGConfig(stack_k=3, depth_height_px=12, depth_width_px=16, lstm_hidden=32, head_hidden=64, seed=5)
+
+
+def small_contract(rewards: RewardConfig, camera: CameraSpec, speed_limit_mps: float, policy_rate_hz: float,
+                   **fields: int) -> DeploymentSpec:
+    """The contract of SMALL's three-frame stack."""
+    return deployment_spec(rewards, camera, speed_limit_mps, policy_rate_hz, stack_size=SMALL.stack_k, **fields)
 
 
 def spread_actor(agent: DDPGAgent, seed: int) -> None:
@@ -39,7 +47,7 @@ def exported(tmp_path_factory: pytest.TempPathFactory) -> tuple[DDPGAgent, Path]
     agent = DDPGAgent(SMALL)
     spread_actor(agent, 0)
     path = tmp_path_factory.mktemp("bundle") / "actor.snakefly"
-    export_actor(agent, path, deployment_spec(RewardConfig(), CAMERA, 2.0, 10.0), training={"command": "test"})
+    export_actor(agent, path, small_contract(RewardConfig(), CAMERA, 2.0, 10.0), training={"command": "test"})
     return agent, path
 
 
@@ -55,7 +63,7 @@ def assert_parity(agent: DDPGAgent, bundle: ActorBundle, n: int, seed: int) -> N
 def test_bundle_carries_the_averaged_actor_when_it_is_on(tmp_path: Path) -> None:
     agent = DDPGAgent(replace(SMALL, actor_average_tau=0.01))
     spread_actor(agent, 1)  # the online actor now differs from its average, which kept the small init
-    path = export_actor(agent, tmp_path / "actor.snakefly", deployment_spec(RewardConfig(), CAMERA, 2.0, 10.0))
+    path = export_actor(agent, tmp_path / "actor.snakefly", small_contract(RewardConfig(), CAMERA, 2.0, 10.0))
     bundle = ActorBundle.load(path)
     rng = np.random.default_rng(2)
     observations = [random_observation(agent.cfg, rng) for _ in range(20)]
@@ -74,10 +82,16 @@ def test_bundle_matches_the_torch_actor(exported: tuple[DDPGAgent, Path]) -> Non
     m = bundle.manifest
     assert bundle.depth_shape == (3, 12, 16)
     assert m["inputs"]["depth"]["dtype"] == "uint8"
-    assert m["camera"]["width_px"] == 16 and m["camera"]["hfov_deg"] == 90.0
-    assert m["depth"] == {"mode": "shallow", "truncate_m": 5.0, "uint8_full_scale_m": 5.0, "stack_k": 3,
-                          "stack_stride": 1}
-    assert m["target"] == {"encoding": "unit_vector", "dim": 2}
+    contract = m["contract"]
+    assert m["format_version"] == 2
+    assert contract["camera"]["width_px"] == 16 and contract["camera"]["hfov_deg"] == 90.0
+    assert {k: contract[k] for k in ("depth_mode", "shallow_truncate_m", "depth_full_scale_m", "stack_size",
+                                     "stack_stride", "target_encoding")} == {
+        "depth_mode": "shallow", "shallow_truncate_m": 5.0, "depth_full_scale_m": 5.0, "stack_size": 3,
+        "stack_stride": 1, "target_encoding": "unit_vector"}
+    assert contract["action"] == asdict(ActionConfig())  # the action config whole: pipeline and altitude hold
+    assert DeploymentSpec.from_mapping(contract) == bundle.deployment
+    assert m["inputs"]["velocity"]["components"] == ["estimate_vx", "estimate_vy"]
     assert bundle.speed_limit_mps == 2.0 and bundle.policy_rate_hz == 10.0
     assert m["versions"]["torch"] == torch.__version__ and m["onnx"]["opset"] == 17
     assert m["training"]["command"] == "test" and m["training"]["seed"] == 5
@@ -97,7 +111,7 @@ def test_parity_for_the_other_network_variants(tmp_path: Path) -> None:
     spread_actor(agent, 1)
     checkpoint = tmp_path / "agent.pt"
     agent.save(checkpoint)
-    path = export_actor(checkpoint, tmp_path / "dist.snakefly", deployment_spec(rewards, CAMERA, 1.5, 5.0))
+    path = export_actor(checkpoint, tmp_path / "dist.snakefly", small_contract(rewards, CAMERA, 1.5, 5.0))
     bundle = ActorBundle.load(path)
     assert bundle.target_encoding == "distance" and bundle.depth_mode == "deep"
     assert bundle.depth_full_scale_m == 20.0
@@ -108,9 +122,9 @@ def test_export_refuses_fields_that_do_not_fit_the_network(tmp_path: Path) -> No
     agent = DDPGAgent(SMALL)
     wide = replace(CAMERA, width_px=32)
     with pytest.raises(ValueError, match="32x12 px does not fit"):
-        export_actor(agent, tmp_path / "x.snakefly", deployment_spec(RewardConfig(), wide, 2.0, 10.0))
+        export_actor(agent, tmp_path / "x.snakefly", small_contract(RewardConfig(), wide, 2.0, 10.0))
     with pytest.raises(ValueError, match="target_encoding 'distance'"):
-        export_actor(agent, tmp_path / "x.snakefly", deployment_spec(PAPER_VARIANTS["deep_dist"], CAMERA, 2.0, 10.0))
+        export_actor(agent, tmp_path / "x.snakefly", small_contract(PAPER_VARIANTS["deep_dist"], CAMERA, 2.0, 10.0))
     assert not (tmp_path / "x.snakefly").exists()
 
 
@@ -169,22 +183,35 @@ def test_bad_bundles_fail_with_clear_errors(exported: tuple[DDPGAgent, Path], tm
                                  fix_checksum=True))
 
     def drop_hfov(m: dict) -> None:
-        del m["camera"]["hfov_deg"]
+        del m["contract"]["camera"]["hfov_deg"]
 
-    with pytest.raises(BundleError, match=r"nohfov\.snakefly: manifest field 'camera\.hfov_deg' is missing"):
+    with pytest.raises(BundleError, match=r"nohfov\.snakefly: manifest field contract\.camera\.hfov_deg is missing"):
         ActorBundle.load(rewrite(good, tmp_path / "nohfov.snakefly", manifest_edit=drop_hfov))
 
     def future(m: dict) -> None:
-        m["format_version"] = 2
+        m["format_version"] = 3
 
-    with pytest.raises(BundleError, match=r"future\.snakefly: manifest field 'format_version' = 2 is not supported"):
+    with pytest.raises(BundleError, match=r"future\.snakefly: manifest field 'format_version' = 3 is not supported"):
         ActorBundle.load(rewrite(good, tmp_path / "future.snakefly", manifest_edit=future))
 
     def bad_rate(m: dict) -> None:
-        m["policy_rate_hz"] = -10
+        m["contract"]["policy_rate_hz"] = -10
+
+    with pytest.raises(BundleError, match=r"policy_rate_hz = -10"):
+        ActorBundle.load(rewrite(good, tmp_path / "rate.snakefly", manifest_edit=bad_rate))
+
+    def bad_pipeline(m: dict) -> None:
+        m["contract"]["action"]["pipeline"] = "teleport"
+
+    with pytest.raises(BundleError, match=r"contract\.action.*pipeline = 'teleport'"):
+        ActorBundle.load(rewrite(good, tmp_path / "pipeline.snakefly", manifest_edit=bad_pipeline))
+
+    def v1_bad_rate(m: dict) -> None:  # the format-1 reader checks its own sections
+        m.clear()
+        m.update(format_1_manifest(ActorBundle.load(good).manifest), policy_rate_hz=-10)
 
     with pytest.raises(BundleError, match=r"manifest field 'policy_rate_hz' = -10"):
-        ActorBundle.load(rewrite(good, tmp_path / "rate.snakefly", manifest_edit=bad_rate))
+        ActorBundle.load(rewrite(good, tmp_path / "rate1.snakefly", manifest_edit=v1_bad_rate))
 
     def bad_shape(m: dict) -> None:
         m["inputs"]["depth"]["shape"] = [3, 12, 17]
@@ -267,16 +294,17 @@ def test_stack_stride_travels_in_the_manifest_to_env_and_runtime(tmp_path: Path)
 
     agent = DDPGAgent(SMALL)
     path = tmp_path / "strided.snakefly"
-    export_actor(agent, path, deployment_spec(RewardConfig(), CAMERA, 2.0, 10.0, stack_stride=3), training={})
+    export_actor(agent, path, small_contract(RewardConfig(), CAMERA, 2.0, 10.0, stack_stride=3), training={})
     bundle = ActorBundle.load(path)
-    assert bundle.manifest["depth"]["stack_stride"] == 3 and bundle.stack_stride == 3
+    assert bundle.manifest["contract"]["stack_stride"] == 3 and bundle.stack_stride == 3
     assert env_config_for_bundle(bundle, "ts1").stack_stride == 3
     assert PolicyRuntime(bundle, load_mission("ts1"), bundle_camera(bundle)).spec.stack_stride == 3
     # A bundle written before the field existed reads as stride 1; a bad stride is refused by name.
     with zipfile.ZipFile(path) as zf:
         onnx_bytes = zf.read("actor.onnx")
-    depth = {k: v for k, v in bundle.manifest["depth"].items() if k != "stack_stride"}
-    old = write_bundle(tmp_path / "old.snakefly", onnx_bytes, dict(bundle.manifest, depth=depth))
+    v1 = format_1_manifest(bundle.manifest)
+    depth = {k: v for k, v in v1["depth"].items() if k != "stack_stride"}
+    old = write_bundle(tmp_path / "old.snakefly", onnx_bytes, dict(v1, depth=depth))
     assert ActorBundle.load(old).stack_stride == 1
     with pytest.raises(BundleError, match=r"depth\.stack_stride"):
-        write_bundle(tmp_path / "bad.snakefly", onnx_bytes, dict(bundle.manifest, depth=dict(depth, stack_stride=0)))
+        write_bundle(tmp_path / "bad.snakefly", onnx_bytes, dict(v1, depth=dict(depth, stack_stride=0)))

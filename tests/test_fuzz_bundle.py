@@ -59,15 +59,15 @@ def _write(path: Path, members: list[tuple[str, bytes]]) -> Path:
 def _manifest_text_variants(manifest: dict) -> dict[str, bytes]:
     text = json.dumps(manifest)
     bad_mount = json.loads(text)
-    bad_mount["camera"]["mount_rpy_deg"] = [[0.0], 0.0, 0.0]
+    bad_mount["contract"]["camera"]["mount_rpy_deg"] = [[0.0], 0.0, 0.0]
     short_mount = json.loads(text)
-    short_mount["camera"]["mount_offset_frd_m"] = [0.0, 0.0]
+    short_mount["contract"]["camera"]["mount_offset_frd_m"] = [0.0, 0.0]
     zero_width = json.loads(text)
-    zero_width["camera"]["width_px"] = 0
+    zero_width["contract"]["camera"]["width_px"] = 0
     return {
         "nesting": text.replace('"training": {', '"training": {"deep": ' + "[" * 200_000 + "]" * 200_000 + ", ", 1)
                        .encode(),
-        "digits": text.replace('"format_version": 1', '"format_version": ' + "9" * 5000, 1).encode(),
+        "digits": text.replace('"format_version": 2', '"format_version": ' + "9" * 5000, 1).encode(),
         "mount type": json.dumps(bad_mount).encode(),
         "mount length": json.dumps(short_mount).encode(),
         "width 0": json.dumps(zero_width).encode(),

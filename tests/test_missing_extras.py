@@ -78,12 +78,15 @@ NEEDS_AN_EXTRA = [
     (["reproduce", "table1", "--out", "repro", "--use-shipped", "--trials", "1"], "sim", "jsbsim"),
     (["view", "flight.rrd"], "view", "rerun"),
     (["replay", "some_log_dir", "--record", "flight.rrd"], "view", "rerun"),  # told before the replay runs
+    (["replay", "some_log_dir", "--view"], "view", "rerun"),
+    (["bridge", "--connect", "udpin:0.0.0.0:14540", "--mission", "ts1", "--policy", "w_smooth", "--view"], "view",
+     "rerun"),  # the lab's --view around the companion computer's command: told before it connects
 ]
 
 
 @pytest.mark.parametrize(("argv", "extra", "package"), NEEDS_AN_EXTRA,
                          ids=["evaluate", "evaluate-full", "train", "train-help", "sitl", "fly", "export", "reproduce",
-                              "view", "replay-record"])
+                              "view", "replay-record", "replay-view", "bridge-view"])
 def test_a_command_without_its_extra_says_which_in_one_line(companion: Path, tmp_path: Path, argv: list[str],
                                                             extra: str, package: str) -> None:
     argv = [a.replace("{port}", str(free_udp_port())) for a in argv]

@@ -12,6 +12,7 @@ import argparse
 import sys
 from pathlib import Path
 
+from lab.cluster import add_cluster_argument
 from lab.reproduce.plan import DEFAULT_TRIALS_PER_SCENE, ReproduceConfig
 from sim.errors import UserInputError
 
@@ -56,7 +57,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--pipeline", default="full", metavar="full|env",
                    help="full: SITL + MAVLink + bridge (default); env: the Gymnasium env in process (fast)")
     p.add_argument("--jobs", type=int, default=None, metavar="J",
-                   help="worker processes for the trials (default: the usable cores)")
+                   help="worker processes for the trials (default: the usable cores; with --cluster, the most "
+                        "trials at once, default the cluster's CPUs)")
+    add_cluster_argument(p)
     p.add_argument("--time-limit-s", type=float, default=None, metavar="S",
                    help="simulated seconds per trial instead of the scenes' own (not the paper's setting)")
     p.add_argument("--trial-timeout-s", type=float, default=ReproduceConfig.trial_timeout_s, metavar="S",
@@ -87,7 +90,8 @@ def config_from_args(args: argparse.Namespace) -> ReproduceConfig:
             per_model.append((name, path))
     return ReproduceConfig(table=args.table, out_dir=args.out, use_shipped=args.use_shipped,
                            actors_dir=args.actors_dir, allow_missing=args.allow_missing, trials=args.trials,
-                           seed=args.seed, pipeline=args.pipeline, jobs=args.jobs, time_limit_s=args.time_limit_s,
+                           seed=args.seed, pipeline=args.pipeline, jobs=args.jobs, cluster=args.cluster,
+                           time_limit_s=args.time_limit_s,
                            trial_timeout_s=args.trial_timeout_s, steps=args.steps, train_seed=args.train_seed,
                            config_all=shared, config_per_model=tuple(per_model))
 

@@ -59,7 +59,10 @@ class ReproduceConfig:
     pipeline: str = "full"
     """How each trial is flown: one of PIPELINES."""
     jobs: int | None = None
-    """Worker processes for the trials (default: the usable cores)."""
+    """Worker processes for the trials (default: the usable cores; with a cluster, the most trials at once)."""
+    cluster: str | None = None
+    """A Ray cluster's address for the trials (default RAY_ADDRESS; neither: this machine). Not a setting of the
+    results: a cluster's trials equal the local ones."""
     time_limit_s: float | None = None
     """Override of the scenes' trials.time_limit_s (not the paper's setting; recorded in the results)."""
     trial_timeout_s: float = 300.0

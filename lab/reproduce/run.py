@@ -20,6 +20,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from lab.cluster import cluster_address, executor_for
 from lab.reproduce.actors import resolve_shipped, run_configs, train_model
 from lab.reproduce.paper import MODEL_TITLES, SCENES
 from lab.reproduce.plan import (
@@ -98,7 +99,8 @@ class ReproduceResult:
 
 
 def collect_results(config: ReproduceConfig, entries: Sequence[ModelEntry], command: Sequence[str],
-                    raw_argv: Sequence[str], started: float, date: str, machine: str) -> dict[str, Any]:
+                    raw_argv: Sequence[str], started: float, date: str, machine: str,
+                    cluster: str | None = None) -> dict[str, Any]:
     """results.json's object."""
     statuses = {e.status for e in entries}
     status = "complete" if statuses <= {"evaluated"} else \
@@ -111,7 +113,7 @@ def collect_results(config: ReproduceConfig, entries: Sequence[ModelEntry], comm
                      "seed": config.seed, "trial_seeds": "seed + i for trial i of each scene",
                      "scenes": list(SCENES), "time_limit_s": config.time_limit_s,
                      "trial_timeout_s": config.trial_timeout_s if config.pipeline == "full" else None,
-                     "jobs": config.workers, "use_shipped": config.use_shipped,
+                     "jobs": config.workers, "cluster": cluster, "use_shipped": config.use_shipped,
                      "actors_dir": str(config.actors) if config.use_shipped else None,
                      "steps": config.steps, "train_seed": config.train_seed,
                      "config_all": str(config.config_all) if config.config_all else None,
@@ -148,13 +150,16 @@ def reproduce(config: ReproduceConfig, raw_argv: Sequence[str] = (), console: An
         runs: dict[str, tuple[Any, dict[str, Any]]] = {}
     else:
         runs = run_configs(config, entries)
+    # A cluster is connected to once, before anything runs (a wrong address is found first).
+    executor = executor_for(config.cluster, config.jobs) if cluster_address(config.cluster) is not None else None
     config.out_dir.mkdir(parents=True, exist_ok=True)
     command = canonical_command(config)
     started, date, machine = time.monotonic(), dt.datetime.now(dt.UTC).strftime("%Y-%m-%d %H:%M UTC"), \
         describe_machine()
 
     def save() -> dict[str, Any]:
-        results = collect_results(config, entries, command, raw_argv, started, date, machine)
+        results = collect_results(config, entries, command, raw_argv, started, date, machine,
+                                  executor.description if executor is not None else None)
         write_results(config.out_dir, results)
         return results
 
@@ -168,7 +173,7 @@ def reproduce(config: ReproduceConfig, raw_argv: Sequence[str] = (), console: An
                 if not train_model(e, run, overrides, config.out_dir, command, console):
                     interrupted = True
                     break
-            evaluate_model(e, config, console, progress, runner)
+            evaluate_model(e, config, console, progress, runner, executor)
         except KeyboardInterrupt:
             e.status, e.note = "interrupted", e.note or "stopped by Ctrl-C"
             interrupted = True

@@ -185,7 +185,8 @@ def results_markdown(results: Mapping[str, Any]) -> str:
     if s["time_limit_s"] is not None:
         lines.append(f"- **Time limit:** {s['time_limit_s']:g} s per trial instead of the scenes' own (not the "
                      "paper's setting)")
-    lines += [f"- **Machine:** {results['machine']}",
+    lines += [f"- **Machine:** {results['machine']}"
+              + (f"; trials on the {s['cluster']}" if s.get("cluster") else ""),
               "- **Versions:** " + ", ".join(f"{k} {v}" for k, v in results["versions"].items()),
               f"- **Wall time:** {results['wall_s']:.0f} s"]
     if results["status"] != "complete":

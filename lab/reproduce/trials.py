@@ -2,10 +2,10 @@
 
 `--pipeline full` flies every trial through SITL + MAVLink + bridge (`lab.evaluate_full`, which writes the
 CSV, its own results.md/json and the trials' logs); `--pipeline env` runs the bundle in the Gymnasium env
-(`policy.evaluate`), in this process or in a pool of worker processes, and writes the same columns where
-they apply plus the episode return. Trial i of every scene uses seed `seed` + i and starts where
-`sim.world.trials.trial_start` puts it, in both pipelines; the env's trials are identical for any number
-of workers.
+(`policy.evaluate`), in this process or on one of `lab.cluster`'s executors (worker processes here, or a Ray
+cluster with --cluster), and writes the same columns where they apply plus the episode return. Trial i of
+every scene uses seed `seed` + i and starts where `sim.world.trials.trial_start` puts it, in both pipelines;
+the env's trials are identical for any number of workers, here or on a cluster.
 
 An evaluation is complete when `eval/<model>/reproduce.json` is written, after its last trial, with the
 settings its rows depend on (`eval_fingerprint`): the same settings again reuse it, a new actor with the
@@ -18,13 +18,13 @@ import csv
 import json
 import math
 import shutil
-import signal
 import time
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
+from lab.cluster import Executor, Job, LocalExecutor, cluster_address, executor_for
 from lab.evaluate_full import CSV_FIELDS, METRIC_FIELDS, FullEvalConfig, evaluate_full, progress_bar, summarize_rows
 from lab.reproduce.actors import file_sha256
 from lab.reproduce.paper import SCENES
@@ -97,46 +97,49 @@ class EnvTrialRunner:
                 "wall_s": time.monotonic() - t0}
 
 
-_WORKER_RUNNER: EnvTrialRunner | None = None
+def env_failed_row(spec: EnvTrialSpec, outcome: str, reason: str, wall_s: float) -> dict[str, Any]:
+    """The row of an env trial without a result (its worker died twice, or it hung): not a success."""
+    start = trial_start(scene_mission(spec.mission, spec.time_limit_s), spec.seed)
+    return {"mission": spec.mission, "trial": spec.index, "seed": spec.seed, "start_x_m": start[0],
+            "start_y_m": start[1], "start_z_m": start[2], "outcome": outcome, "reason": reason,
+            **dict.fromkeys(METRIC_FIELDS), "success": False, "collided": False, "steps": None,
+            "episode_return": None, "wall_s": wall_s}
 
 
-def _worker_init() -> None:
-    """A pool worker: Ctrl-C is the parent's to handle (it terminates the pool)."""
-    global _WORKER_RUNNER
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    _WORKER_RUNNER = EnvTrialRunner()
+@dataclass(frozen=True)
+class EnvTrialJob(Job):
+    """An env-pipeline trial as a `lab.cluster` task: it reads its bundle, writes nothing."""
 
+    def runner(self) -> EnvTrialRunner:
+        return EnvTrialRunner()
 
-def _worker_trial(spec: EnvTrialSpec) -> dict[str, Any]:
-    assert _WORKER_RUNNER is not None
-    return _WORKER_RUNNER(spec)
+    def failed(self, spec: EnvTrialSpec, outcome: str, reason: str, wall_s: float) -> dict[str, Any]:
+        return env_failed_row(spec, outcome, reason, wall_s)
+
+    def inputs(self, spec: EnvTrialSpec) -> tuple[str]:
+        return (spec.bundle_path,)
+
+    def relocate(self, spec: EnvTrialSpec, files: Mapping[str, str], out_dir: str | None) -> EnvTrialSpec:
+        return replace(spec, bundle_path=files[spec.bundle_path])
+
+    def label(self, spec: EnvTrialSpec) -> str:
+        return f"{spec.mission} trial {spec.index} (seed {spec.seed})"
 
 
 def run_env_trials(specs: Sequence[EnvTrialSpec], jobs: int, on_row: Callable[[dict[str, Any]], None],
-                   runner: EnvTrialRunner | None = None) -> list[dict[str, Any]]:
-    """Every spec's row, in spec order; in this process with jobs = 1, else in a pool of `jobs` processes."""
-    rows: dict[tuple[str, int], dict[str, Any]] = {}
-    if jobs <= 1 or len(specs) <= 1:
+                   runner: EnvTrialRunner | None = None, executor: Executor | None = None) -> list[dict[str, Any]]:
+    """Every spec's row, in spec order: on `executor` when one is given; else in this process with jobs = 1, or
+    on `jobs` local worker processes."""
+    if executor is None and (jobs <= 1 or len(specs) <= 1):
         runner = runner if runner is not None else EnvTrialRunner()
+        rows = []
         for spec in specs:
-            row = runner(spec)
-            rows[(row["mission"], row["trial"])] = row
-            on_row(row)
-    else:
-        from multiprocessing import get_context
-
-        pool = get_context("spawn").Pool(min(jobs, len(specs)), initializer=_worker_init)
-        try:
-            for row in pool.imap_unordered(_worker_trial, specs):
-                rows[(row["mission"], row["trial"])] = row
-                on_row(row)
-            pool.close()
-        except BaseException:
-            pool.terminate()  # Ctrl-C or a failed trial: no worker goes on flying
-            raise
-        finally:
-            pool.join()
-    return [rows[(s.mission, s.index)] for s in specs]
+            rows.append(runner(spec))
+            on_row(rows[-1])
+        return rows
+    if executor is None:
+        executor = LocalExecutor(min(jobs, len(specs)))
+    return executor.map(EnvTrialJob(), specs, lambda i, row: on_row(row))
 
 
 def write_trials_csv(path: Path, columns: Sequence[str], rows: Sequence[Mapping[str, Any]]) -> None:
@@ -174,8 +177,11 @@ def eval_fingerprint(config: ReproduceConfig, bundle: Path) -> dict[str, Any]:
 
 
 def evaluate_model(entry: ModelEntry, config: ReproduceConfig, console: Any, progress: bool = True,
-                   runner: EnvTrialRunner | None = None) -> None:
-    """Evaluate the entry's bundle on the scenes (or reuse a complete evaluation with the same settings)."""
+                   runner: EnvTrialRunner | None = None, executor: Executor | None = None) -> None:
+    """Evaluate the entry's bundle on the scenes (or reuse a complete evaluation with the same settings).
+
+    executor: where the trials run (default: `config.cluster`'s Ray cluster, else worker processes here).
+    """
     assert entry.bundle is not None
     eval_dir = entry.eval_dir(config.out_dir)
     marker = eval_dir / EVAL_MARKER
@@ -199,17 +205,20 @@ def evaluate_model(entry: ModelEntry, config: ReproduceConfig, console: Any, pro
         shutil.rmtree(eval_dir)
     eval_dir.mkdir(parents=True)
     total = len(SCENES) * config.trials
+    if executor is None and (config.pipeline == "full" or cluster_address(config.cluster) is not None):
+        executor = executor_for(config.cluster, config.jobs if cluster_address(config.cluster) else config.workers)
+    where = executor.description if executor is not None else "in this process"
     console.print(f"  {entry.name}: evaluating {entry.bundle} on {', '.join(SCENES)}: {total} trials, "
-                  f"{config.pipeline} pipeline, {min(config.workers, total)} worker(s)")
+                  f"{config.pipeline} pipeline, {where}")
     if config.pipeline == "full":
-        evaluate_full(entry.bundle, list(SCENES), config.trials, config.seed, workers=config.workers,
-                      out_dir=eval_dir, config=FullEvalConfig(trial_timeout_s=config.trial_timeout_s),
-                      time_limit_s=config.time_limit_s, progress=progress)
+        evaluate_full(entry.bundle, list(SCENES), config.trials, config.seed, out_dir=eval_dir,
+                      config=FullEvalConfig(trial_timeout_s=config.trial_timeout_s),
+                      time_limit_s=config.time_limit_s, progress=progress, executor=executor)
     else:
         specs = [EnvTrialSpec(scene, i, trial_seed(config.seed, i), str(entry.bundle.resolve()), config.time_limit_s)
                  for scene in SCENES for i in range(config.trials)]
         with progress_bar(progress, total, entry.name) as advance:
-            rows = run_env_trials(specs, config.workers, advance, runner)
+            rows = run_env_trials(specs, config.workers, advance, runner, executor)
         write_trials_csv(eval_dir / TRIALS_CSV, env_csv_fields(), rows)
         report = {"policy": entry.name, "bundle": str(entry.bundle), "pipeline": "env", "seed": config.seed,
                   **summarize_rows(rows), "missions": {s: summarize_rows([r for r in rows if r["mission"] == s])

@@ -118,6 +118,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--fault", type=_fault, action="append", default=[], metavar="KIND@START[+DUR][:MAG[:AXIS]]",
                    help="inject a sensor fault at a simulated time (repeatable): gps_jump@20s:50m, "
                         "gps_jump@20s+3s:50m:e, gps_loss@20s+5s, imu_bias@20s:0.5mps2:x (docs/reliability.md)")
+    from sim.px4.cli import add_px4_arguments
+
+    add_px4_arguments(p)  # --autopilot builtin|px4, --px4 DIR (docs/px4.md)
 
 
 def config_from_args(args: argparse.Namespace) -> SitlConfig:
@@ -180,6 +183,10 @@ def run_command(args: argparse.Namespace) -> int:
     geofence, crashes and what was hit, take-off, landing) is printed as it is said, one flushed line each
     (a parent such as `SitlProcess` reads them through a pipe).
     """
+    if getattr(args, "autopilot", "builtin") == "px4":
+        from sim.px4.cli import run_px4_command
+
+        return run_px4_command(args)
     config = config_from_args(args)
     runner = SitlRunner(config)
     runner.autopilot.status_listener = _print_console_line

@@ -53,7 +53,8 @@ log = logging.getLogger(__name__)
 SIGNING_REFRESH_PERIOD_S = 1.0
 
 # In --speed max the sockets are polled every this many physics steps (20 ms simulated at 250 Hz, well
-# under a millisecond of wall time): one select() per step would cost a tenth of the loop.
+# under a millisecond of wall time): one select() per step would cost a tenth of the loop. In lockstep only
+# the polls at lockstep boundaries read; the others just send.
 FAST_MODE_POLL_EVERY_STEPS = 5
 
 READY_LINE = "snakefly sitl: ready"
@@ -337,7 +338,14 @@ class SitlRunner:
                 step_count += 1
                 self.endpoint.publish()
                 if real_time or step_count % FAST_MODE_POLL_EVERY_STEPS == 0:
-                    self._serve(0.0)
+                    if real_time or lock is None or lock.client_lost or step_count % self._lockstep_period_steps == 0:
+                        self._serve(0.0)
+                    else:
+                        # Fast lockstep between boundaries: send only. What the client sent is read at the
+                        # boundary, so it takes effect there whatever the wall-clock timing (a reply that beat a
+                        # mid-period poll, when this process lost its core between sending and polling, took
+                        # effect a few steps earlier and the flight was not repeatable).
+                        self.endpoint.flush()
         finally:
             self.endpoint.flush()
             self.stats.steps += step_count
