@@ -37,6 +37,7 @@ from lab.recording import (
     ENTITY_ACTION,
     ENTITY_CAMERA,
     ENTITY_DEPTH,
+    ENTITY_DEPTH_STACK,
     ENTITY_SETPOINT,
     ENTITY_SETPOINT_ARROW,
     ENTITY_TRUTH_PATH,
@@ -133,9 +134,11 @@ class _RecordingEnv:
         rec.log(ENTITY_TRUTH_SCALARS, rr.Scalars(position))
         origin, axes = self._env.renderer.camera_pose_mission(mission_to_ned(position), q_wxyz)
         rec.log(ENTITY_CAMERA, rr.Transform3D(translation=origin, mat3x3=axes))
-        newest = np.asarray(obs[DEPTH_KEY])[-1]  # the stack is oldest first, newest last
-        rec.log(ENTITY_DEPTH, rr.DepthImage(uint8_to_depth(newest, self._full_scale_m), meter=1.0,
+        stack = np.asarray(obs[DEPTH_KEY])  # oldest first, newest last
+        rec.log(ENTITY_DEPTH, rr.DepthImage(uint8_to_depth(stack[-1], self._full_scale_m), meter=1.0,
                                             depth_range=(0.0, self._full_scale_m)))
+        rec.log(ENTITY_DEPTH_STACK, rr.DepthImage(uint8_to_depth(np.hstack(list(stack)), self._full_scale_m),
+                                                  meter=1.0, depth_range=(0.0, self._full_scale_m)))
 
 
 def env_blueprint(mission: Mission | None = None) -> Any:

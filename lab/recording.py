@@ -27,7 +27,8 @@ paths (docs/viewer.md):
   step; `world/estimate/path`: the estimated path so far, per step; `world/estimate/trail` (static): all of it.
 * `world/camera`: the depth camera at the estimated pose per step (`Transform3D` + `Pinhole`, camera axes
   forward, right, down); `world/camera/depth`: the newest frame of the stack the actor saw, a depth image in
-  metres (uint8 code * full scale / 255, the contract's `depth_full_scale_m`), per step with a stack.
+  metres (uint8 code * full scale / 255, the contract's `depth_full_scale_m`), per step with a stack;
+  `actor/depth_stack`: the whole stack the actor read at that step, its k frames side by side, oldest left.
 * `world/setpoint`: the velocity setpoint sent, an arrow from the estimated position (mission frame, m/s).
 * `actor/action`: the actor's raw output (two scalars, vx and vy, in [-1, 1]; NaN when there was none);
   `setpoint/velocity_mps`: the setpoint sent (x, y, z, mission frame); `ekf/velocity_mps`: the velocity flown
@@ -98,6 +99,7 @@ ENTITY_ESTIMATE_PATH = "world/estimate/path"
 ENTITY_ESTIMATE_TRAIL = "world/estimate/trail"
 ENTITY_CAMERA = "world/camera"
 ENTITY_DEPTH = "world/camera/depth"
+ENTITY_DEPTH_STACK = "actor/depth_stack"
 ENTITY_SETPOINT_ARROW = "world/setpoint"
 ENTITY_ACTION = "actor/action"
 ENTITY_SETPOINT = "setpoint/velocity_mps"
@@ -514,6 +516,9 @@ class FlightRecorder:
             newest = stack[-1]  # the stack is oldest first, newest last (bundle manifest)
             rec.log(ENTITY_DEPTH, rr.DepthImage(uint8_to_depth(newest, self.full_scale_m), meter=1.0,
                                                 depth_range=(0.0, self.full_scale_m)))
+            # The whole stack the actor read, its k frames side by side, oldest on the left.
+            rec.log(ENTITY_DEPTH_STACK, rr.DepthImage(uint8_to_depth(np.hstack(list(stack)), self.full_scale_m),
+                                                      meter=1.0, depth_range=(0.0, self.full_scale_m)))
             self.depth_frames += 1
         setpoint_velocity = ned_to_mission(_vector(step.get("setpoint"), "velocity_ned_mps", 3))
         rec.log(ENTITY_ACTION, rr.Scalars(_vector(step.get("actor"), "action", 2)))

@@ -53,6 +53,7 @@ def test_env_pipeline_records_the_trial_per_env_step(tmp_path: Path, capsys: pyt
         assert rows[f"/{ENTITY_REWARD}/{term}"] == expected.steps, term
     assert rows[f"/{rec.ENTITY_TRUTH_POSITION}"] == expected.steps + 1  # the reset's and every step's
     assert rows[f"/{rec.ENTITY_DEPTH}"] == expected.steps + 1
+    assert rows[f"/{rec.ENTITY_DEPTH_STACK}"] == expected.steps + 1
     for path in (rec.ENTITY_CONTAINER, rec.ENTITY_ROUTE, rec.ENTITY_GOAL, rec.ENTITY_TRUTH_TRAIL):
         assert rows[f"/{path}"] >= 1, path
     assert rows[f"/{rec.ENTITY_TRUTH_PATH}"] == expected.steps  # the path so far, after every step

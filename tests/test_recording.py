@@ -96,7 +96,8 @@ def test_every_entity_family_is_recorded(recorded_flight: tuple[Path, Path, str]
     entities = set(_columns(rrd))
     families = ("CONTAINER", "ROUTE", "GOAL", "TRUTH_VEHICLE", "TRUTH_POSITION", "TRUTH_PATH", "TRUTH_TRAIL",
                 "TRUTH_SCALARS", "ESTIMATE_VEHICLE", "ESTIMATE_POSITION", "ESTIMATE_PATH", "ESTIMATE_TRAIL", "CAMERA",
-                "DEPTH", "SETPOINT_ARROW", "ACTION", "SETPOINT", "EKF_VELOCITY", "METRICS_SUMMARY", "EVENTS")
+                "DEPTH", "DEPTH_STACK",
+                "SETPOINT_ARROW", "ACTION", "SETPOINT", "EKF_VELOCITY", "METRICS_SUMMARY", "EVENTS")
     for path in (getattr(rec, f"ENTITY_{name}") for name in families):
         assert f"/{path}" in entities, (path, sorted(entities))
     for name in (*rec.PATH_SERIES, *rec.SETPOINT_SERIES):
@@ -109,7 +110,8 @@ def test_per_step_entities_have_one_row_per_policy_step(recorded_flight: tuple[P
     steps = len(plog.steps)
     assert steps > 20
     columns = _columns(rrd)
-    for path in (rec.ENTITY_ACTION, rec.ENTITY_SETPOINT, rec.ENTITY_EKF_VELOCITY, rec.ENTITY_DEPTH):
+    for path in (rec.ENTITY_ACTION, rec.ENTITY_SETPOINT, rec.ENTITY_EKF_VELOCITY, rec.ENTITY_DEPTH,
+                 rec.ENTITY_DEPTH_STACK):
         times_ns = columns[f"/{path}"][rec.TIMELINE]
         assert len(times_ns) == steps, path
         assert times_ns == [round(s["t_vehicle_s"] * 1e9) for s in plog.steps], path
