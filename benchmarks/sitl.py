@@ -50,7 +50,7 @@ def hovering_autopilot(mission: Mission, noise: SensorNoise, seed: int, altitude
     ap.run_for(1.2)
     if ap.arm() != 0 or ap.takeoff(altitude_m) != 0:
         raise RuntimeError("benchmark: could not arm and take off")
-    ap.run_for(8.0)
+    ap.run_for(11.0)  # PX4's take-off: spool-up, ramp, a gentle climb and the last 0.8 m in Hold
     if ap.nav_state != NavState.AUTO_LOITER:
         raise RuntimeError(f"benchmark: expected AUTO_LOITER after take-off, got {ap.nav_state.name}")
     return ap

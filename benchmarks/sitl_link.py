@@ -32,8 +32,9 @@ from sim.sitl.runner import SitlConfig, SitlRunner, build_autopilot  # after the
 
 WARMUP_S = 3.0
 """Simulated seconds before arming: GPS fix and estimator start."""
-CLIMB_S = 4.0
-"""Simulated seconds for the take-off climb before the measured hover."""
+CLIMB_S = 10.0
+"""Simulated seconds for the take-off climb before the measured hover (PX4's take-off: spool-up, ramp and a
+gentle climb, about 8 s to 90 % of MIS_TAKEOFF_ALT)."""
 
 _RECEIVER = r"""
 import socket, sys, time

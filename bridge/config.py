@@ -204,10 +204,14 @@ class SafetyConfig:
     the actors trained in, where the vehicle's tilt limit alone bounds the acceleration. The shipped actors
     reverse their 2 m/s command within one 0.1 s step; 6 m/s^2 changed 62 % of their setpoints and cost 20
     points of ts1 success in the full pipeline (benchmarks/pipeline_gap.py, docs/results.md)."""
-    corridor_half_width_m: float = 6.5
-    """Distance from the route segment beyond which the vehicle is out of its corridor -> HOLD. The actors
-    train in 15 m wide scenes whose only limit is the vehicle's geofence (the container less 1 m), so a
-    detour may take them 6.5 m off the route; a narrower corridor would stop flights the actor handles."""
+    corridor_half_width_m: float | None = None
+    """Distance from the route segment beyond which the vehicle is out of its corridor -> HOLD. None (default):
+    the corridor is the mission's geofence (the container less 1 m on its walls and ceiling), whatever the
+    container's width (the actors train in 7-20 m wide ones); a number narrows it to a tube round the route."""
+    fence_braking_mps2: float = 3.0
+    """With the mission's geofence as the corridor: the braking its prediction assumes (PX4's MPC_ACC_HOR default,
+    as the built-in autopilot's fence predicts). PX4 v1.16.1 itself stops from 2 m/s in 1.2-1.4 m (docs/px4.md),
+    so there it ends about 0.6 m past the fence, 0.4 m from the wall; lower it for more room."""
     max_consecutive_bad_actions: int = 3
     """NaN or out-of-range actions in a row before the bridge gives up and commands HOLD (each -> zero velocity)."""
     land_after_abort: bool = True
@@ -232,10 +236,12 @@ class SafetyConfig:
                              f"{', '.join(AFTER_LINK_LOSS_CHOICES)}")
         require_whole_number("SafetyConfig", "max_link_loss_resumes", self.max_link_loss_resumes)
         require_fields_positive(self, ("max_state_age_s", "max_inference_s", "max_horizontal_speed_mps",
-                                       "max_vertical_speed_mps", "corridor_half_width_m", "max_position_sigma_m",
+                                       "max_vertical_speed_mps", "max_position_sigma_m", "fence_braking_mps2",
                                        "link_return_timeout_s"))
         require_positive("SafetyConfig", "max_acceleration_mps2", self.max_acceleration_mps2, allow_none=True,
                          none_means="no rate limit")
+        require_positive("SafetyConfig", "corridor_half_width_m", self.corridor_half_width_m, allow_none=True,
+                         none_means="the mission's geofence")
         require_whole_number("SafetyConfig", "max_consecutive_bad_actions", self.max_consecutive_bad_actions,
                              minimum=1)
 
@@ -264,9 +270,11 @@ class FlightConfig:
     """Speed of the final approach, straight at the goal, once the estimate is inside the goal ball but not yet
     within the acceptance radius (the actors stop at the ball's edge, where their training episodes ended)."""
     goto_start_timeout_s: float = 30.0
-    start_tolerance_m: float = 0.4
-    """At the start point when within this distance of it ..."""
-    start_max_speed_mps: float = 0.3
+    start_tolerance_m: float = 0.1
+    """At the start point when within this distance of it ... (the actor takes over at rest there, as its training
+    episodes began; at 0.4 m and 0.3 m/s it took over while PX4's take-off still climbed, bending the route's
+    first metres: 0.23 1/m of curvature on a straight flight against 0.07)"""
+    start_max_speed_mps: float = 0.1
     """... and slower than this."""
     setpoint_rate_hz: float = 10.0
     """Rate of the position setpoints streamed on the way to the start (PX4 needs > 2 Hz)."""

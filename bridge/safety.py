@@ -32,6 +32,8 @@ from bridge.config import DEFAULT_SAFETY_CONFIG, SafetyConfig
 from bridge.ekf import EkfHealth
 from sim.mavlink.px4 import PX4_MAIN_OFFBOARD, px4_mode_name, px4_mode_parts
 from sim.world.frames import ned_to_mission
+from sim.world.geofence import Geofence
+from sim.world.mission import Container
 from sim.world.route import RouteFrame
 
 M = mavlink2
@@ -192,21 +194,47 @@ class VelocityLimiter:
 
 
 class Corridor:
-    """A geofence around the route: the vehicle must stay within `half_width_m` of the route segment."""
+    """Where the actor may fly: within `half_width_m` of the route segment, or with None inside `fence`.
 
-    def __init__(self, route: RouteFrame, half_width_m: float) -> None:
+    The fence is the mission's geofence (the container less 1 m on its walls and ceiling), predicted as the
+    built-in autopilot predicts it (PX4's GF_PREDICT): the point where the vehicle would stop braking at
+    `braking_mps2` must be inside. The bridge checks it itself because not every autopilot holds it: PX4 gets
+    no fence from the mission file.
+    """
+
+    def __init__(self, route: RouteFrame, half_width_m: float | None, fence: Geofence | None = None,
+                 braking_mps2: float = 3.0) -> None:
+        if half_width_m is None and fence is None:
+            raise ValueError("Corridor: give half_width_m, or a fence for half_width_m = None")
         self.route = route
-        self.half_width_m = float(half_width_m)
+        self.half_width_m = None if half_width_m is None else float(half_width_m)
+        self.fence = fence
+        self.braking_mps2 = float(braking_mps2)
+
+    @classmethod
+    def for_mission(cls, route: RouteFrame, container: Container, safety: SafetyConfig) -> Corridor:
+        """The corridor `safety` asks for in a mission: a tube of `corridor_half_width_m`, None: its geofence."""
+        fence = None if safety.corridor_half_width_m is not None else Geofence.of_container(container)
+        return cls(route, safety.corridor_half_width_m, fence, safety.fence_braking_mps2)
 
     def deviation_m(self, position_ned_m: ArrayLike) -> float:
         """Distance (m) from a NED position to the route segment."""
         return self.route.deviation_m(ned_to_mission(position_ned_m))
 
-    def check(self, position_ned_m: ArrayLike) -> str | None:
-        """A reason to stop when the position is outside the corridor, else None."""
-        d = self.deviation_m(position_ned_m)
-        if d > self.half_width_m:
-            return f"left the route corridor: {d:.2f} m from the route (limit {self.half_width_m:g} m)"
+    def check(self, position_ned_m: ArrayLike, velocity_ned_mps: ArrayLike = (0.0, 0.0, 0.0)) -> str | None:
+        """A reason to stop when the vehicle is outside the corridor (for the fence: would stop outside), else None."""
+        if self.half_width_m is not None:
+            d = self.deviation_m(position_ned_m)
+            if d > self.half_width_m:
+                return f"left the route corridor: {d:.2f} m from the route (limit {self.half_width_m:g} m)"
+            return None
+        assert self.fence is not None
+        stop_m = self.fence.predicted_stop_m(ned_to_mission(position_ned_m), ned_to_mission(velocity_ned_mps),
+                                             self.braking_mps2)
+        outside_m = -self.fence.inside_distance_m(stop_m)
+        if outside_m > 0.0:
+            return (f"would leave the mission's geofence (the container less 1 m): braking at "
+                    f"{self.braking_mps2:g} m/s^2 it stops {outside_m:.2f} m outside")
         return None
 
 

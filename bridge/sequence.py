@@ -26,8 +26,10 @@ then HOLD, then (by default) land. After a link loss (the stale-state trip)
 streams zero velocity, re-enters OFFBOARD and lets the actor fly on, at most `max_link_loss_resumes`
 times; if the link does not come back in time, it lands as before. A crash (STATUSTEXT "Crash ..." or an
 unexpected disarm) stops the sequence; the vehicle leaving OFFBOARD on its own (its failsafe) stops the
-actor without fighting the vehicle. Ctrl-C holds, then lands; a second Ctrl-C leaves the vehicle holding
-or landing on its own.
+actor without fighting the vehicle. PX4's default offboard-loss action (COM_OBL_RC_ACT 0) is Position mode,
+which holds where the vehicle stopped: when the bridge's own HOLD was lost with the link, it asks again once
+the link is back, and goes on (lands or resumes) from Hold. Ctrl-C holds, then lands; a second Ctrl-C leaves
+the vehicle holding or landing on its own.
 
 Why this module is longer than the others: it is one checklist, and its phases share one pump of the
 link, one EKF, one watchdog and one result; split into modules, a reader would follow a single flight
@@ -84,6 +86,7 @@ from bridge.vehicle_clock import message_vehicle_time_s
 from sim.errors import UserInputError
 from sim.mavlink.px4 import (
     PX4_MAIN_AUTO,
+    PX4_MAIN_POSCTL,
     PX4_SUB_AUTO_LOITER,
     PX4_SUB_AUTO_TAKEOFF,
     px4_custom_mode,
@@ -168,7 +171,7 @@ class MissionFlight:
         self.watchdog = Watchdog(safety)
         self.guard = ActionGuard(safety)
         self.limiter = VelocityLimiter(safety)
-        self.corridor = Corridor(runtime.route, safety.corridor_half_width_m)
+        self.corridor = Corridor.for_mission(runtime.route, mission.container, safety)
         self.result = FlightResult()
         self.policy_rate_hz = flight.policy_rate_hz if flight.policy_rate_hz is not None else runtime.policy_rate_hz
         self.policy_step = PolicyStep(runtime, depth, watchdog=self.watchdog, guard=self.guard, limiter=self.limiter,
@@ -188,6 +191,8 @@ class MissionFlight:
         self._turn_cpu_ns = 0
         self._last_progress_s = -math.inf
         self._holding = False
+        self._hold_cmd: PendingCommand | None = None
+        """The last HOLD the bridge sent (asked again when it failed and the vehicle is not holding in Hold)."""
         self._link_lost_since_s: float | None = None
         self.scheduler_slice: str | None = None
         """What `run()` got from its scheduler-slice request (FlightConfig.scheduler_slice_s), None before."""
@@ -416,10 +421,13 @@ class MissionFlight:
             fresh = self.watchdog.check_state(self._clock(), self.ekf.health()) is None
             if fresh and self._mode_is_loiter():
                 break
-            if fresh and not self.monitor.in_offboard and not self._mode_is_loiter():
+            if fresh and not self.monitor.in_offboard and not self._mode_is_loiter() \
+                    and not self._mode_is_position():
                 return False  # the vehicle chose something else (land, return): leave it to it
             if fresh and (hold is None or (hold.done and not hold.accepted)):
-                hold = self._link.hold(wait_ack=False)  # the first HOLD was lost with the link: ask again
+                # The first HOLD was lost with the link (the vehicle holds in its failsafe's Position mode
+                # meanwhile, or is still in OFFBOARD): ask again.
+                hold = self._link.hold(wait_ack=False)
             if self._clock() > deadline:
                 return False
         period = 1.0 / self.flight.setpoint_rate_hz
@@ -462,8 +470,7 @@ class MissionFlight:
             self._zero_and_hold()
         land = self.result.outcome == "arrived" or self.safety.land_after_abort
         try:
-            self._wait(lambda: self._mode_is_loiter() or self._link_gone(), self.flight.hold_settle_s + 5.0,
-                       "hold", armed=True, watch=False)
+            self._wait(self._hold_confirmed, self.flight.hold_settle_s + 5.0, "hold", armed=True, watch=False)
         except _PhaseEnd:
             self.report.warn("the vehicle did not confirm HOLD; landing anyway" if land else
                              "the vehicle did not confirm HOLD")
@@ -612,7 +619,7 @@ class MissionFlight:
             return
         self._holding = True
         self.monitor.expect_offboard(False)
-        self._link.hold(wait_ack=False)
+        self._hold_cmd = self._link.hold(wait_ack=False)
         self.result.hold_commanded_unix_us = time.time_ns() // 1000
         self._event("hold_commanded")
 
@@ -654,6 +661,20 @@ class MissionFlight:
 
     def _mode_is_loiter(self) -> bool:
         return px4_mode_parts(self.monitor.custom_mode or 0) == (PX4_MAIN_AUTO, PX4_SUB_AUTO_LOITER)
+
+    def _mode_is_position(self) -> bool:
+        """POSCTL: where PX4's offboard-loss failsafe (COM_OBL_RC_ACT 0, its default) holds the vehicle."""
+        return px4_mode_parts(self.monitor.custom_mode or 0)[0] == PX4_MAIN_POSCTL
+
+    def _hold_confirmed(self) -> bool:
+        """The vehicle is in Hold (or the link is gone for good). In the offboard-loss failsafe's Position mode
+        after a HOLD that was lost with the link, HOLD is asked again."""
+        if self._mode_is_loiter() or self._link_gone():
+            return True
+        cmd = self._hold_cmd
+        if self._mode_is_position() and not self._link.link_lost and (cmd is None or (cmd.done and not cmd.accepted)):
+            self._hold_cmd = self._link.hold(wait_ack=False)
+        return False
 
     def _on_packet(self, unix_us: int, frame: bytes) -> None:
         """The link's tlog hook: log every packet; remember when each received one was read."""

@@ -261,7 +261,7 @@ class PolicyStep:
             rejected = self.guard.check(out.action, out.error)
             if rejected is not None and self.guard.persistent:
                 trip = f"{self.guard.consecutive_rejections} bad actions in a row, the last: {rejected}"
-            trip = trip or self.corridor.check(pos)
+            trip = trip or self.corridor.check(pos, vel)
         elif trip is None:
             trip = NO_ATTITUDE_TRIP
         position_m = ned_to_mission(pos)

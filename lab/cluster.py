@@ -5,9 +5,11 @@
     rows = executor.map(job, specs, on_result)                 # every spec's result, in spec order
 
 A `Job` says what one task is. `runner()` makes, in a worker, the callable that runs one spec (once per worker
-process, so that it keeps what it loads: bundles, envs, a warm SITL fork server). `failed(spec, outcome, reason,
-wall_s)` is the result of a task that could not give its own: its worker died on both tries (outcome "failed"), or
-it passed its hard wall-clock limit `timeout_s(spec)` plus the executor's grace ("hung"). For a worker on another
+process, as its first task starts, so that it keeps what it loads: bundles, envs, a warm SITL fork server).
+`failed(spec, outcome, reason, wall_s)` is the result of a task that could not give its own: its worker died on
+both tries (outcome "failed"), or it passed its hard wall-clock limit `timeout_s(spec)` plus the executor's grace
+("hung"). That limit counts from the task's start in its worker, never from its submission: the time a task waits
+for a free CPU of a busy cluster, or for its worker process to start, is not the task's. For a worker on another
 machine, `inputs(spec)` names the files a task reads and `output_dir(spec)` the directory it writes; `relocate`
 points a spec at the worker's copies and `restore` points its result back at the caller's paths. Specs, jobs
 and results are pickled.
@@ -15,11 +17,13 @@ and results are pickled.
 * `LocalExecutor`: spawned worker processes here, each in a process group of its own (what a task starts, a
   SITL included, goes with its worker when that is killed), one task at a time each.
 * `RayExecutor`: one Ray task (1 CPU) per spec, at most as many in flight as the cluster has CPUs (or
-  `max_in_flight`). The code reaches the workers as the runtime environment's py_modules: the snakefly packages,
-  without caches and the shipped actors. Each input file goes through Ray's object store once and is written to a
-  cache on the worker's node; the output directory comes back as a gzipped tar and is unpacked where a local run
-  writes it, so a run's files look the same wherever it ran. Ray is imported only here, only when a cluster is
-  asked for; without the extra, `ModuleNotFoundError` names `pip install 'snakefly[cluster]'`.
+  `max_in_flight`). A task with a limit tells a small actor of the executor (`_Starts`, no CPU) when it starts;
+  the executor counts the limit from when it hears that. The code reaches the workers as the runtime
+  environment's py_modules: the snakefly packages, without caches and the shipped actors. Each input file goes
+  through Ray's object store once and is written to a cache on the worker's node; the output directory comes back
+  as a gzipped tar and is unpacked where a local run writes it, so a run's files look the same wherever it ran.
+  Ray is imported only here, only when a cluster is asked for; without the extra, `ModuleNotFoundError` names
+  `pip install 'snakefly[cluster]'`.
 
 Both: a task whose worker dies (killed, out of memory, its node lost) costs that task one try: it runs once more
 and, if its worker dies again, its result is `failed(...)`, a row like any other, never a lost one (`retried`
@@ -177,9 +181,10 @@ def add_cluster_argument(parser: Any, what: str = "the trials") -> None:
 
 def _local_worker(conn: Connection, job: Job) -> None:
     """A local worker: a process group of its own (the parent kills it with what it started; the terminal's Ctrl-C
-    is the parent's to hand on), the job's runner, tasks until told to stop."""
+    is the parent's to hand on), tasks until told to stop. Each task says "started" first (its limit counts from
+    then); the job's runner is made as the first one starts."""
     os.setpgrp()
-    runner = job.runner()
+    runner: Callable[[Any], Any] | None = None
     try:
         while True:
             try:
@@ -190,6 +195,8 @@ def _local_worker(conn: Connection, job: Job) -> None:
                 return
             conn.send(("started", None))
             try:
+                if runner is None:
+                    runner = job.runner()
                 conn.send(("done", runner(spec)))
             except KeyboardInterrupt:
                 conn.send(("interrupted", None))
@@ -206,7 +213,10 @@ class _Worker:
     process: Any
     conn: Connection
     index: int | None = None
-    started_s: float = 0.0
+    sent_s: float = 0.0
+    """When its task was handed to it."""
+    started_s: float | None = None
+    """When its task said it started (None: not yet); the task's limit counts from then."""
 
 
 class LocalExecutor(Executor):
@@ -251,7 +261,7 @@ class LocalExecutor(Executor):
                 while pending or any(w.index is not None for w in workers):
                     for w in workers:
                         if w.index is None and pending and not interrupted:
-                            w.index, w.started_s = pending.popleft(), time.monotonic()
+                            w.index, w.sent_s, w.started_s = pending.popleft(), time.monotonic(), None
                             tries[w.index] += 1
                             w.conn.send(specs[w.index])
                     self._collect(job, specs, workers, tries, pending, finish, interrupted)
@@ -291,6 +301,7 @@ class LocalExecutor(Executor):
                 except (EOFError, OSError):
                     kind, payload = "died", None
                 if kind == "started":
+                    w.started_s = time.monotonic()
                     continue
                 if kind == "done":
                     w.index = None
@@ -301,10 +312,11 @@ class LocalExecutor(Executor):
                     continue
                 if kind == "error":
                     raise TaskError(f"{job.label(spec)}: the task raised:\n{payload}")
-            elapsed = time.monotonic() - w.started_s
+            now = time.monotonic()
+            elapsed = now - (w.started_s if w.started_s is not None else w.sent_s)
             died = not w.process.is_alive()
             limit = job.timeout_s(spec)
-            if not died and (limit is None or elapsed <= limit + self.kill_grace_s):
+            if not died and (limit is None or w.started_s is None or elapsed <= limit + self.kill_grace_s):
                 continue
             code = w.process.exitcode
             self._kill(w)
@@ -416,6 +428,16 @@ def _unpack(data: bytes, directory: Path) -> None:
         tar.extractall(directory, filter="data")
 
 
+def is_node_copy(path: str, original: str) -> bool:
+    """Whether `path` names a worker node's cached copy of the file `original` here (`_node_file`: by content).
+
+    A run trained on a cluster records such paths for the files its settings name."""
+    copy, here = Path(path), Path(original)
+    if len(copy.parts) < 3 or copy.parts[-3] != NODE_CACHE_DIR or copy.name != here.name or not here.is_file():
+        return False
+    return copy.parent.name == hashlib.sha256(here.read_bytes()).hexdigest()
+
+
 _RUNNERS: dict[tuple[str, str], Callable[[Any], Any]] = {}
 """In a Ray worker process: the runner of each job, made by its first task (Ray reuses worker processes)."""
 
@@ -438,9 +460,26 @@ def _node_file(data: bytes, sha: str, name: str) -> str:
     return str(path)
 
 
-def _ray_task(job: Job, spec: Any, names: list[tuple[str, str, str]], out_tar: bytes | None,
-              *blobs: bytes) -> tuple[Any, bytes | None]:
-    """One task in a Ray worker: the inputs on this node, the output in a temporary directory, the runner."""
+class _Starts:
+    """A Ray actor (no CPU) of the executor: the tokens of the tasks that said they started, until taken."""
+
+    def __init__(self) -> None:
+        self._tokens: list[str] = []
+
+    def started(self, token: str) -> None:
+        self._tokens.append(token)
+
+    def take(self) -> list[str]:
+        tokens, self._tokens = self._tokens, []
+        return tokens
+
+
+def _ray_task(job: Job, spec: Any, starts: Any, token: str, names: list[tuple[str, str, str]],
+              out_tar: bytes | None, *blobs: bytes) -> tuple[Any, bytes | None]:
+    """One task in a Ray worker: it says it started (to `starts`, when it has a limit), then the inputs on this
+    node, the output in a temporary directory, the runner."""
+    if starts is not None:
+        starts.started.remote(token)  # not awaited: the executor polls the actor
     files = {original: _node_file(data, sha, name) for (original, sha, name), data in zip(names, blobs, strict=True)}
     work = Path(tempfile.mkdtemp(prefix="snakefly-task-")) if job.output_dir(spec) is not None else None
     try:
@@ -461,7 +500,10 @@ def _ray_task(job: Job, spec: Any, names: list[tuple[str, str, str]], out_tar: b
 @dataclass
 class _InFlight:
     index: int
+    token: str
     submitted_s: float
+    started_s: float | None = None
+    """When the executor heard that the task started in its worker (None: not yet, or it has no limit)."""
 
 
 class RayExecutor(Executor):
@@ -482,6 +524,11 @@ class RayExecutor(Executor):
         self.description = f"Ray cluster {address} ({nodes} node{'s' if nodes != 1 else ''}, {cpus} CPUs)"
         self._remote = self._ray.remote(num_cpus=1, max_retries=0)(_ray_task)
         self._blobs: dict[str, tuple[Any, str, str]] = {}
+        self._starts: Any = None
+        """The `_Starts` actor, made when the first task with a limit is submitted."""
+        self._poll: Any = None
+        """Its pending `take()`."""
+        self._submitted = 0
 
     def _blob(self, path: str) -> tuple[Any, str, str]:
         """An input file in the object store, once per file: (its ref, sha256, file name)."""
@@ -490,12 +537,44 @@ class RayExecutor(Executor):
             self._blobs[path] = (self._ray.put(data), hashlib.sha256(data).hexdigest(), Path(path).name)
         return self._blobs[path]
 
-    def _submit(self, job_ref: Any, job: Job, spec: Any) -> Any:
+    def _submit(self, job_ref: Any, job: Job, spec: Any, index: int) -> tuple[Any, _InFlight]:
         blobs = [(p, *self._blob(p)) for p in dict.fromkeys(job.inputs(spec))]
         out = job.output_dir(spec)
         out_tar = _pack(Path(out)) if out is not None and Path(out).is_dir() and any(Path(out).iterdir()) else None
-        return self._remote.remote(job_ref, spec, [(p, sha, name) for p, _ref, sha, name in blobs], out_tar,
-                                   *[ref for _p, ref, _sha, _name in blobs])
+        self._submitted += 1
+        token = f"{index}:{self._submitted}"
+        starts = None
+        if job.timeout_s(spec) is not None:
+            if self._starts is None:
+                self._starts = self._ray.remote(num_cpus=0, max_restarts=0)(_Starts).remote()
+            starts = self._starts
+        ref = self._remote.remote(job_ref, spec, starts, token, [(p, sha, name) for p, _ref, sha, name in blobs],
+                                  out_tar, *[ref for _p, ref, _sha, _name in blobs])
+        return ref, _InFlight(index, token, time.monotonic())
+
+    def _note_starts(self, flying: Mapping[Any, _InFlight]) -> None:
+        """Mark the tasks that said they started since the last look (at most one `take()` in flight)."""
+        ray = self._ray
+        if self._starts is None:
+            return
+        if self._poll is None:
+            self._poll = self._starts.take.remote()
+            return
+        ready, _ = ray.wait([self._poll], timeout=0)
+        if not ready:
+            return
+        now = time.monotonic()
+        try:
+            tokens = set(ray.get(self._poll))
+        except ray.exceptions.RayError as exc:  # the actor is gone (its node lost): count from now, make another
+            log.warning("the executor's start-time actor was lost (%s); the running tasks' limits count from now",
+                        type(exc).__name__)
+            tokens = {entry.token for entry in flying.values()}
+            self._starts = None
+        self._poll = None
+        for entry in flying.values():
+            if entry.started_s is None and entry.token in tokens:
+                entry.started_s = now
 
     def map(self, job: Job, specs: Sequence[Any], on_result: Callable[[int, Any], None] | None = None) -> list[Any]:
         ray = self._ray
@@ -523,7 +602,8 @@ class RayExecutor(Executor):
                 while pending and len(flying) < self.slots:
                     i = pending.popleft()
                     tries[i] += 1
-                    flying[self._submit(job_ref, job, specs[i])] = _InFlight(i, time.monotonic())
+                    ref, entry = self._submit(job_ref, job, specs[i], i)
+                    flying[ref] = entry
                 ready, _ = ray.wait(list(flying), num_returns=1, timeout=0.5)
                 for ref in ready:
                     entry = flying.pop(ref)
@@ -541,19 +621,22 @@ class RayExecutor(Executor):
                         else:
                             take(i, (job.failed(spec, "failed", f"its Ray worker was lost on both tries "
                                                                 f"({type(exc).__name__})",
-                                                time.monotonic() - entry.submitted_s), None))
+                                                time.monotonic() - (entry.started_s or entry.submitted_s)), None))
                         continue
                     take(i, value)
+                self._note_starts(flying)
                 now = time.monotonic()
                 for ref, entry in list(flying.items()):
                     limit = job.timeout_s(specs[entry.index])
-                    if limit is not None and now - entry.submitted_s > limit + self.kill_grace_s:
+                    # The limit counts from the task's start in its worker: waiting for a CPU is not running.
+                    if limit is not None and entry.started_s is not None \
+                            and now - entry.started_s > limit + self.kill_grace_s:
                         ray.cancel(ref, force=True)
                         del flying[ref]
                         take(entry.index, (job.failed(specs[entry.index], "hung",
                                                       f"no result within {limit:g} s + {self.kill_grace_s:g} s: the "
                                                       f"Ray task was cancelled (its worker killed)",
-                                                      now - entry.submitted_s), None))
+                                                      now - entry.started_s), None))
         except KeyboardInterrupt:
             pending.clear()
             self._stop(job, flying, take, lost)

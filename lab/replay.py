@@ -195,7 +195,7 @@ def _replay_step(runtime: PolicyRuntime, mission: Mission, safety: SafetyConfig,
     watchdog = LoggedClockWatchdog(safety)
     step = PolicyStep(runtime, RenderedDepthSource(mission, runtime.camera), watchdog=watchdog,
                       guard=ActionGuard(safety), limiter=VelocityLimiter(safety),
-                      corridor=Corridor(runtime.route, safety.corridor_half_width_m),
+                      corridor=Corridor.for_mission(runtime.route, mission.container, safety),
                       goal_radius_m=mission.route.goal_radius_m, flight=flight, policy_rate_hz=policy_rate_hz)
     runtime.reset()
     return step, watchdog

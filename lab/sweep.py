@@ -22,6 +22,10 @@ cluster the run folder travels to the worker (to resume) and back; progress.csv 
 Resume: a seed whose validation.json has the sweep's settings is reused; a run folder with a checkpoint
 continues (only --steps may grow, as `snakefly train --resume`); Ctrl-C stops every running training cleanly
 (checkpoint and export, as `snakefly train` does) and the same command again continues.
+
+The machinery is shared with `snakefly reproduce`, which trains its models the same way: `TrainRun` (one
+training run in its own folder), `TrainRunJob` (it as a `lab.cluster` task; `SeedRunJob` adds the validation)
+and `run_trainings` (the runs on an executor, with the progress lines and Ctrl-C handled).
 """
 
 from __future__ import annotations
@@ -33,7 +37,7 @@ import shutil
 import sys
 import threading
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -74,8 +78,23 @@ def parse_seeds(text: str) -> list[int]:
 
 
 @dataclass(frozen=True)
+class TrainRun:
+    """One `snakefly train` run in its own run folder (picklable, a `lab.cluster` task of `TrainRunJob`)."""
+
+    name: str
+    """How the run is named in messages (e.g. a model's name)."""
+    run_dir: str
+    """The run folder, absolute."""
+    overrides: Mapping[str, Any]
+    """The run's "section.field" settings; file paths absolute (`absolute_paths`)."""
+    command: tuple[str, ...] = ()
+    files: tuple[str, ...] = ()
+    """Files the settings name (a mission YAML, an init_from checkpoint), absolute (`files_named`)."""
+
+
+@dataclass(frozen=True)
 class SeedRun:
-    """One seed's training and validation (picklable, a `lab.cluster` task)."""
+    """One seed's training and validation (picklable, a `lab.cluster` task of `SeedRunJob`)."""
 
     seed: int
     run_dir: str
@@ -100,36 +119,57 @@ def _clean(value: Any) -> Any:
     return None if isinstance(value, float) and math.isnan(value) else value
 
 
+def train_in_folder(run_dir: Path, overrides: Mapping[str, Any], command: Sequence[str],
+                    source: str) -> tuple[Any, Any, dict[str, Any]]:
+    """In a worker: train, or resume, the `snakefly train` run in `run_dir`, its console in run_dir/train.log.
+
+    A folder with a checkpoint resumes (only the resumable settings may differ); one that holds a run stopped
+    before its first checkpoint starts again. The run's config, its `TrainResult` and the row's training figures.
+    """
+    from rich.console import Console
+
+    from policy import run_config as rc
+    from policy import train as tr
+
+    paths = tr.RunPaths(run_dir)
+    note = ""
+    resume = paths.config.is_file() and paths.checkpoint("latest").is_file() and paths.state("latest").is_file()
+    if paths.config.is_file() and not resume:
+        note = "restarted: its folder held a run stopped before its first checkpoint"
+        for child in run_dir.iterdir():
+            shutil.rmtree(child) if child.is_dir() else child.unlink()
+    run = rc.resume_config(run_dir, dict(overrides)) if resume else rc.RunConfig.build(dict(overrides), source=source)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    with (run_dir / LOG_FILE).open("a", encoding="utf-8") as log:
+        console = Console(file=log, force_terminal=False, width=120)
+        result = tr.train(run_dir, run, resume=resume, command=list(command), console=console)
+    row = {"steps": result.steps, "episodes": result.episodes, "train_wall_s": round(result.wall_time_s, 1),
+           "best_step": result.best_step, "best_score": result.best_score, "resumed": resume, "note": note}
+    return run, result, row
+
+
+class TrainRunner:
+    """In a worker: train (or resume) one run; its row (status "trained", or "interrupted" by Ctrl-C)."""
+
+    def __call__(self, spec: TrainRun) -> dict[str, Any]:
+        t0 = time.monotonic()
+        _run, result, figures = train_in_folder(Path(spec.run_dir), spec.overrides, spec.command,
+                                                f"the settings of {spec.name}")
+        return {"name": spec.name, "run_dir": spec.run_dir, **figures,
+                "status": "interrupted" if result.stopped_early else "trained", "wall_s": time.monotonic() - t0}
+
+
 class SeedRunner:
     """In a worker: train (or resume) one seed's run, then validate its actor."""
 
     def __call__(self, spec: SeedRun) -> dict[str, Any]:
-        from rich.console import Console
-
-        from policy import run_config as rc
-        from policy import train as tr
         from policy.bundle import ActorBundle
         from policy.evaluate import evaluate, evaluation_env, summarize_trials
 
         run_dir = Path(spec.run_dir)
-        paths = tr.RunPaths(run_dir)
         t0 = time.monotonic()
-        note = ""
-        resume = paths.config.is_file() and paths.checkpoint("latest").is_file() and paths.state("latest").is_file()
-        if paths.config.is_file() and not resume:
-            note = "restarted: its folder held a run stopped before its first checkpoint"
-            for child in run_dir.iterdir():
-                shutil.rmtree(child) if child.is_dir() else child.unlink()
-        run = rc.resume_config(run_dir, dict(spec.overrides)) if resume else \
-            rc.RunConfig.build(dict(spec.overrides), source=f"sweep: seed {spec.seed}")
-        run_dir.mkdir(parents=True, exist_ok=True)
-        with (run_dir / LOG_FILE).open("a", encoding="utf-8") as log:
-            console = Console(file=log, force_terminal=False, width=120)
-            result = tr.train(run_dir, run, resume=resume, command=list(spec.command), console=console)
-        row: dict[str, Any] = {"seed": spec.seed, "run_dir": spec.run_dir, "steps": result.steps,
-                               "episodes": result.episodes, "train_wall_s": round(result.wall_time_s, 1),
-                               "best_step": result.best_step, "best_score": result.best_score,
-                               "resumed": resume, "note": note}
+        run, result, figures = train_in_folder(run_dir, spec.overrides, spec.command, f"sweep: seed {spec.seed}")
+        row: dict[str, Any] = {"seed": spec.seed, "run_dir": spec.run_dir, **figures}
         if result.stopped_early:
             return {**row, "status": "interrupted", "wall_s": time.monotonic() - t0}
         bundle = ActorBundle.load(result.bundle)
@@ -145,24 +185,25 @@ class SeedRunner:
 
 
 @dataclass(frozen=True)
-class SeedRunJob(Job):
-    """A seed's run as a task: it reads the files its settings name and writes (and may resume) its run folder."""
+class TrainRunJob(Job):
+    """A training run as a task: it reads the files its settings name and writes (and may resume) its run folder.
+    Ctrl-C reaches it as SIGINT: it checkpoints, exports and returns, as `snakefly train` does. No time limit."""
 
     stop_politely = True
 
-    def runner(self) -> SeedRunner:
-        return SeedRunner()
+    def runner(self) -> Any:
+        return TrainRunner()
 
-    def failed(self, spec: SeedRun, outcome: str, reason: str, wall_s: float) -> dict[str, Any]:
-        return {"seed": spec.seed, "run_dir": spec.run_dir, "status": outcome, "note": reason, "wall_s": wall_s}
+    def failed(self, spec: Any, outcome: str, reason: str, wall_s: float) -> dict[str, Any]:
+        return {"name": spec.name, "run_dir": spec.run_dir, "status": outcome, "note": reason, "wall_s": wall_s}
 
-    def inputs(self, spec: SeedRun) -> tuple[str, ...]:
+    def inputs(self, spec: Any) -> tuple[str, ...]:
         return spec.files
 
-    def output_dir(self, spec: SeedRun) -> str:
+    def output_dir(self, spec: Any) -> str:
         return spec.run_dir
 
-    def relocate(self, spec: SeedRun, files: Mapping[str, str], out_dir: str | None) -> SeedRun:
+    def relocate(self, spec: Any, files: Mapping[str, str], out_dir: str | None) -> Any:
         def moved(value: Any) -> Any:
             if isinstance(value, str):
                 return files.get(value, value)
@@ -173,8 +214,22 @@ class SeedRunJob(Job):
         return replace(spec, run_dir=out_dir if out_dir is not None else spec.run_dir,
                        overrides={k: moved(v) for k, v in spec.overrides.items()})
 
-    def restore(self, spec: SeedRun, result: dict[str, Any]) -> dict[str, Any]:
+    def restore(self, spec: Any, result: dict[str, Any]) -> dict[str, Any]:
         return {**result, "run_dir": spec.run_dir}
+
+    def label(self, spec: Any) -> str:
+        return str(spec.name)
+
+
+@dataclass(frozen=True)
+class SeedRunJob(TrainRunJob):
+    """A seed's run as a task (`TrainRunJob`), then the validation of its actor."""
+
+    def runner(self) -> SeedRunner:
+        return SeedRunner()
+
+    def failed(self, spec: SeedRun, outcome: str, reason: str, wall_s: float) -> dict[str, Any]:
+        return {"seed": spec.seed, "run_dir": spec.run_dir, "status": outcome, "note": reason, "wall_s": wall_s}
 
     def label(self, spec: SeedRun) -> str:
         return f"seed {spec.seed}"
@@ -196,7 +251,7 @@ class SweepResult:
         return self.out_dir / SWEEP_MD
 
 
-def _files_named(overrides: Mapping[str, Any]) -> tuple[str, ...]:
+def files_named(overrides: Mapping[str, Any]) -> tuple[str, ...]:
     """The existing files a run's settings name (mission YAML paths, an init_from checkpoint), absolute."""
     found: list[str] = []
     for value in overrides.values():
@@ -206,7 +261,7 @@ def _files_named(overrides: Mapping[str, Any]) -> tuple[str, ...]:
     return tuple(dict.fromkeys(found))
 
 
-def _absolute(overrides: Mapping[str, Any]) -> dict[str, Any]:
+def absolute_paths(overrides: Mapping[str, Any]) -> dict[str, Any]:
     """The settings with every existing file path made absolute (a worker runs elsewhere)."""
     def fix(item: Any) -> Any:
         return str(Path(item).resolve()) if isinstance(item, str) and item and Path(item).is_file() else item
@@ -268,10 +323,12 @@ def sweep_markdown(result: SweepResult, settings: Mapping[str, Any]) -> str:
 
 
 class _Progress:
-    """Every running seed's last progress.csv step on stderr, every few seconds (runs on this machine only)."""
+    """Every running run's last progress.csv step on stderr, every few seconds (runs on this machine only).
 
-    def __init__(self, specs: Sequence[SeedRun], total_steps: int, enabled: bool) -> None:
-        self.specs, self.total, self.enabled = specs, total_steps, enabled
+    runs: (label, run folder, total steps) of each; `done` holds the indices of the finished ones."""
+
+    def __init__(self, runs: Sequence[tuple[str, Path, int]], enabled: bool) -> None:
+        self.runs, self.enabled = runs, enabled
         self.done: set[int] = set()
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._loop, name="sweep-progress", daemon=True)
@@ -289,12 +346,12 @@ class _Progress:
     def _loop(self) -> None:
         while not self._stop.wait(10.0):
             parts = []
-            for spec in self.specs:
-                if spec.seed in self.done:
+            for i, (label, run_dir, total) in enumerate(self.runs):
+                if i in self.done:
                     continue
-                step = _last_step(Path(spec.run_dir) / "progress.csv")
+                step = _last_step(run_dir / "progress.csv")
                 if step is not None:
-                    parts.append(f"seed {spec.seed} {step}/{self.total}")
+                    parts.append(f"{label} {step}/{total}")
             if parts:
                 print("  training: " + ", ".join(parts), file=sys.stderr, flush=True)
 
@@ -312,6 +369,30 @@ def _last_step(path: Path) -> int | None:
         return None
 
 
+def run_trainings(executor: Executor, job: TrainRunJob, specs: Sequence[Any], totals: Sequence[int],
+                  on_result: Callable[[int, dict[str, Any]], None] | None = None,
+                  progress: bool = True) -> tuple[dict[int, dict[str, Any]], bool]:
+    """Run every spec's training (a `TrainRun`, or a `SeedRun` with `SeedRunJob`) on `executor`, as many at once
+    as it has slots, each in its own run folder; locally, every running run's step on stderr every 10 s (`totals`:
+    each run's steps). `on_result(index, row)` as each finishes. (Each finished spec's row by index, whether Ctrl-C
+    stopped them: then the running ones checkpointed and returned, and the rows of the unfinished ones are absent or
+    "interrupted".)"""
+    results: dict[int, dict[str, Any]] = {}
+    runs = [(job.label(spec), Path(spec.run_dir), int(total)) for spec, total in zip(specs, totals, strict=True)]
+    with _Progress(runs, progress and isinstance(executor, LocalExecutor)) as bar:
+        def finished(i: int, row: dict[str, Any]) -> None:
+            bar.done.add(i)
+            if on_result is not None:
+                on_result(i, row)
+
+        try:
+            results.update(enumerate(executor.map(job, specs, finished)))
+        except Interrupted as stop:
+            results.update(stop.results)
+            return results, True
+    return results, False
+
+
 def sweep(seeds: Sequence[int], out_dir: Path, overrides: Mapping[str, Any], *, validation_trials: int =
           DEFAULT_VALIDATION_TRIALS, validation_seed: int = DEFAULT_VALIDATION_SEED, cluster: str | None = None,
           workers: int | None = None, executor: Executor | None = None, command: Sequence[str] = (),
@@ -324,7 +405,7 @@ def sweep(seeds: Sequence[int], out_dir: Path, overrides: Mapping[str, Any], *, 
     if validation_trials < 1 or validation_seed < 0:
         raise UserInputError(f"--validation-trials {validation_trials} / --validation-seed {validation_seed}: give "
                              f"at least one trial and a seed >= 0")
-    overrides = _absolute(overrides)
+    overrides = absolute_paths(overrides)
     out_dir = Path(out_dir).resolve()
     specs, reused = [], {}
     for seed in seeds:  # every run's config is built (and checked) before anything trains
@@ -336,7 +417,7 @@ def sweep(seeds: Sequence[int], out_dir: Path, overrides: Mapping[str, Any], *, 
                                  f"runs' own evaluation episodes on generated scenes (train.eval_seed {t.eval_seed} + "
                                  f"i, {t.eval_episodes} of them), which pick the best checkpoint; choose another")
         spec = SeedRun(seed, str(out_dir / f"{RUN_PREFIX}{seed}"), {**overrides, "train.seed": seed},
-                       validation_trials, validation_seed, tuple(command), _files_named(overrides))
+                       validation_trials, validation_seed, tuple(command), files_named(overrides))
         marker = Path(spec.run_dir) / VALIDATION_FILE
         if marker.is_file():
             done = json.loads(marker.read_text(encoding="utf-8"))
@@ -354,25 +435,16 @@ def sweep(seeds: Sequence[int], out_dir: Path, overrides: Mapping[str, Any], *, 
                 "choice_rule": CHOICE_RULE, "where": executor.description}
     print(f"sweep: {len(seeds)} seeds ({len(reused)} validated before), {len(specs)} to train on "
           f"{executor.description}; runs in {out_dir}/{RUN_PREFIX}S", file=sys.stderr, flush=True)
-    results: dict[int, dict[str, Any]] = {}
-    interrupted = False
     total = int(rc.RunConfig.build({**overrides, "train.seed": seeds[0]}).train.steps)
-    local = isinstance(executor, LocalExecutor)
-    with _Progress(specs, total, progress and local) as bar:
-        def finished(i: int, row: dict[str, Any]) -> None:
-            bar.done.add(specs[i].seed)
-            v = row.get("validation") or {}
-            figures = f": validation success {_pct(v.get('success_rate'))}, CAC {_num(v.get('cac_percent'), 1)}" \
-                if v else ""
-            print(f"  seed {row['seed']}: {row['status']}{figures}", file=sys.stderr, flush=True)
 
-        try:
-            for i, row in enumerate(executor.map(SeedRunJob(), specs, finished)):
-                results[specs[i].seed] = row
-        except Interrupted as stop:
-            interrupted = True
-            for i, row in stop.results.items():
-                results[specs[i].seed] = row
+    def finished(i: int, row: dict[str, Any]) -> None:
+        v = row.get("validation") or {}
+        figures = f": validation success {_pct(v.get('success_rate'))}, CAC {_num(v.get('cac_percent'), 1)}" \
+            if v else ""
+        print(f"  seed {row['seed']}: {row['status']}{figures}", file=sys.stderr, flush=True)
+
+    done, interrupted = run_trainings(executor, SeedRunJob(), specs, [total] * len(specs), finished, progress)
+    results = {specs[i].seed: row for i, row in done.items()}
     rows = []
     for seed in seeds:
         if seed in reused:

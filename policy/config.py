@@ -49,6 +49,9 @@ class RewardConfig:
     """R_g: reward on arrival at the destination."""
     r_collision: float = -100.0
     """R_c: reward on collision (negative); about the whole return of a flight, so no shortcut pays for a crash."""
+    r_geofence_hold: float = -50.0
+    """R_gf (not in the paper): reward when the geofence holds the vehicle, which ends the flight as a failure (as in
+    the bridge); half R_c, so that beside a wall the fence still costs less than a crash."""
     forward_per_m: float = 2.0
     """R_f forward weight: reward per metre of progress along the route (0.4 per step at 2 m/s, 10 Hz)."""
     deviation_per_m: float = 0.1
@@ -76,9 +79,11 @@ class RewardConfig:
         require_fields_positive(self, positive)
         for name in non_negative:  # the sign is built into the reward
             require_non_negative("RewardConfig", name, getattr(self, name))
-        if not (is_finite_number(self.r_collision) and self.r_collision <= 0.0):
-            raise ValueError(f"RewardConfig.r_collision = {self.r_collision!r}: must be a finite number <= 0 "
-                             f"(a collision reward is a penalty)")
+        for name in ("r_collision", "r_geofence_hold"):
+            value = getattr(self, name)
+            if not (is_finite_number(value) and value <= 0.0):
+                raise ValueError(f"RewardConfig.{name} = {value!r}: must be a finite number <= 0 "
+                                 f"(a failure's reward is a penalty)")
         if self.depth_mode not in DEPTH_MODES:
             raise ValueError(f"RewardConfig.depth_mode = {self.depth_mode!r}: use one of {', '.join(DEPTH_MODES)}")
         if self.target_encoding not in TARGET_ENCODINGS:

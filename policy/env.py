@@ -20,10 +20,11 @@ Generated scenes (`EnvConfig.scene_generator`, or `mission="generated"`): every 
 mission from `sim.world.scenegen.generate_mission(self.np_random, ...)` and rebuilds what depends on it (route
 frame, Scene, renderer, Autopilot); the observation space is fixed by the generator's largest container.
 
-Ends: terminated on a collision (`Autopilot.crashed`: obstacle, wall, floor) or on arrival (true position
+Ends: terminated on a collision (`Autopilot.crashed`: obstacle, wall, floor), on arrival (true position
 within the route's goal_radius_m of the goal; a crash in the same step wins: `sim.world.trials.step_outcome`,
-the rule the full pipeline judges by too); truncated at the time limit,
-on leaving the container, or when the geofence switched the vehicle out of OFFBOARD (GF_ACTION hold).
+the rule the full pipeline judges by too) or when the geofence switched the vehicle out of OFFBOARD (GF_ACTION
+hold, rewarded R_gf: the bridge's flight would end there too); truncated at the time limit or on leaving the
+container.
 
 Reward vectors: R_towards uses the horizontal (route-plane) way to the goal v_d and the horizontal true
 velocity v_vel -- the policy steers only horizontally, altitude is the controller's; R_smooth and R_f use
@@ -175,7 +176,8 @@ class NavEnv(gym.Env[dict[str, NDArray[Any]], NDArray[np.float32]]):
     Observation: Dict(depth uint8 (k, H, W), velocity float32 (2,) m/s (4,: with the previous setpoint, for a
     stateful action pipeline), target float32 (2,) or (1,)), see policy.observation. Action: float32 (2,) in [-1, 1],
     route-frame (vx, vy) as a fraction of the speed limit. `info`: every reward term (`reward_margin`,
-    `reward_towards`, `reward_smooth`, `reward_goal`, `reward_collision`, `reward_forward`, `reward_total`),
+    `reward_towards`, `reward_smooth`, `reward_goal`, `reward_collision`, `reward_geofence`, `reward_forward`,
+    `reward_total`),
     `d_obs_m`, `progress_m`, `deviation_m`, `success`, `collided`, `geofence_hold`, `left_container`, `time_limit`,
     `true_position_m` (mission frame), `true_velocity_mps`, `time_s` (since the episode's start); after a step also
     `setpoint_velocity_mps`, the velocity setpoint that step commanded (mission frame, m/s, (3,): the actor's
@@ -315,16 +317,19 @@ class NavEnv(gym.Env[dict[str, NDArray[Any]], NDArray[np.float32]]):
         collided = ap.crashed
         outcome = step_outcome(p_next, self._goal_m, self.mission.route.goal_radius_m, collided)
         arrived = outcome == ARRIVED
+        # The geofence's hold ends the mission as the bridge flies it (a failure), so it is an end with its own
+        # penalty, not a truncation the critic would bootstrap through as if the flight went on.
+        geofence_hold = not collided and not arrived and ap.nav_state != NavState.OFFBOARD
         d_obs_m = self.scene.distance(p_next)
         to_goal_route = self.route.mission_to_route(self._goal_m - p_next)[:2]
         velocity_route = self.route.mission_to_route(v_next)[:2]
-        terms = step_reward(self.config.rewards, outcome, d_obs_m, to_goal_route, velocity_route,
+        terms = step_reward(self.config.rewards, "geofence_hold" if geofence_hold else outcome, d_obs_m,
+                            to_goal_route, velocity_route,
                             self._p_prev, self._p_now, p_next, self.route.start_m, self.route.goal_m)
         left_container = bool(np.any(p_next < self._container_lo) or np.any(p_next > self._container_hi))
-        geofence_hold = not collided and ap.nav_state != NavState.OFFBOARD
         time_limit = self._steps >= self._max_steps
-        terminated = collided or arrived
-        truncated = not terminated and (time_limit or left_container or geofence_hold)
+        terminated = collided or arrived or geofence_hold
+        truncated = not terminated and (time_limit or left_container)
         self._done = terminated or truncated
 
         self._p_prev, self._p_now = self._p_now, p_next

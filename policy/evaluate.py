@@ -91,12 +91,12 @@ def evaluation_env(bundle: ActorBundle, mission: str | Mission) -> NavEnv:
     return env
 
 
-def _outcome(info: Mapping[str, Any], terminated: bool) -> str:
+def _outcome(info: Mapping[str, Any]) -> str:
     if info["collided"]:
         return "collided"
-    if terminated:
+    if info["success"]:
         return "arrived"
-    for reason in ("time_limit", "left_container", "geofence_hold"):
+    for reason in ("geofence_hold", "time_limit", "left_container"):
         if info[reason]:
             return reason
     return "truncated"
@@ -147,7 +147,7 @@ def run_trial(policy: Policy, env: NavEnv, seed: int, mission_label: str,
     trajectory = Trajectory(np.asarray(times), np.asarray(positions), collision_time_s)
     setpoints = SetpointSequence(np.asarray(setpoint_t), np.asarray(setpoint_v).reshape(-1, 3))
     metrics = compute_metrics(trajectory, env.mission, distance_fn=env.scene.distance, setpoints=setpoints)
-    return TrialResult(mission=mission_label, seed=seed, outcome="stalled" if stalled else _outcome(info, terminated),
+    return TrialResult(mission=mission_label, seed=seed, outcome="stalled" if stalled else _outcome(info),
                        episode_return=float(episode_return), steps=steps, metrics=metrics, trajectory=trajectory,
                        setpoints=setpoints)
 

@@ -10,7 +10,8 @@ long, and the flight was stopped before the actor's first step.
 
 `warm_up_flight_kernels()` flies a throw-away `Autopilot` through every phase the SITL has (disarmed
 on the floor, armed with idle motors, take-off, offboard velocity, position and attitude setpoints,
-hold, land, an airborne reset as the Gymnasium env does, a collision query), so that each kernel has
+hold, land, an airborne reset as the Gymnasium env does, a collision query, the attitude target the
+telemetry reports), so that each kernel has
 been compiled or loaded before the caller goes on. `SitlRunner` calls it before it says it is ready.
 With a warm cache it costs a few milliseconds; with a cold one it takes the compile time that
 would otherwise have come in flight.
@@ -45,6 +46,7 @@ def warm_up_flight_kernels() -> float:
     start_ned = mission_to_ned(mission.route.start)
     ap.reset_airborne(start_ned, 0.0, seed=0)  # airborne in OFFBOARD, estimate converged (the env's reset)
     ap.run_for(PHASE_S)
+    _ = ap.attitude_target                   # ATTITUDE_TARGET's body rates: the attitude controller alone
     ap.set_trajectory_setpoint(TrajectorySetpoint(velocity_ned_mps=(0.5, 0.2, -0.1), yaw_rad=0.1))
     ap.run_for(PHASE_S)
     north, east, down = (float(c) for c in start_ned)

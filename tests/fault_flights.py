@@ -27,6 +27,7 @@ from sim.world.truth_log import TruthLog, read_truth_log
 
 ROOT = Path(__file__).resolve().parent.parent
 NAV_OFFBOARD = 14     # PX4 nav states, as sim.autopilot.stack.NavState numbers them
+NAV_POSCTL = 2
 NAV_AUTO_LOITER = 4
 NAV_AUTO_LAND = 18
 

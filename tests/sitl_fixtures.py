@@ -18,7 +18,13 @@ os.environ.setdefault("MAVLINK20", "1")  # mavutil picks MAVLink 2 when it loads
 from pymavlink import mavutil  # after MAVLINK20 is set
 from pymavlink.dialects.v20 import common as mavlink2
 
-from sim.mavlink.px4 import PX4_MAIN_AUTO, PX4_MAIN_OFFBOARD, PX4_SUB_AUTO_LOITER, VELOCITY_YAW_TYPE_MASK
+from sim.mavlink.px4 import (
+    PX4_MAIN_AUTO,
+    PX4_MAIN_OFFBOARD,
+    PX4_MAIN_POSCTL,
+    PX4_SUB_AUTO_LOITER,
+    VELOCITY_YAW_TYPE_MASK,
+)
 
 # A box with nothing in it, big enough for every test flight (mission frame: x along, z up).
 EMPTY_MISSION_YAML = """\
@@ -33,6 +39,7 @@ obstacles: []
 # PX4 modes as (main, sub), as `SitlClient.px4_mode` reads them from HEARTBEAT.custom_mode.
 HOLD_MODE = (PX4_MAIN_AUTO, PX4_SUB_AUTO_LOITER)
 OFFBOARD_MODE = (PX4_MAIN_OFFBOARD, 0)
+POSCTL_MODE = (PX4_MAIN_POSCTL, 0)
 
 
 def free_udp_port() -> int:

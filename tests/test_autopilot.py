@@ -9,6 +9,7 @@ import pytest
 
 from sim.autopilot.setpoints import AttitudeSetpoint, TrajectorySetpoint
 from sim.autopilot.stack import Autopilot, CommandResult, LandedState, NavState, Severity
+from sim.autopilot.takeoff import TakeoffState
 from sim.mavlink.setpoints import receive_attitude_target, receive_position_target
 from sim.vehicle.sensors import SensorNoise
 from sim.world.frames import ned_to_mission
@@ -49,12 +50,16 @@ def _send_velocity(ap: Autopilot, v_ned, duration_s: float, mask: int = VELOCITY
         ap.step()
 
 
+TAKEOFF_S = 8.0
+"""Arm, take-off command, and complete (Hold) at MIS_TAKEOFF_ALT - NAV_MC_ALT_RAD: about 6.5 s, as PX4's."""
+
+
 def _airborne(mission=OPEN, seed: int = 0, noise: SensorNoise | None = None, **kw) -> Autopilot:
     ap = Autopilot(mission, seed=seed, noise=noise, **kw)
     ap.run_for(1.2)
     assert ap.arm() == CommandResult.ACCEPTED
     assert ap.takeoff() == CommandResult.ACCEPTED
-    ap.run_for(6.0)
+    ap.run_for(TAKEOFF_S)
     assert ap.nav_state == NavState.AUTO_LOITER and ap.landed_state == LandedState.IN_AIR
     return ap
 
@@ -86,16 +91,58 @@ def test_takeoff_reaches_mis_takeoff_alt_then_loiters():
     assert ap.takeoff() == CommandResult.ACCEPTED
     assert ap.nav_state == NavState.AUTO_TAKEOFF
     assert (ap.nav_state.px4_main_mode, ap.nav_state.px4_sub_mode) == (4, 2)
-    for _ in range(round(8.0 / ap.dt_s)):
+    for _ in range(round(TAKEOFF_S / ap.dt_s)):
         ap.step()
         if ap.nav_state == NavState.AUTO_LOITER:
             break
     assert ap.nav_state == NavState.AUTO_LOITER
+    assert -ap.estimator.pos[2] == pytest.approx(3.0 - ap.params.get("NAV_MC_ALT_RAD"), abs=0.05)
     ap.run_for(4.0)
     assert -ap.truth.position_ned_m[2] == pytest.approx(3.0, abs=0.25)
     assert (ap.nav_state.px4_main_mode, ap.nav_state.px4_sub_mode) == (4, 3)
     texts = [t for _, t in ap.pop_status_texts()]
     assert "Takeoff complete" in texts
+
+
+def _takeoff_times(params: dict[str, float] | None = None, seed: int = 5) -> tuple[Autopilot, dict[str, float]]:
+    """Arm and take off at once (MIS_TAKEOFF_ALT 2.5 m); seconds from the command to each stage."""
+    ap = Autopilot(OPEN, seed=seed, params=params)
+    ap.run_for(1.2)
+    assert ap.arm() == CommandResult.ACCEPTED and ap.takeoff() == CommandResult.ACCEPTED
+    t0, z0 = ap.time_s, ap.estimator.pos[2]
+    idle = ap.config.idle_thrust
+    times: dict[str, float] = {}
+    while ap.time_s < t0 + 12.0 and "rise_s" not in times:
+        ap.step()
+        t, alt = ap.time_s - t0, z0 - ap.estimator.pos[2]
+        if "ramp_s" not in times:
+            if ap.takeoff_handling.state == TakeoffState.RAMPUP:
+                times["ramp_s"] = t
+            else:  # spool-up: the motors at idle, the vehicle on the floor
+                assert ap.truth.rotor_commands.tolist() == [idle] * 4, t
+                assert ap.landed_state == LandedState.ON_GROUND, t
+        if "liftoff_s" not in times and alt >= 0.2:
+            times["liftoff_s"] = t
+        if "complete_s" not in times and ap.nav_state == NavState.AUTO_LOITER:
+            times["complete_s"] = t
+        if alt >= 0.9 * ap.params.get("MIS_TAKEOFF_ALT"):
+            times["rise_s"] = t
+    return ap, times
+
+
+def test_takeoff_spools_up_and_ramps_as_px4():
+    """COM_SPOOLUP_TIME of idle motors after arming, then MPC_TKO_RAMP_T's ramp and the gentle climb of PX4's
+    take-off: PX4 v1.16.1 leaves 0.2 m 4.5-4.6 s after the command and reaches 90 % of 2.5 m after 8.4-9.0 s
+    (docs/px4.md); without spool-up and ramp the vehicle is off the floor within a second."""
+    ap, px4_like = _takeoff_times()
+    assert px4_like["ramp_s"] == pytest.approx(ap.params.get("COM_SPOOLUP_TIME"), abs=0.03)
+    assert 4.0 <= px4_like["liftoff_s"] <= 5.2, px4_like
+    assert 5.5 <= px4_like["complete_s"] <= 7.5, px4_like
+    assert 7.3 <= px4_like["rise_s"] <= 9.5, px4_like
+    assert ap.takeoff_handling.state == TakeoffState.FLIGHT
+    _, quick = _takeoff_times({"COM_SPOOLUP_TIME": 0.0, "MPC_TKO_RAMP_T": 0.0})
+    assert quick["ramp_s"] <= 0.03 and quick["liftoff_s"] < 1.5, quick
+    assert quick["rise_s"] < px4_like["rise_s"] - 2.0, (quick, px4_like)
 
 
 def test_offboard_velocity_and_mavsdk_mask_track():
@@ -131,15 +178,18 @@ def test_offboard_entry_needs_a_fresh_setpoint():
     assert ap.set_px4_mode(6) == CommandResult.ACCEPTED
 
 
-def test_setpoint_loss_triggers_hold_in_time_and_holds():
-    ap = _airborne(seed=5)
+@pytest.mark.parametrize(("action", "mode"), [(None, NavState.POSCTL), (5, NavState.AUTO_LOITER)])
+def test_setpoint_loss_triggers_its_mode_in_time_and_holds(action, mode):
+    """COM_OBL_RC_ACT: PX4's default 0 is Position mode, which without stick input holds the vehicle where it
+    stops, as Hold (5) does."""
+    ap = _airborne(seed=5, params=None if action is None else {"COM_OBL_RC_ACT": action})
     _start_offboard(ap)
     _send_velocity(ap, (1.0, 0.0, 0.0), 3.0)
     t_last = ap.time_s
     loss_t = ap.params.get("COM_OF_LOSS_T")
     while ap.nav_state == NavState.OFFBOARD and ap.time_s < t_last + 3.0:
         ap.step()
-    assert ap.nav_state == NavState.AUTO_LOITER
+    assert ap.nav_state == mode and ap.failsafe
     assert ap.time_s - t_last <= loss_t + 0.2
     assert any(s == Severity.CRITICAL and "offboard" in t for s, t in ap.pop_status_texts())
     p0 = ap.truth.position_ned_m.copy()
@@ -183,7 +233,7 @@ def test_takeoff_below_the_minimum_altitude_climbs_to_it_as_px4_does():
         ap.run_for(1.2)
         assert ap.arm() == CommandResult.ACCEPTED
         assert ap.takeoff(asked_m) == CommandResult.ACCEPTED
-        ap.run_for(6.0)
+        ap.run_for(TAKEOFF_S + 2.0)
         assert ap.nav_state == NavState.AUTO_LOITER
         assert -ap.estimator.pos[2] == pytest.approx(ap.params.get("MIS_TAKEOFF_ALT"), abs=0.3)
         texts = [t for _, t in ap.pop_status_texts()]
@@ -195,7 +245,7 @@ def test_land_before_lift_off_disarms_as_after_a_landing():
     ap = Autopilot(OPEN, seed=3)
     ap.run_for(1.2)
     assert ap.arm() == CommandResult.ACCEPTED and ap.takeoff() == CommandResult.ACCEPTED
-    ap.run_for(0.05)
+    ap.run_for(ap.params.get("COM_SPOOLUP_TIME") + 0.05)
     assert ap.landed_state == LandedState.TAKEOFF
     assert ap.hold() == CommandResult.ACCEPTED
     ap.run_for(1.0)
@@ -275,7 +325,7 @@ def test_nan_and_out_of_range_setpoints_are_rejected_counted_and_not_applied():
     ap.run_for(0.5)
     assert np.linalg.norm(ap.truth.position_ned_m - p0) < 0.1
     ap.run_for(1.0)
-    assert ap.nav_state == NavState.AUTO_LOITER
+    assert ap.nav_state == NavState.POSCTL  # the offboard-loss failsafe: refused setpoints are no stream
 
 
 def test_typed_setpoints_are_checked_counted_and_flown():

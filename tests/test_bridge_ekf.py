@@ -358,7 +358,7 @@ def test_ekf_on_real_sitl_telemetry_tracks_the_truth(tmp_path) -> None:
         pump(1.5)
         assert link.arm().accepted
         assert link.takeoff(3.0).accepted
-        pump(4.0)
+        pump(6.0)  # at --speed 2: 12 s, PX4's take-off (spool-up 1 s, ramp 3 s) climbs about 2.5 m
     finally:
         link.close()
         server.stop()

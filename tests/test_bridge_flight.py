@@ -104,8 +104,10 @@ def test_fly_forward_actor_reaches_the_goal(success_flight: tuple[int, dict, Pat
     assert summary["success"] is True and summary["collided"] is False
     assert code == 0
     assert summary["metrics_source"] == "SITL ground truth"
-    # A straight line at constant speed: no curvature to speak of, all progress collinear.
-    assert summary["avg_curvature_per_m"] is not None and summary["avg_curvature_per_m"] < 0.1
+    # A straight line at constant speed: no curvature to speak of, all progress collinear. (The bridge hands over
+    # at rest at the start, as the env's episodes begin, not while Hold still finishes the take-off's climb.)
+    assert summary["avg_curvature_per_m"] is not None and summary["avg_curvature_per_m"] < 0.1, \
+        summary["avg_curvature_per_m"]
     assert summary["cac_percent"] > 90.0
     assert summary["bridge"]["landed"] and summary["bridge"]["disarmed"]
     assert Path(summary["log_dir"]) == log_dir
@@ -329,7 +331,8 @@ def _free_port() -> int:
 
 
 def test_bridge_killed_midflight_vehicle_fails_safe(tmp_path: Path, open_mission: Path, forward_bundle: Path) -> None:
-    """SIGKILL the bridge in OFFBOARD: the SITL leaves OFFBOARD within COM_OF_LOSS_T and holds."""
+    """SIGKILL the bridge in OFFBOARD: the SITL leaves OFFBOARD within COM_OF_LOSS_T for Position mode
+    (COM_OBL_RC_ACT 0, PX4's default), which holds."""
     from sitl_fixtures import WireClient
 
     bridge_port, gcs_port = _free_port(), _free_port()
@@ -360,7 +363,7 @@ def test_bridge_killed_midflight_vehicle_fails_safe(tmp_path: Path, open_mission
         hb = gcs.wait_for(lambda m: m.get_type() == "HEARTBEAT" and ((m.custom_mode >> 16) & 0xFF) != 6, 10.0,
                           "the vehicle leaving OFFBOARD")
         left_after_s = gcs.sim_time_s - killed_at
-        assert (hb.custom_mode >> 16) & 0xFF == 4 and (hb.custom_mode >> 24) & 0xFF == 3  # AUTO.LOITER: hold
+        assert (hb.custom_mode >> 16) & 0xFF == 3 and (hb.custom_mode >> 24) & 0xFF == 0  # POSCTL, as real PX4
         # COM_OF_LOSS_T = 1 s from the last setpoint (sent before the kill); one HEARTBEAT period (1 s) to see it.
         assert left_after_s <= 1.0 + 1.0 + 0.1, left_after_s
         assert gcs.armed()

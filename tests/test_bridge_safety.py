@@ -17,7 +17,7 @@ from bridge.ekf import EkfHealth
 from bridge.safety import ActionGuard, Corridor, VehicleMonitor, VelocityLimiter, Watchdog
 from sim.mavlink.px4 import PX4_MAIN_AUTO, PX4_MAIN_OFFBOARD, PX4_SUB_AUTO_LAND, PX4_SUB_AUTO_LOITER, px4_custom_mode
 from sim.world.frames import mission_to_ned
-from sim.world.mission import Route
+from sim.world.mission import Container, Route
 from sim.world.route import RouteFrame
 
 HEALTHY = EkfHealth(True, False, (), 0.0, 0, 0.01)
@@ -95,6 +95,27 @@ def test_corridor() -> None:
     assert "corridor" in fence.check(mission_to_ned((10.0, -5.1, 5.0)))
     assert fence.check(mission_to_ned((23.5, 0.0, 5.0))) is not None  # beyond the goal end of the segment
     assert fence.deviation_m(mission_to_ned((10.0, 0.0, 8.0))) == pytest.approx(3.0)
+
+
+def test_the_default_corridor_is_the_missions_geofence() -> None:
+    """Without a half width the bridge checks the mission's own geofence (the container less 1 m), whatever the
+    container's width: a 20 m wide one allows a detour 8.9 m off the route, a 7 m one stops the vehicle at 2.4 m."""
+    for width_m, inside_y, outside_y in ((20.0, 8.9, 9.1), (7.0, 2.4, 2.6)):
+        container = Container(length_m=30.0, width_m=width_m, height_m=10.0)
+        route = RouteFrame.from_route(Route(start=(3.0, 0.0, 5.0), goal=(27.0, 0.0, 5.0)))
+        corridor = Corridor.for_mission(route, container, SafetyConfig())
+        assert corridor.check(mission_to_ned((15.0, inside_y, 5.0))) is None
+        assert corridor.check(mission_to_ned((15.0, -inside_y, 5.0))) is None
+        assert "geofence" in corridor.check(mission_to_ned((15.0, outside_y, 5.0)))
+        assert "geofence" in corridor.check(mission_to_ned((15.0, 0.0, 9.2)))  # above the fence's ceiling
+        assert "geofence" in corridor.check(mission_to_ned((0.5, 0.0, 5.0)))  # behind the start wall's fence
+    # A half width narrows it to a tube again.
+    # Predicted, as the autopilot's fence: 2 m/s towards the side fence 0.5 m away stops 0.67 m further at 3 m/s^2.
+    assert "geofence" in corridor.check(mission_to_ned((15.0, inside_y - 0.5, 5.0)), mission_to_ned((0.0, 2.0, 0.0)))
+    assert corridor.check(mission_to_ned((15.0, inside_y - 0.8, 5.0)), mission_to_ned((0.0, 2.0, 0.0))) is None
+    assert corridor.check(mission_to_ned((15.0, inside_y - 0.5, 5.0)), mission_to_ned((0.0, -2.0, 0.0))) is None
+    tube = Corridor.for_mission(route, container, SafetyConfig(corridor_half_width_m=1.5))
+    assert "corridor" in tube.check(mission_to_ned((15.0, 1.6, 5.0)))
 
 
 def test_vehicle_monitor_failsafe_only_when_not_commanded() -> None:

@@ -71,7 +71,7 @@ def _hovering(noise: SensorNoise, seed: int = 3) -> Autopilot:
     ap = Autopilot(OPEN, seed=seed, noise=noise)
     ap.run_for(1.2)
     assert ap.arm() == 0 and ap.takeoff(3.0) == 0
-    ap.run_for(8.0)
+    ap.run_for(11.0)  # PX4's take-off: spool-up, ramp, a gentle climb and the last 0.8 m in Hold
     return ap
 
 

@@ -148,6 +148,21 @@ def test_full_forward_collides_with_the_first_prism(train_env: NavEnv) -> None:
         train_env.step(FORWARD)
 
 
+def test_a_geofence_hold_ends_the_episode_with_its_penalty(train_env: NavEnv) -> None:
+    """Sideways at full speed: the predictive geofence holds the vehicle short of the wall, and the env ends the
+    episode there as the bridge's flight would end (terminated, R_gf), not as a truncation to bootstrap through."""
+    train_env.reset(seed=0)
+    for _ in range(100):
+        _, reward, terminated, truncated, info = train_env.step(np.array([0.0, 1.0], dtype=np.float32))
+        if terminated or truncated:
+            break
+    assert terminated and not truncated
+    assert info["geofence_hold"] and not info["collided"] and not info["success"]
+    assert info["reward_geofence"] == train_env.config.rewards.r_geofence_hold < 0.0
+    assert info["reward_forward"] == 0.0 and info["reward_collision"] == 0.0
+    assert reward == pytest.approx(info["reward_total"])
+
+
 def test_a_scripted_detour_reaches_the_goal(train_env: NavEnv) -> None:
     """A waypoint script on the true map flies around the four prisms at full speed and arrives."""
     _, info = train_env.reset(seed=2)

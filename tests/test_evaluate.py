@@ -39,6 +39,21 @@ class Straight:
         return np.array([1.0, 0.0], dtype=np.float32)
 
 
+class Sideways:
+    """Full speed across the route, into the side wall's geofence."""
+
+    def act(self, observation: dict[str, np.ndarray]) -> np.ndarray:
+        return np.array([0.0, 1.0], dtype=np.float32)
+
+
+def test_a_geofence_hold_is_its_own_outcome_not_an_arrival() -> None:
+    mission = parse_mission(EMPTY_MISSION, "empty.yaml")
+    results = evaluate(Sideways(), mission, trials=2, seed=3, env_config=EnvConfig())
+    assert [r.outcome for r in results] == ["geofence_hold", "geofence_hold"]
+    assert not any(r.metrics.success or r.metrics.collided for r in results)
+    assert summarize_trials(results)["outcomes"] == {"geofence_hold": 2}
+
+
 def test_straight_flight_in_an_empty_container_succeeds_with_a_smooth_path() -> None:
     mission = parse_mission(EMPTY_MISSION, "empty.yaml")
     results = evaluate(Straight(), mission, trials=2, seed=3, env_config=EnvConfig())

@@ -198,7 +198,7 @@ def _random_field(ftype: str, rng: random.Random) -> float | int:
 def _random_values(packer, rng: random.Random) -> tuple:
     cls = packer.msg_cls
     return tuple([_random_field(t, rng) for _ in range(n)] if n else _random_field(t, rng)
-                 for t, n in zip(cls.fieldtypes, cls.array_lengths, strict=True))
+                 for t, n in zip(cls.fieldtypes, packer.field_array_lengths, strict=True))
 
 
 @pytest.mark.parametrize("crc", ["fastcrc", "pymavlink x25crc"])

@@ -21,8 +21,8 @@ import numpy as np
 import pytest
 from bundles import write_constant_bundle, write_open_mission
 from fault_flights import (
-    NAV_AUTO_LOITER,
     NAV_OFFBOARD,
+    NAV_POSCTL,
     InProcessBridge,
     events,
     free_udp_port,
@@ -133,7 +133,7 @@ def test_link_lost_for_good_leaves_the_vehicle_in_its_failsafe_and_says_so(tmp_p
     assert waited_s < 15.0, waited_s
     truth = truth_log_of(tmp_path / "sitl")
     states = [s for _, s in nav_changes(truth)]
-    assert states[states.index(NAV_OFFBOARD) + 1] == NAV_AUTO_LOITER, states  # COM_OBL_RC_ACT 5: Hold
+    assert states[states.index(NAV_OFFBOARD) + 1] == NAV_POSCTL, states  # COM_OBL_RC_ACT 0 (PX4's): Position
     assert truth.collision_time_s is None
 
 

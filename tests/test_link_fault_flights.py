@@ -7,9 +7,10 @@ log (nav state, position), the bridge's from its policy log and summary.
 
 * 10 % loss and 50 ms delay in both directions: the shipped actor still flies ts1 to the goal.
 * A 3 s blackout in both directions during the actor phase: the bridge holds (zero velocity, HOLD) within
-  half a second, the vehicle leaves OFFBOARD after COM_OF_LOSS_T (1 s) and holds where it is, and once the
-  link is back the flight lands (the default, `SafetyConfig.after_link_loss = "land"`) or flies on to the
-  goal (`"resume"`).
+  half a second (that HOLD is lost in the blackout), the vehicle leaves OFFBOARD after COM_OF_LOSS_T (1 s)
+  for Position mode (COM_OBL_RC_ACT 0, PX4's default) and holds where it is, and once the link is back the
+  bridge asks for HOLD again and the flight lands (the default, `SafetyConfig.after_link_loss = "land"`) or
+  flies on to the goal (`"resume"`).
 """
 
 from __future__ import annotations
@@ -28,6 +29,7 @@ from fault_flights import (
     NAV_AUTO_LAND,
     NAV_AUTO_LOITER,
     NAV_OFFBOARD,
+    NAV_POSCTL,
     ROOT,
     InProcessBridge,
     bridge_process,
@@ -174,10 +176,11 @@ def _blackout_during_actor_phase(proxy: FaultProxy, log_dir: Path, *, proc: subp
 
 
 def _check_vehicle_failsafe(truth: TruthLog, last_setpoint_vehicle_s: float, blackout_end_vehicle_s: float) -> float:
-    """The vehicle left OFFBOARD for HOLD COM_OF_LOSS_T after the last setpoint and held; returns the delay."""
+    """The vehicle left OFFBOARD for Position mode (its offboard-loss failsafe) COM_OF_LOSS_T after the last
+    setpoint and held; returns the delay."""
     changes = nav_changes(truth)
     failsafe = next((t, s) for t, s in changes if t > last_setpoint_vehicle_s)
-    assert failsafe[1] == NAV_AUTO_LOITER, changes
+    assert failsafe[1] == NAV_POSCTL, changes
     delay_s = failsafe[0] - last_setpoint_vehicle_s
     # The commander runs at 50 Hz; the setpoint reached the SITL a few ms after the bridge read the telemetry.
     # The bridge's last setpoint may itself have been swallowed by the blackout's first instants (sent as the
@@ -226,7 +229,8 @@ def test_3s_blackout_holds_vehicle_fails_safe_then_lands(tmp_path: Path, open_mi
     print(f"3 s blackout (land): HOLD commanded {time_to_hold_s:.3f} s after it began; the vehicle left OFFBOARD "
           f"{failsafe_s:.3f} s after the last setpoint")
     states = [s for _, s in nav_changes(truth)]
-    after = states[states.index(NAV_AUTO_LOITER, states.index(NAV_OFFBOARD)):]
+    after = states[states.index(NAV_POSCTL, states.index(NAV_OFFBOARD)):]
+    assert after[:2] == [NAV_POSCTL, NAV_AUTO_LOITER], states  # the HOLD asked again once the link was back
     assert NAV_OFFBOARD not in after, states  # the bridge never took the vehicle back
     assert NAV_AUTO_LAND in after, states
     assert b["landed"] and b["disarmed"] and b["resumes"] == 0
@@ -266,7 +270,8 @@ def test_3s_blackout_then_resume_reaches_the_goal(tmp_path: Path, open_mission: 
           f"after the link came back")
     states = [s for _, s in nav_changes(truth)]
     first_offboard = states.index(NAV_OFFBOARD)
-    assert states[first_offboard:first_offboard + 3] == [NAV_OFFBOARD, NAV_AUTO_LOITER, NAV_OFFBOARD], states
+    assert states[first_offboard:first_offboard + 4] == [NAV_OFFBOARD, NAV_POSCTL, NAV_AUTO_LOITER, NAV_OFFBOARD], \
+        states
     assert reached_goal(truth, open_mission) and truth.collision_time_s is None
     assert result.landed and result.disarmed
     # Steps after the resume are the actor's again.

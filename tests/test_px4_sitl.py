@@ -356,3 +356,62 @@ def test_real_px4_leaves_offboard_within_com_of_loss_t(px4_sitl: Px4Sitl) -> Non
     # Setpoint arrival and the mode's HEARTBEAT are seen to within a message period (20 ms) or so.
     assert COM_OF_LOSS_T_S - 0.05 <= delay <= COM_OF_LOSS_T_S + 0.2, delay
     assert any("ffboard" in t or "ailsafe" in t for t in texts) or "ffboard" in px4_sitl.output, texts
+
+
+# ---------------------------------------------------------------------------------------------------
+# The fidelity client script (sim.px4.fidelity): its figures, and a whole run on the built-in autopilot
+# ---------------------------------------------------------------------------------------------------
+
+
+def test_fidelity_step_response_and_hold_error_figures() -> None:
+    from sim.px4.fidelity import hold_error, step_response
+
+    # A first-order step 0 -> 2 m/s (tau 0.5 s) that jumps to 2.2 m/s for 0.1 s at 1.5 s: 10-90 % rise = tau ln 9.
+    times = [i * 0.01 for i in range(800)]
+    values = [2.2 if 1.5 <= t < 1.6 else 2.0 * (1 - math.exp(-t / 0.5)) for t in times]
+    fig = step_response(times, values, 0.0, 0.0, 2.0)
+    assert fig["rise_s"] == pytest.approx(0.5 * math.log(9), abs=0.02)
+    assert fig["delay_s"] == pytest.approx(0.5 * math.log(1 / 0.9), abs=0.02)
+    assert fig["overshoot_pct"] == pytest.approx(10.0, abs=0.5)
+    assert fig["settling_s"] == pytest.approx(1.59, abs=0.02)  # the bump is the last excursion beyond 5 %
+    down = step_response(times, [2.0 - v for v in values], 0.0, 2.0, 0.0)  # the same step downwards
+    assert down["rise_s"] == fig["rise_s"] and down["overshoot_pct"] == fig["overshoot_pct"]
+    assert step_response(times, [v * 0.9 for v in values], 0.0, 0.0, 2.0)["settling_s"] is None  # never within 5 %
+    samples = [(t, 0.3 * math.sin(t), 0.4 * math.sin(t), -0.1 * math.sin(t), 0.0, 0.0, 0.0) for t in times]
+    hold = hold_error(samples)
+    assert hold["horiz_max_m"] == pytest.approx(0.5, abs=1e-3) and hold["vert_max_m"] == pytest.approx(0.1, abs=1e-3)
+    assert 0.3 < hold["horiz_rms_m"] < 0.5 and hold["samples"] == len(times)
+
+
+def test_fidelity_script_measures_the_builtin_autopilot(capsys: pytest.CaptureFixture[str]) -> None:
+    """`python -m sim.px4.fidelity --autopilot builtin` at --speed 4 (about 25 s): every measurement is there."""
+    import json
+
+    from sim.px4.fidelity import main
+
+    assert main(["--autopilot", "builtin", "--seed", "5", "--speed", "4"]) == 0
+    r = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert r["crash"] is None
+    assert r["params"]["MPC_XY_VEL_P_ACC"] == 2.5 and "MPC_ACC_HOR_MAX" not in r["params"]  # not the built-in's
+    assert r["params"]["COM_SPOOLUP_TIME"] == 1.0 and r["params"]["MPC_TKO_RAMP_T"] == 3.0
+    takeoff = r["takeoff"]  # PX4 v1.16.1: 4.5-4.6 s to 0.2 m, 8.4-9.0 s to 90 % (docs/px4.md)
+    assert 4.0 < takeoff["liftoff_s"] < 5.3 and 7.0 < takeoff["rise_s"] < 9.8, takeoff
+    assert takeoff["mode"] == "AUTO.LOITER" and abs(takeoff["alt_m"] - 2.5) < 0.3, takeoff
+    step, stop, hover = r["velocity_step"], r["velocity_stop"], r["hover"]
+    assert step["offboard"] and stop["offboard"] and hover["offboard"]
+    assert 0.3 < step["rise_s"] < 1.5 and step["overshoot_pct"] < 20 and step["settling_s"] < 8, step
+    assert 0.3 < stop["rise_s"] < 1.5 and 0.5 < stop["stop_distance_m"] < 2.0, stop
+    assert hover["samples"] > 250 and hover["horiz_max_m"] < 1.0 and hover["vert_max_m"] < 0.5, hover
+    rates = r["rates_hz"]
+    for name, hz in {"HEARTBEAT": 1, "ATTITUDE": 100, "LOCAL_POSITION_NED": 30, "GLOBAL_POSITION_INT": 50,
+                     "SYS_STATUS": 5, "EXTENDED_SYS_STATE": 5, "HOME_POSITION": 0.5, "BATTERY_STATUS": 0.5,
+                     "ALTITUDE": 10, "VFR_HUD": 10, "ATTITUDE_TARGET": 10, "POSITION_TARGET_LOCAL_NED": 10,
+                     "ODOMETRY": 30}.items():
+        assert rates[name] == pytest.approx(hz, rel=0.15), (name, rates)
+    assert r["offboard_loss"]["mode"] == "POSCTL" and 0.95 < r["offboard_loss"]["loss_s"] < 1.2  # as PX4
+    fence = r["geofence"]
+    # The built-in's predictive fence (GF_ACTION 2) switches to Hold before the fence line; it stops short
+    # of the wall.
+    assert fence["reaction"]["by"] == "autopilot" and fence["reaction"]["mode"] == "AUTO.LOITER", fence
+    assert fence["reaction"]["dist_m"] > 0 and "Geofence violated" in fence["texts"], fence
+    assert fence["wall_clearance_m"] > 0.34 and fence["crash_s"] is None, fence

@@ -149,7 +149,9 @@ def test_truncated_and_garbage_tlogs_replay_up_to_their_end(forward_flight: Path
 
     garbage = workdir / "garbage"
     shutil.copytree(forward_flight, garbage)
-    (garbage / "flight.tlog").write_bytes(tlog[:len(tlog) // 3] + b"\x00\x01 not a tlog record " * 50)
+    # Garbage from the middle record on (the route is flown in the tlog's second half: take-off and the way to
+    # the start come first).
+    (garbage / "flight.tlog").write_bytes(tlog[:offset] + b"\x00\x01 not a tlog record " * 50)
     replay = replay_log(garbage)
     assert 0 < len(replay.steps) < replay.recorded_steps and all(s.reproduced for s in replay.steps)
     assert any("stops being readable" in p for p in replay.problems), replay.problems

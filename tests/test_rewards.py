@@ -152,9 +152,14 @@ def test_step_reward_combines_the_terms_by_outcome() -> None:
     assert collided.collision == cfg.r_collision and collided.forward == 0.0 and collided.goal == 0.0
     assert collided.total == pytest.approx(collided.margin + collided.towards + collided.smooth + cfg.r_collision)
 
+    held = _step(cfg, "geofence_hold")
+    assert held.geofence == cfg.r_geofence_hold < 0.0
+    assert held.forward == 0.0 and held.goal == 0.0 and held.collision == 0.0
+    assert flying.geofence == 0.0 and collided.geofence == 0.0
+
     info = flying.as_info()
     assert set(info) == {"reward_margin", "reward_towards", "reward_smooth", "reward_goal", "reward_collision",
-                         "reward_forward", "reward_total"}
+                         "reward_geofence", "reward_forward", "reward_total"}
     assert info["reward_total"] == pytest.approx(flying.total)
     with pytest.raises(ValueError, match="outcome"):
         _step(cfg, "crashed")

@@ -19,7 +19,15 @@ import threading
 import time
 from pathlib import Path
 
-from sitl_fixtures import HOLD_MODE, OFFBOARD_MODE, WireClient, free_udp_port, mavlink2, write_empty_mission
+from sitl_fixtures import (
+    HOLD_MODE,
+    OFFBOARD_MODE,
+    POSCTL_MODE,
+    WireClient,
+    free_udp_port,
+    mavlink2,
+    write_empty_mission,
+)
 
 from sim.sitl.cli import console_line
 from sim.sitl.runner import READY_LINE
@@ -113,7 +121,7 @@ def _boot_and_take_off(sitl: ConsoleSitl, c: WireClient) -> float:
     # Flushed at once: the line is there while the SITL still holds at this lockstep boundary.
     sitl.wait_line("Armed by external command", 10)
     assert c.command(M.MAV_CMD_NAV_TAKEOFF, *([math.nan] * 7)) == M.MAV_RESULT_ACCEPTED
-    c.lockstep_advance(c.sim_time_s + 6.0)
+    c.lockstep_advance(c.sim_time_s + 10.0)  # spool-up, ramp and climb as PX4's take-off: about 8.5 s
     assert c.position_ned()[2] < -2.2 and c.px4_mode() == PX4_HOLD
     return armed_at
 
@@ -146,8 +154,8 @@ def test_console_tells_arming_modes_take_off_failsafe_landing_and_disarming(tmp_
     try:
         armed_at = _boot_and_take_off(sitl, c)
         _enter_offboard(c, (0.0, 0.0, 0.0))
-        c.lockstep_advance(c.sim_time_s + 2.0)  # no setpoints: the offboard-loss failsafe holds
-        assert c.px4_mode() == PX4_HOLD
+        c.lockstep_advance(c.sim_time_s + 2.0)  # no setpoints: the offboard-loss failsafe's Position mode holds
+        assert c.px4_mode() == POSCTL_MODE
         land_at = c.boundary_ns / 1e9
         assert c.command(M.MAV_CMD_NAV_LAND) == M.MAV_RESULT_ACCEPTED
         _fly_until_disarmed(c, None, 20.0)
@@ -158,7 +166,7 @@ def test_console_tells_arming_modes_take_off_failsafe_landing_and_disarming(tmp_
     events = sitl.events()
     texts = [e[2] for e in events]
     expected = ["Armed by external command", "Mode: AUTO_TAKEOFF", "Takeoff complete", "Mode: AUTO_LOITER",
-                "Mode: OFFBOARD", "Failsafe activated: no offboard signal", "Mode: AUTO_LOITER", "Mode: AUTO_LAND",
+                "Mode: OFFBOARD", "Failsafe activated: no offboard signal", "Mode: POSCTL", "Mode: AUTO_LAND",
                 "Landing detected", "Disarmed by landing"]
     it = iter(texts)
     assert all(t in it for t in expected), f"not in this order: {expected}; console: {events}"

@@ -178,7 +178,7 @@ def _fly(mavproxy: MavProxyScript) -> float:
     mavproxy.expect(r"Mode TAKEOFF", mark, 5, "mode TAKEOFF")
     mavproxy.expect(r"AP: Takeoff complete", mark, 25, "take-off complete")
     mavproxy.expect(r"Mode LOITER", mark, 5, "Hold after take-off")
-    time.sleep(1.0)
+    time.sleep(3.0)  # the take-off is complete NAV_MC_ALT_RAD (0.8 m) below its altitude: Hold climbs the rest
 
     # Land here (NaN latitude/longitude/altitude: the current position, as PX4 reads NAV_LAND).
     mark = mavproxy.send("long NAV_LAND 0 0 0 nan nan nan nan")

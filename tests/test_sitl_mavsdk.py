@@ -9,7 +9,8 @@ are wall-clock timeouts.
 
 The flight: connect, wait for health (global position, home position, armable), check the parameter
 protocol (MIS_TAKEOFF_ALT, the INT32 COM_OBL_RC_ACT) and the mission-protocol minimum (an empty plan
-downloads, an upload is refused as UNSUPPORTED), arm, take off, start offboard, fly 1 m/s north, stop
+downloads, an upload is refused as UNSUPPORTED), arm, take off, start offboard, fly 1 m/s north (and read
+`telemetry.odometry()` and `telemetry.altitude()`, which MAVSDK fills from ODOMETRY and ALTITUDE), stop
 offboard (hold), `action.goto_location` 3 m east (MAV_CMD_DO_REPOSITION), land and see the vehicle
 disarm by itself.
 """
@@ -38,7 +39,7 @@ from sim.world.truth_log import read_truth_log
 # mavsdk_grpc 4.0.5 finds mavsdk_server with importlib.resources.path(), deprecated in Python 3.11: not ours.
 pytestmark = pytest.mark.filterwarnings("ignore:path is deprecated:DeprecationWarning")
 
-FLIGHT_TIMEOUT_S = 60.0
+FLIGHT_TIMEOUT_S = 80.0
 CRUISE_NORTH_MPS = 1.0
 CRUISE_S = 4.0
 GOTO_EAST_M = 3.0
@@ -58,7 +59,7 @@ async def _fly(drone: System, sitl_remote_port: int) -> dict[str, float]:
     assert await drone.param.get_param_float("MIS_TAKEOFF_ALT") == pytest.approx(2.5)
     await drone.param.set_param_float("MIS_TAKEOFF_ALT", 3.0)
     assert await drone.param.get_param_float("MIS_TAKEOFF_ALT") == pytest.approx(3.0)
-    assert await drone.param.get_param_int("COM_OBL_RC_ACT") == 5
+    assert await drone.param.get_param_int("COM_OBL_RC_ACT") == 0  # PX4's default: Position mode
 
     print("-- Mission protocol: the (empty) plan downloads; an upload is refused at once, not timed out")
     home = await first_item(drone.telemetry.home(), lambda _: True, 5, "home")
@@ -89,6 +90,9 @@ async def _fly(drone: System, sitl_remote_port: int) -> dict[str, float]:
     await drone.offboard.set_velocity_ned(VelocityNedYaw(CRUISE_NORTH_MPS, 0.0, 0.0, 0.0))
     await asyncio.sleep(CRUISE_S)
     cruise = await first_item(drone.telemetry.position_velocity_ned(), lambda _: True, 5, "position")
+    print("-- Odometry and altitude (ODOMETRY, ALTITUDE)")
+    odometry = await first_item(drone.telemetry.odometry(), lambda _: True, 5, "odometry")
+    altitude = await first_item(drone.telemetry.altitude(), lambda _: True, 5, "altitude")
 
     print("-- Braking")
     await drone.offboard.set_velocity_ned(VelocityNedYaw(0.0, 0.0, 0.0, 0.0))
@@ -121,6 +125,10 @@ async def _fly(drone: System, sitl_remote_port: int) -> dict[str, float]:
         "moved_east_m": cruise.position.east_m - start.position.east_m,
         "cruise_vn_mps": cruise.velocity.north_m_s,
         "altitude_m": -cruise.position.down_m,
+        "cruise_ned": (cruise.position.north_m, cruise.position.east_m, cruise.position.down_m),
+        "odometry": odometry,
+        "altitude": altitude,
+        "home_amsl_m": home.absolute_altitude_m,
         "upload_result": upload_result,
         "goto_mode": goto_mode,
     }
@@ -148,6 +156,19 @@ def test_mavsdk_grpc_flies_the_sitl_command_line(tmp_path: Path) -> None:
     assert abs(result["moved_east_m"]) < 0.5, result
     assert result["cruise_vn_mps"] == pytest.approx(CRUISE_NORTH_MPS, abs=0.25), result
     assert result["altitude_m"] == pytest.approx(3.0, abs=0.5), result
+    # MAVSDK's odometry: position and velocity in the local NED frame (ODOMETRY's frame_id and child_frame_id,
+    # MAV_FRAME_LOCAL_NED as PX4 sends them; MAVSDK's MavFrame has no value for it: UNDEF), a unit quaternion.
+    odo, alt = result["odometry"], result["altitude"]
+    p, v = odo.position_body, odo.velocity_body
+    assert math.dist((p.x_m, p.y_m, p.z_m), result["cruise_ned"]) < 0.5, (odo, result["cruise_ned"])
+    assert v.x_m_s == pytest.approx(CRUISE_NORTH_MPS, abs=0.25) and abs(v.y_m_s) < 0.25 and abs(v.z_m_s) < 0.25, odo
+    assert math.hypot(odo.q.w, odo.q.x, odo.q.y, odo.q.z) == pytest.approx(1.0, abs=1e-4), odo
+    assert odo.pose_covariance.covariance_matrix[0] > 0.0, odo
+    # MAVSDK's altitude: the local and relative altitude of the estimate, AMSL = home + local, the barometer's.
+    assert alt.altitude_local_m == pytest.approx(-result["cruise_ned"][2], abs=0.3), alt
+    assert alt.altitude_relative_m == pytest.approx(alt.altitude_local_m), alt
+    assert alt.altitude_amsl_m == pytest.approx(result["home_amsl_m"] + alt.altitude_local_m, abs=0.01), alt
+    assert abs(alt.altitude_monotonic_m - alt.altitude_amsl_m) < 1.0 and math.isnan(alt.bottom_clearance_m), alt
     assert result["upload_result"] == MissionRawResult.Result.UNSUPPORTED, result
     assert result["goto_mode"] == FlightMode.HOLD, result
     # The command line closed a complete ground-truth log of the flight.

@@ -34,7 +34,7 @@ from sitl_fixtures import free_udp_port, write_empty_mission
 from sim.sitl.runner import SitlProcess
 from sim.world.truth_log import read_truth_log
 
-FLIGHT_TIMEOUT_S = 60.0
+FLIGHT_TIMEOUT_S = 80.0
 TAKEOFF_ALT_M = 2.5  # MIS_TAKEOFF_ALT's default (sim/autopilot/params.py), what action.takeoff() climbs to
 CRUISE_EAST_MPS = 1.0
 CRUISE_S = 4.0

@@ -2,7 +2,8 @@
 
 First the wire encodings that clients depend on (PX4 custom modes, bytewise INT32 parameters, stream
 rates), then a full flight scripted in pymavlink: health, arm, take-off, offboard velocity, hold, land,
-auto-disarm; the parameter protocol; and the offboard-loss failsafe measured in simulated time.
+auto-disarm; the parameter protocol; the streams PX4 sends on its offboard link (rates and contents); and
+the offboard-loss failsafe measured in simulated time.
 """
 
 from __future__ import annotations
@@ -15,10 +16,19 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from sitl_fixtures import HOLD_MODE, OFFBOARD_MODE, WireClient, free_udp_port, mavlink2, write_empty_mission
+from sitl_fixtures import (
+    HOLD_MODE,
+    OFFBOARD_MODE,
+    POSCTL_MODE,
+    WireClient,
+    free_udp_port,
+    mavlink2,
+    write_empty_mission,
+)
 
 from sim.mavlink.param_protocol import decode_param_value, encode_param_value
 from sim.mavlink.px4 import (
+    PT_IGNORE_POSITION,
     PX4_MAIN_OFFBOARD,
     Px4AutoSubMode,
     Px4MainMode,
@@ -244,9 +254,11 @@ def test_parameter_protocol_speaks_px4(mission_path: Path) -> None:
 
             v = _read_param(c, "MIS_TAKEOFF_ALT")
             assert (v.param_type, v.param_value) == (M.MAV_PARAM_TYPE_REAL32, pytest.approx(2.5))
-            v = _read_param(c, "COM_OBL_RC_ACT")
+            v = _read_param(c, "GF_ACTION")
             assert v.param_type == M.MAV_PARAM_TYPE_INT32
-            assert decode_param_value(v.param_value, v.param_type) == 5  # bytewise, not 5.0
+            assert decode_param_value(v.param_value, v.param_type) == 2  # bytewise, not 2.0
+            v = _read_param(c, "COM_OBL_RC_ACT")
+            assert (v.param_type, decode_param_value(v.param_value, v.param_type)) == (M.MAV_PARAM_TYPE_INT32, 0)
             c.mav.param_request_read_send(1, 1, b"", 0)
             v = c.wait_for(lambda m: m.get_type() == "PARAM_VALUE" and m.param_index == 0, 5, "param #0")
             assert v.param_id == names[0]
@@ -276,7 +288,7 @@ def lockstep_takeoff_to_offboard(c: WireClient, setpoint: list[float]) -> None:
     c.lockstep_advance(3.0)  # GPS fix and estimator
     assert c.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1) == MAV_RESULT_ACCEPTED
     assert c.command(M.MAV_CMD_NAV_TAKEOFF, *([math.nan] * 7)) == MAV_RESULT_ACCEPTED
-    c.lockstep_advance(c.sim_time_s + 6.0)
+    c.lockstep_advance(c.sim_time_s + 10.0)  # spool-up, ramp and climb as PX4's take-off: about 8.5 s
     assert c.position_ned()[2] < -2.2 and c.px4_mode() == PX4_HOLD
 
     def stream(t_s: float) -> None:
@@ -306,6 +318,84 @@ def scripted_lockstep_trace(c: WireClient, duration_s: float = 2.0) -> list[tupl
     return trace
 
 
+PX4_ONBOARD_SETPOINT_STREAMS_HZ = {"ALTITUDE": 10.0, "VFR_HUD": 10.0, "ATTITUDE_TARGET": 10.0,
+                                   "POSITION_TARGET_LOCAL_NED": 10.0, "ODOMETRY": 30.0}
+"""What PX4 v1.16.1 sends on its offboard link besides the rest, as measured on it (docs/px4.md)."""
+
+
+def test_onboard_link_streams_px4s_odometry_altitude_and_setpoints(mission_path: Path) -> None:
+    """ALTITUDE, VFR_HUD, ATTITUDE_TARGET, POSITION_TARGET_LOCAL_NED and ODOMETRY at PX4's rates, filled as PX4
+    fills them: ODOMETRY in MAV_FRAME_LOCAL_NED with the velocity in NED (child_frame_id LOCAL_NED), the same
+    estimate as LOCAL_POSITION_NED; POSITION_TARGET_LOCAL_NED echoes the velocity setpoint with the position
+    ignored; ATTITUDE_TARGET the attitude and hover thrust that fly it."""
+    remote = free_udp_port()
+    cfg = _config(mission_path, remote, speed=math.inf, seed=3, lockstep=LockstepConfig(timeout_s=5.0))
+    velocity, yaw = (1.0, 0.5, 0.0), 0.5
+    seen: list[Any] = []
+    with SitlServer(cfg):
+        c = WireClient(remote)
+        poll = c.poll
+
+        def recording_poll(timeout_s: float = 0.05) -> Any:
+            m = poll(timeout_s)
+            if m is not None:
+                seen.append(m)
+            return m
+
+        c.poll = recording_poll  # type: ignore[method-assign]
+        try:
+            lockstep_takeoff_to_offboard(c, [0.0, 0.0, 0.0])
+
+            def stream(t_s: float) -> None:
+                c.send_velocity_ned(*velocity, yaw_rad=yaw, time_boot_ms=round(t_s * 1000))
+
+            c.lockstep_advance(c.sim_time_s + 4.0, stream)  # up to speed and turned
+            seen.clear()
+            t0 = c.sim_time_s
+            c.lockstep_advance(t0 + 5.0, stream)
+        finally:
+            c.close()
+    by_type: dict[str, list[Any]] = {}
+    for m in seen:
+        by_type.setdefault(m.get_type(), []).append(m)
+    for name, hz in PX4_ONBOARD_SETPOINT_STREAMS_HZ.items():
+        assert len(by_type.get(name, [])) == pytest.approx(5.0 * hz, abs=2), (name, len(by_type.get(name, [])))
+    # ODOMETRY: the same estimate as LOCAL_POSITION_NED (both at 30 Hz, on the same steps), velocity in NED.
+    lpn = {m.time_boot_ms: m for m in by_type["LOCAL_POSITION_NED"]}
+    pairs = [(o, lpn[o.time_usec // 1000]) for o in by_type["ODOMETRY"] if o.time_usec // 1000 in lpn]
+    assert len(pairs) > 100
+    for o, p in pairs:
+        assert (o.frame_id, o.child_frame_id) == (M.MAV_FRAME_LOCAL_NED, M.MAV_FRAME_LOCAL_NED)
+        assert o.estimator_type == M.MAV_ESTIMATOR_TYPE_AUTOPILOT
+        assert (o.x, o.y, o.z, o.vx, o.vy, o.vz) == (p.x, p.y, p.z, p.vx, p.vy, p.vz)
+        assert math.fsum(q * q for q in o.q) == pytest.approx(1.0, abs=1e-5)
+        assert o.pose_covariance[0] > 0 and o.velocity_covariance[0] > 0 and math.isnan(o.pose_covariance[1])
+    o = by_type["ODOMETRY"][-1]
+    assert (o.vx, o.vy) == (pytest.approx(1.0, abs=0.15), pytest.approx(0.5, abs=0.15))  # NED, not body
+    w, x, y, z = o.q
+    assert math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z)) == pytest.approx(yaw, abs=0.05)
+    # POSITION_TARGET_LOCAL_NED: the velocity setpoint, the position ignored, as PX4's stream.
+    for t in by_type["POSITION_TARGET_LOCAL_NED"]:
+        assert t.coordinate_frame == M.MAV_FRAME_LOCAL_NED and t.type_mask == PT_IGNORE_POSITION
+        assert (t.vx, t.vy, t.vz, t.yaw) == (1.0, 0.5, 0.0, pytest.approx(yaw, abs=1e-6)), t
+        assert all(math.isnan(v) for v in (t.x, t.y, t.z)) and t.yaw_rate == 0.0
+    a = by_type["ATTITUDE_TARGET"][-1]
+    w, x, y, z = a.q
+    assert a.type_mask == 0 and math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z)) == pytest.approx(yaw, abs=0.01)
+    assert a.thrust == pytest.approx(0.587, abs=0.08)  # MPC_THR_HOVER, level flight at constant speed
+    # ALTITUDE and VFR_HUD from the same estimate.
+    home_alt_m = 488.0  # the empty mission's home (sitl_fixtures)
+    for alt in by_type["ALTITUDE"]:
+        assert alt.altitude_amsl - alt.altitude_local == pytest.approx(home_alt_m, abs=1e-3)
+        assert alt.altitude_relative == alt.altitude_local and abs(alt.altitude_monotonic - alt.altitude_amsl) < 1.0
+        assert math.isnan(alt.altitude_terrain) and math.isnan(alt.bottom_clearance)
+    assert by_type["ALTITUDE"][-1].altitude_local == pytest.approx(-lpn[max(lpn)].z, abs=0.05)
+    hud = by_type["VFR_HUD"][-1]
+    assert hud.groundspeed == pytest.approx(math.hypot(1.0, 0.5), abs=0.15) and hud.heading in (27, 28, 29)
+    assert 50 <= hud.throttle <= 70 and abs(hud.climb) < 0.3 and hud.airspeed == 0.0
+    assert hud.alt == pytest.approx(by_type["ALTITUDE"][-1].altitude_amsl, abs=0.1)
+
+
 def test_offboard_loss_failsafe_leaves_offboard_in_time_and_holds(mission_path: Path) -> None:
     remote = free_udp_port()
     cfg = _config(mission_path, remote, speed=math.inf, seed=5, lockstep=LockstepConfig(timeout_s=5.0))
@@ -324,12 +414,13 @@ def test_offboard_loss_failsafe_leaves_offboard_in_time_and_holds(mission_path: 
             assert c.latest["HEARTBEAT"].system_status == M.MAV_STATE_ACTIVE  # armed, no failsafe
             # The stream stops; the client keeps answering the lockstep boundaries (alive but silent).
             switch_s = None
+            failsafe_mode: tuple[int, int] | None = None
             track: list[tuple[float, tuple[float, float, float]]] = []
 
             def watch(t_s: float) -> None:
-                nonlocal switch_s
+                nonlocal switch_s, failsafe_mode
                 if switch_s is None and c.px4_mode() != PX4_OFFBOARD:
-                    switch_s = t_s
+                    switch_s, failsafe_mode = t_s, c.px4_mode()
                 track.append((t_s, c.position_ned()))
 
             c.lockstep_advance(t_last + 8.0, watch)
@@ -347,7 +438,7 @@ def test_offboard_loss_failsafe_leaves_offboard_in_time_and_holds(mission_path: 
     assert switch_s is not None, "the vehicle never left OFFBOARD"
     # Mode seen at the first boundary (50 ms) after a 20 Hz HEARTBEAT: the switch is within 0.1 s before.
     assert loss_t - 0.05 <= switch_s - t_last <= loss_t + 0.2, (t_last, switch_s)
-    assert c.px4_mode() == PX4_HOLD
+    assert failsafe_mode == POSCTL_MODE  # COM_OBL_RC_ACT 0, PX4's default: Position mode, which holds
     hold = [p for t, p in track if switch_s + 1.5 <= t <= switch_s + 6.5]
     assert len(hold) > 90
     drift = max(math.dist(p, hold[0]) for p in hold)
@@ -365,9 +456,9 @@ def test_lockstep_dead_client_times_out_and_failsafe_fires(mission_path: Path) -
         try:
             lockstep_takeoff_to_offboard(c, [0.0, 0.0, 0.0])
             # The client dies: no answers, no setpoints. After 0.3 s wall the SITL runs on (4x) and the
-            # offboard-loss failsafe switches to hold.
+            # offboard-loss failsafe switches to Position mode.
             time.sleep(1.5)
-            c.wait_for(lambda m: m.get_type() == "HEARTBEAT" and c.px4_mode() == PX4_HOLD, 10, "failsafe HOLD")
+            c.wait_for(lambda m: m.get_type() == "HEARTBEAT" and c.px4_mode() == POSCTL_MODE, 10, "failsafe POSCTL")
         finally:
             c.close()
         stats = sitl.runner.stats

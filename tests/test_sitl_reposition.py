@@ -40,7 +40,7 @@ def _take_off(c: WireClient) -> GeodeticPoint:
     home_msg = c.wait_for(lambda m: m.get_type() == "HOME_POSITION", 5, "HOME_POSITION")
     assert c.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1) == M.MAV_RESULT_ACCEPTED
     assert c.command(M.MAV_CMD_NAV_TAKEOFF, *([math.nan] * 7)) == M.MAV_RESULT_ACCEPTED
-    c.lockstep_advance(c.sim_time_s + 7.0)
+    c.lockstep_advance(c.sim_time_s + 10.0)  # spool-up, ramp and climb as PX4's take-off: about 8.5 s
     assert c.px4_mode() == PX4_HOLD and c.position_ned()[2] < -2.2
     return GeodeticPoint(home_msg.latitude * 1e-7, home_msg.longitude * 1e-7, home_msg.altitude * 1e-3)
 

@@ -10,7 +10,8 @@ The modules, each building on the ones before it:
 * `lab.reproduce.plan`: what a run does: its settings (`ReproduceConfig`), the models of the chosen
   tables (`plan_models`; shallow_vec is trained and evaluated as wo_smooth) and the output layout.
 * `lab.reproduce.actors`: each model's actor: a shipped bundle checked against its model, or a training
-  run (new, reused or resumed).
+  run (new, reused or resumed), the runs in parallel on `lab.cluster`'s executor as `snakefly sweep` runs its
+  seeds (worker processes here, or Ray tasks with --cluster).
 * `lab.reproduce.trials`: one model's evaluation on TS1-TS3 by either pipeline (full: `lab.evaluate_full`;
   env: `policy.evaluate` in a worker pool), its trials.csv, and reuse of a complete evaluation.
 * `lab.reproduce.stats`: a table cell's statistics from its trial rows (Wilson and Student-t 95 % intervals).

@@ -3,7 +3,9 @@
 A shipped actor is `actors_dir/NAME.snakefly`; its manifest must match the model (depth mode, target
 encoding, training variant). A trained actor is the `snakefly train` run in `OUT/runs/<model>/`: a
 finished run with the same settings is reused, an interrupted one resumes from its checkpoint, and every
-run's config is built and checked before the first training starts.
+run's config is built and checked before the first training starts. The runs train in parallel on
+`lab.cluster`'s executor (worker processes here, or Ray tasks with --cluster), through the machinery of
+`snakefly sweep` (`lab.sweep.run_trainings`).
 """
 
 from __future__ import annotations
@@ -75,6 +77,8 @@ def resolve_shipped(config: ReproduceConfig, entries: Sequence[ModelEntry]) -> N
 
 def run_configs(config: ReproduceConfig, entries: Sequence[ModelEntry]) -> dict[str, tuple[Any, dict[str, Any]]]:
     """Each model's `policy.run_config.RunConfig` and its overrides, all checked before any training starts."""
+    from lab.sweep import absolute_paths
+
     try:
         from policy import run_config as rc  # it holds DDPGConfig, beside torch
     except ImportError as exc:
@@ -99,13 +103,39 @@ def run_configs(config: ReproduceConfig, entries: Sequence[ModelEntry]) -> dict[
             overrides["train.steps"] = config.steps
         if config.train_seed is not None:
             overrides["train.seed"] = config.train_seed
+        overrides = absolute_paths(overrides)  # the runs may train on a cluster's workers
         out[e.name] = (rc.RunConfig.build(overrides, source=f"reproduce: the settings of {e.name}"), overrides)
     return out
 
 
-def train_model(entry: ModelEntry, run: Any, overrides: Mapping[str, Any], out_dir: Path, command: Sequence[str],
-                console: Any) -> bool:
-    """Train (or reuse, or resume) the model's run in runs/<name>; False if the training was stopped."""
+def _as_recorded(run_dir: Path, overrides: Mapping[str, Any]) -> dict[str, Any]:
+    """The settings with each file path that the run's config.json holds as a cluster node's copy of the same file
+    (the run trained there) replaced by that copy's path, so that resuming compares like with like."""
+    from lab.cluster import is_node_copy
+    from policy import run_config as rc
+
+    recorded = rc.load_run_config(run_dir).as_dict()
+
+    def same(value: Any, have: Any) -> Any:
+        return have if isinstance(value, str) and isinstance(have, str) and is_node_copy(have, value) else value
+
+    out: dict[str, Any] = {}
+    for key, value in overrides.items():
+        section, _, name = key.partition(".")
+        have = recorded.get(section, {}).get(name)
+        if isinstance(value, tuple) and isinstance(have, list | tuple) and len(have) == len(value):
+            out[key] = tuple(same(v, h) for v, h in zip(value, have, strict=True))
+        else:
+            out[key] = same(value, have)
+    return out
+
+
+def plan_training(entry: ModelEntry, run: Any, overrides: Mapping[str, Any], out_dir: Path, command: Sequence[str],
+                  console: Any) -> Any:
+    """The model's training run in runs/<name> as a task (`lab.sweep.TrainRun`: new, or resumed from its
+    checkpoint), or None when its training finished before with the same settings (then the entry has its actor).
+    UserInputError, before anything trains, for a folder that cannot be resumed."""
+    from lab.sweep import TrainRun, files_named
     from policy import run_config as rc
     from policy import train as tr
 
@@ -116,28 +146,36 @@ def train_model(entry: ModelEntry, run: Any, overrides: Mapping[str, Any], out_d
     if marker.is_file() and json.loads(marker.read_text(encoding="utf-8")).get("sections") == settings \
             and paths.bundle.is_file():
         console.print(f"  {entry.name}: training finished before ({run_dir}), reusing {paths.bundle}")
+        record_training(entry, out_dir)
+        return None
+    if paths.config.is_file():
+        if not (paths.checkpoint("latest").is_file() and paths.state("latest").is_file()):
+            raise UserInputError(f"{run_dir}: a training run that stopped before its first checkpoint; delete "
+                                 f"that directory to start {entry.name}'s training again")
+        try:
+            rc.resume_config(run_dir, _as_recorded(run_dir, overrides))
+        except UserInputError as exc:
+            raise UserInputError(f"{run_dir} holds {entry.name}'s training with other settings ({exc}); give "
+                                 f"the settings it was started with (only --steps may grow), choose another "
+                                 f"--out, or delete {run_dir} to train it again") from None
+        console.print(f"  {entry.name}: resuming the training in {run_dir}")
     else:
-        resume = paths.config.is_file()
-        if resume:
-            if not paths.checkpoint("latest").is_file():
-                raise UserInputError(f"{run_dir}: a training run that stopped before its first checkpoint; delete "
-                                     f"that directory to start {entry.name}'s training again")
-            try:
-                run = rc.resume_config(run_dir, overrides)
-            except UserInputError as exc:
-                raise UserInputError(f"{run_dir} holds {entry.name}'s training with other settings ({exc}); give "
-                                     f"the settings it was started with (only --steps may grow), choose another "
-                                     f"--out, or delete {run_dir} to train it again") from None
-            console.print(f"  {entry.name}: resuming the training in {run_dir}")
-        else:
-            run_dir.parent.mkdir(parents=True, exist_ok=True)
-            console.print(f"  {entry.name}: training {run.train.steps} env steps on {run.train.mission} in {run_dir}")
-        result = tr.train(run_dir, run, resume=resume, command=list(command), console=console)
-        if result.stopped_early:
-            entry.status, entry.note = "interrupted", f"training stopped at step {result.steps}"
-            return False
-        marker.write_text(json.dumps({"sections": settings, "steps": result.steps, "bundle": str(result.bundle)},
-                                     indent=2) + "\n", encoding="utf-8")
+        console.print(f"  {entry.name}: training {run.train.steps} env steps on {run.train.mission} in {run_dir}")
+    return TrainRun(entry.name, str(run_dir.resolve()), dict(overrides), tuple(command), files_named(overrides))
+
+
+def record_training(entry: ModelEntry, out_dir: Path, settings: Mapping[str, Any] | None = None,
+                    row: Mapping[str, Any] | None = None) -> None:
+    """The entry's actor and facts from its finished run in runs/<name>; with `settings` (the run's sections) and
+    the task's `row`, first the marker that says the training reached its steps."""
+    from policy import train as tr
+
+    run_dir = entry.run_dir(out_dir)
+    paths = tr.RunPaths(run_dir)
+    if settings is not None:
+        (run_dir / TRAIN_MARKER).write_text(json.dumps({"sections": settings, "steps": (row or {}).get("steps"),
+                                                        "bundle": str(paths.bundle)}, indent=2) + "\n",
+                                            encoding="utf-8")
     entry.bundle = paths.bundle
     record = json.loads(paths.config.read_text(encoding="utf-8"))
     t = record["sections"]["train"]
@@ -145,4 +183,44 @@ def train_model(entry: ModelEntry, run: Any, overrides: Mapping[str, Any], out_d
                    "train_mission": t["mission"], "train_steps": t["steps"], "train_seed": t["seed"],
                    "eval_missions": list(t.get("eval_missions", [])),
                    "select_missions": list(t.get("select_missions", []))}
-    return True
+
+
+def train_models(entries: Sequence[ModelEntry], runs: Mapping[str, tuple[Any, Mapping[str, Any]]],
+                 config: ReproduceConfig, command: Sequence[str], console: Any, progress: bool = True,
+                 executor: Any = None) -> bool:
+    """Train (or reuse, or resume) every entry's model, the runs in parallel on `executor` (default: worker
+    processes here, one per run up to `config.workers`), as `snakefly sweep` trains its seeds
+    (`lab.sweep.run_trainings`): each run in its own folder runs/<name>, its console in runs/<name>/train.log.
+    A finished run gets its marker and its entry its actor; a stopped one is "interrupted", one whose worker
+    died twice "failed". True when Ctrl-C stopped the trainings."""
+    from lab.cluster import LocalExecutor
+    from lab.sweep import TrainRunJob, run_trainings
+
+    planned = [(e, plan_training(e, runs[e.name][0], runs[e.name][1], config.out_dir, command, console))
+               for e in entries]  # every folder checked before the first training starts
+    todo = [(e, spec) for e, spec in planned if spec is not None]
+    if not todo:
+        return False
+    if executor is None:
+        executor = LocalExecutor(min(len(todo), config.workers))
+    console.print(f"  training {len(todo)} model{'s' if len(todo) != 1 else ''} on {executor.description}")
+
+    def finished(i: int, row: dict[str, Any]) -> None:
+        entry = todo[i][0]
+        if row["status"] == "trained":
+            settings = json.loads(json.dumps(runs[entry.name][0].as_dict(), default=list))
+            record_training(entry, config.out_dir, settings, row)
+            console.print(f"  {entry.name}: trained, {row['steps']} env steps ({row['run_dir']})")
+        elif row["status"] == "interrupted":
+            entry.status, entry.note = "interrupted", f"training stopped at step {row['steps']}"
+        else:
+            entry.status, entry.note = "failed", f"training {row['status']}: {row['note']}"
+            console.print(f"  [red]{entry.name}[/red]: training {row['status']}: {row['note']}")
+
+    totals = [int(runs[e.name][0].train.steps) for e, _spec in todo]
+    _done, interrupted = run_trainings(executor, TrainRunJob(), [spec for _e, spec in todo], totals, finished,
+                                       progress)
+    for e, _spec in todo:
+        if interrupted and e.status == "pending" and e.bundle is None:
+            e.status, e.note = "interrupted", "training stopped by Ctrl-C"
+    return interrupted

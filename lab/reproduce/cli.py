@@ -20,9 +20,10 @@ DESCRIPTION = """\
 Reproduce the paper's Table I (W_smooth vs WO_smooth on TS1-TS3: acceleration, curvature, success) and
 Table II (deep/shallow depth x distance/unit vector: success rate and CAC pooled over TS1-TS3) with 95 %
 intervals, through the full pipeline (SITL + MAVLink + bridge) by default. Without --use-shipped every
-model is trained first (`snakefly train`, runs in OUT/runs/); shallow_vec is trained once, as wo_smooth
-(the same reward config). Writes OUT/results.md, OUT/results.json and OUT/eval/<model>/trials.csv.
-Ctrl-C keeps what is finished; the same command again continues. See docs/reproduce.md.
+model is trained first (`snakefly train`, runs in OUT/runs/, in parallel; on the cluster with --cluster);
+shallow_vec is trained once, as wo_smooth (the same reward config). Writes OUT/results.md,
+OUT/results.json and OUT/eval/<model>/trials.csv. Ctrl-C keeps what is finished; the same command again
+continues. See docs/reproduce.md.
 
   snakefly reproduce paper --out runs/paper --use-shipped
   snakefly reproduce table2 --out runs/t2 --steps 200000 --config train.yaml --config deep_dist=deep.yaml
@@ -57,9 +58,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--pipeline", default="full", metavar="full|env",
                    help="full: SITL + MAVLink + bridge (default); env: the Gymnasium env in process (fast)")
     p.add_argument("--jobs", type=int, default=None, metavar="J",
-                   help="worker processes for the trials (default: the usable cores; with --cluster, the most "
-                        "trials at once, default the cluster's CPUs)")
-    add_cluster_argument(p)
+                   help="worker processes for the trials and the trainings (default: the usable cores; with "
+                        "--cluster, the most tasks at once, default the cluster's CPUs)")
+    add_cluster_argument(p, "the trials and the trainings")
     p.add_argument("--time-limit-s", type=float, default=None, metavar="S",
                    help="simulated seconds per trial instead of the scenes' own (not the paper's setting)")
     p.add_argument("--trial-timeout-s", type=float, default=ReproduceConfig.trial_timeout_s, metavar="S",
@@ -97,9 +98,10 @@ def config_from_args(args: argparse.Namespace) -> ReproduceConfig:
 
 
 def run_command(args: argparse.Namespace) -> int:
-    """`snakefly reproduce`: 0 when done (missing actors allowed), 130 when interrupted; errors exit 2."""
+    """`snakefly reproduce`: 0 when done (missing actors allowed), 130 when interrupted, 1 when a training failed
+    (its worker died twice); errors exit 2."""
     from lab.reproduce.run import reproduce
 
     result = reproduce(config_from_args(args), raw_argv=sys.argv)
     print(f"results: {result.markdown_path}\n         {result.json_path}")
-    return 130 if result.interrupted else 0
+    return 130 if result.interrupted else 1 if result.results["status"] == "failed" else 0

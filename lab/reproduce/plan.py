@@ -59,10 +59,11 @@ class ReproduceConfig:
     pipeline: str = "full"
     """How each trial is flown: one of PIPELINES."""
     jobs: int | None = None
-    """Worker processes for the trials (default: the usable cores; with a cluster, the most trials at once)."""
+    """Worker processes for the trials and the trainings (default: the usable cores; with a cluster, the most
+    tasks at once)."""
     cluster: str | None = None
-    """A Ray cluster's address for the trials (default RAY_ADDRESS; neither: this machine). Not a setting of the
-    results: a cluster's trials equal the local ones."""
+    """A Ray cluster's address for the trials and the trainings (default RAY_ADDRESS; neither: this machine). Not a
+    setting of the results: a cluster's trials equal the local ones."""
     time_limit_s: float | None = None
     """Override of the scenes' trials.time_limit_s (not the paper's setting; recorded in the results)."""
     trial_timeout_s: float = 300.0
@@ -193,7 +194,8 @@ class ModelEntry:
     bundle: Path | None = None
     """The actor bundle file, once it is known (shipped, or trained)."""
     status: str = "pending"
-    """pending, missing (no shipped actor), evaluated, interrupted, not_run."""
+    """pending, missing (no shipped actor), evaluated, interrupted, not_run, failed (its training's worker died
+    twice)."""
     note: str = ""
     """Why the status is what it is, for the tables (e.g. where a training stopped)."""
     facts: dict[str, Any] = field(default_factory=dict)

@@ -1,10 +1,11 @@
 """The run of `snakefly reproduce`: obtain every model's actor, evaluate it, write results.json and results.md.
 
-Every setting is checked, every shipped actor resolved and every training config built before the first
-trial or training step. The models then go one by one (train or reuse, then evaluate or reuse), and the
-results are rewritten after each, so Ctrl-C keeps what is finished: a training stops cleanly at its next
-step (its checkpoint is kept), an evaluation in flight is dropped, and the tables hold the finished
-models. Running the same command again resumes.
+Every setting is checked, every shipped actor resolved, every training config built and every run folder
+checked before the first trial or training step. The models' trainings (without --use-shipped) then run in
+parallel on the executor, as `snakefly sweep` runs its seeds (worker processes here, or Ray tasks with
+--cluster); then the models are evaluated one by one (or reused), and the results are rewritten after each, so
+Ctrl-C keeps what is finished: every running training stops cleanly (its checkpoint is kept), an evaluation in
+flight is dropped, and the tables hold the finished models. Running the same command again resumes.
 """
 
 from __future__ import annotations
@@ -20,8 +21,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from lab.cluster import cluster_address, executor_for
-from lab.reproduce.actors import resolve_shipped, run_configs, train_model
+from lab.cluster import Executor, RayExecutor, cluster_address, executor_for
+from lab.reproduce.actors import resolve_shipped, run_configs, train_models
 from lab.reproduce.paper import MODEL_TITLES, SCENES
 from lab.reproduce.plan import (
     EVAL_DIR,
@@ -104,7 +105,8 @@ def collect_results(config: ReproduceConfig, entries: Sequence[ModelEntry], comm
     """results.json's object."""
     statuses = {e.status for e in entries}
     status = "complete" if statuses <= {"evaluated"} else \
-        "interrupted" if statuses & {"interrupted", "not_run", "pending"} else "missing actors"
+        "interrupted" if statuses & {"interrupted", "not_run", "pending"} else \
+        "failed" if "failed" in statuses else "missing actors"
     return {
         "format": RESULTS_FORMAT, "version": RESULTS_FORMAT_VERSION, "status": status, "date": date,
         "command": list(command), "argv": list(raw_argv), "machine": machine, "versions": versions(),
@@ -134,11 +136,13 @@ def write_results(out_dir: Path, results: Mapping[str, Any]) -> None:
 
 
 def reproduce(config: ReproduceConfig, raw_argv: Sequence[str] = (), console: Any = None, progress: bool = True,
-              runner: EnvTrialRunner | None = None) -> ReproduceResult:
+              runner: EnvTrialRunner | None = None, executor: Executor | None = None) -> ReproduceResult:
     """Obtain (train or take shipped) and evaluate every model of the chosen tables; write the results.
 
     Every setting is checked, every shipped actor resolved and every training config built before the
     first trial or training step. A KeyboardInterrupt (Ctrl-C) ends the run with what is finished.
+    executor: where the trainings and the trials run (default: `config.cluster`'s Ray cluster, else worker
+    processes here).
     """
     from rich.console import Console
 
@@ -151,7 +155,8 @@ def reproduce(config: ReproduceConfig, raw_argv: Sequence[str] = (), console: An
     else:
         runs = run_configs(config, entries)
     # A cluster is connected to once, before anything runs (a wrong address is found first).
-    executor = executor_for(config.cluster, config.jobs) if cluster_address(config.cluster) is not None else None
+    if executor is None and cluster_address(config.cluster) is not None:
+        executor = executor_for(config.cluster, config.jobs)
     config.out_dir.mkdir(parents=True, exist_ok=True)
     command = canonical_command(config)
     started, date, machine = time.monotonic(), dt.datetime.now(dt.UTC).strftime("%Y-%m-%d %H:%M UTC"), \
@@ -159,20 +164,25 @@ def reproduce(config: ReproduceConfig, raw_argv: Sequence[str] = (), console: An
 
     def save() -> dict[str, Any]:
         results = collect_results(config, entries, command, raw_argv, started, date, machine,
-                                  executor.description if executor is not None else None)
+                                  executor.description if isinstance(executor, RayExecutor) else None)
         write_results(config.out_dir, results)
         return results
 
     interrupted = False
     todo = [e for e in entries if e.status == "pending"]
+    if not config.use_shipped and todo:
+        console.print(f"[bold]training[/bold] {', '.join(e.name for e in todo)}")
+        try:
+            interrupted = train_models(todo, runs, config, command, console, progress, executor)
+        except KeyboardInterrupt:  # outside the trainings themselves (they stop cleanly and return)
+            interrupted = True
+        save()
+    todo = [e for e in todo if e.status == "pending"]  # not a failed training
     for i, e in enumerate(todo, 1):
+        if interrupted:
+            break
         console.print(f"[bold][{i}/{len(todo)}] {e.name}[/bold] ({', '.join(MODEL_TITLES[f] for f in e.fills)})")
         try:
-            if not config.use_shipped:
-                run, overrides = runs[e.name]
-                if not train_model(e, run, overrides, config.out_dir, command, console):
-                    interrupted = True
-                    break
             evaluate_model(e, config, console, progress, runner, executor)
         except KeyboardInterrupt:
             e.status, e.note = "interrupted", e.note or "stopped by Ctrl-C"

@@ -84,7 +84,7 @@ def _paper(value: float | None, unit: str = "") -> str:
 
 def _status_cell(row: Mapping[str, Any]) -> str:
     return {"missing": "missing actor", "interrupted": "interrupted", "not_run": "not run",
-            "pending": "not run"}.get(row["status"], row["status"])
+            "pending": "not run", "failed": "training failed"}.get(row["status"], row["status"])
 
 
 def _table1_markdown(table: Mapping[str, Any]) -> list[str]:
@@ -186,7 +186,8 @@ def results_markdown(results: Mapping[str, Any]) -> str:
         lines.append(f"- **Time limit:** {s['time_limit_s']:g} s per trial instead of the scenes' own (not the "
                      "paper's setting)")
     lines += [f"- **Machine:** {results['machine']}"
-              + (f"; trials on the {s['cluster']}" if s.get("cluster") else ""),
+              + (f"; {'trials' if s['use_shipped'] else 'trainings and trials'} on the {s['cluster']}"
+                 if s.get("cluster") else ""),
               "- **Versions:** " + ", ".join(f"{k} {v}" for k, v in results["versions"].items()),
               f"- **Wall time:** {results['wall_s']:.0f} s"]
     if results["status"] != "complete":

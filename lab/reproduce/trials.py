@@ -207,7 +207,8 @@ def evaluate_model(entry: ModelEntry, config: ReproduceConfig, console: Any, pro
     total = len(SCENES) * config.trials
     if executor is None and (config.pipeline == "full" or cluster_address(config.cluster) is not None):
         executor = executor_for(config.cluster, config.jobs if cluster_address(config.cluster) else config.workers)
-    where = executor.description if executor is not None else "in this process"
+    where = executor.description if executor is not None \
+        else "in this process" if config.workers <= 1 else f"in {config.workers} worker processes here"
     console.print(f"  {entry.name}: evaluating {entry.bundle} on {', '.join(SCENES)}: {total} trials, "
                   f"{config.pipeline} pipeline, {where}")
     if config.pipeline == "full":

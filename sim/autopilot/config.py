@@ -28,8 +28,6 @@ class AutopilotConfig:
     mission checker takes the room a route needs inside it from)."""
     setpoint_limits: SetpointLimits = field(default_factory=SetpointLimits)
     """The largest offboard setpoint components taken (sim.autopilot.setpoints); larger ones are refused."""
-    takeoff_acceptance_m: float = 0.2
-    """Take-off is complete (switch to loiter) within this height of the target."""
     landed_speed_mps: float = 0.25
     """Land detector: vertical speed below this ..."""
     landed_thrust_ratio: float = 0.8

@@ -112,6 +112,12 @@ class PositionControl:
         self._vel_dot = [0.0, 0.0, 0.0]
         self.vel_sp: Vec3 = (0.0, 0.0, 0.0)
         self.thr_sp: Vec3 = (0.0, 0.0, 0.0)
+        self.last_setpoint: TrajectorySetpoint | None = None
+        """The setpoint of the last `update` (what POSITION_TARGET_LOCAL_NED reports), None before one."""
+        self.acc_sp: Vec3 = (0.0, 0.0, 0.0)
+        """The velocity controller's acceleration setpoint of the last `update` (NED, m/s^2)."""
+        self.free_axes: tuple[bool, bool, bool] = (True, True, True)
+        """The axes the last `update` did not control (neither position nor velocity set)."""
         self._load()
 
     def _load(self) -> None:
@@ -135,15 +141,17 @@ class PositionControl:
         self._vel_dot = [0.0, 0.0, 0.0]
 
     def update(self, sp: TrajectorySetpoint, pos: Vec3, vel: Vec3, dt_s: float, tilt_max_rad: float | None = None,
-               integrate: bool = True, vel_limit_up: float | None = None) -> Vec3:
+               integrate: bool = True, vel_limit_up: float | None = None, thrust_min: float | None = None) -> Vec3:
         """Thrust setpoint in NED (normalised, points up i.e. negative z when hovering).
 
-        `tilt_max_rad` and `vel_limit_up` override MPC_TILTMAX_AIR and MPC_Z_VEL_MAX_UP for this call
-        (take-off uses MPC_TILTMAX_LND and MPC_TKO_SPEED); `integrate` False freezes the integrators.
+        `tilt_max_rad`, `vel_limit_up` and `thrust_min` override MPC_TILTMAX_AIR, MPC_Z_VEL_MAX_UP and
+        MPC_THR_MIN for this call (the take-off ramp uses MPC_TILTMAX_LND, its ramped limit, which may be
+        negative, i.e. a descent, and a minimum thrust of 0); `integrate` False freezes the integrators.
         """
         if self.params.revision != self._revision:
             self._load()
         tilt_max = self.tilt_max_rad if tilt_max_rad is None else tilt_max_rad
+        thr_min = self.thr_min if thrust_min is None else thrust_min
         # --- position P -> velocity setpoint
         vp = [0.0, 0.0, 0.0]
         kp = (self.kp_xy, self.kp_xy, self.kp_z)
@@ -178,10 +186,13 @@ class PositionControl:
             err[i] = vel_sp[i] - vel[i]
             acc_sp[i] = err[i] * kvp[i] + self.vel_int[i] - self._vel_dot[i] * kvd[i] + _nz(sp.acceleration_ned_mps2[i])
         self.vel_sp = (vel_sp[0], vel_sp[1], vel_sp[2])
-        thr = self._acceleration_control(acc_sp, tilt_max)
+        self.last_setpoint = sp
+        self.acc_sp = (acc_sp[0], acc_sp[1], acc_sp[2])
+        self.free_axes = (free[0], free[1], free[2])
+        thr = self._acceleration_control(acc_sp, tilt_max, thr_min)
         # --- thrust saturation: vertical first, keep a margin for horizontal control
         tz = max(thr[2], -self.thr_max)
-        tz = min(tz, -self.thr_min) if tz < 0 else -self.thr_min
+        tz = min(tz, -thr_min) if tz < 0 else -thr_min
         thr_max_sq = self.thr_max * self.thr_max
         allowed_margin = min(abs(tz), self.thr_xy_margin)
         if tz * tz + allowed_margin * allowed_margin > thr_max_sq:
@@ -197,7 +208,7 @@ class PositionControl:
         # --- integrator with PX4's anti-windup
         if integrate:
             # Vertical: stop integrating into a saturated thrust direction.
-            if (tz >= -self.thr_min and err[2] >= 0.0) or (tz <= -self.thr_max and err[2] <= 0.0):
+            if (tz >= -thr_min and err[2] >= 0.0) or (tz <= -self.thr_max and err[2] <= 0.0):
                 err[2] = 0.0
             # Horizontal: tracking anti-reset windup on the acceleration that the thrust cannot produce.
             g_per_thr = STANDARD_GRAVITY_MPS2 / self.thr_hover
@@ -213,7 +224,7 @@ class PositionControl:
             self.vel_int[2] = _constrain(self.vel_int[2], -g, g)
         return self.thr_sp
 
-    def _acceleration_control(self, acc_sp: list[float], tilt_max: float) -> Vec3:
+    def _acceleration_control(self, acc_sp: list[float], tilt_max: float, thr_min: float) -> Vec3:
         g = STANDARD_GRAVITY_MPS2
         # Tilt from the horizontal acceleration only (PX4 MPC_ACC_DECOUPLE = 1).
         bx, by, bz = -acc_sp[0], -acc_sp[1], g
@@ -226,7 +237,7 @@ class PositionControl:
             s = math.sin(tilt_max)
             bx, by, bz = bx / h * s, by / h * s, math.cos(tilt_max)
         thrust_ned_z = acc_sp[2] * (self.thr_hover / g) - self.thr_hover
-        collective = min(thrust_ned_z / bz, -self.thr_min)
+        collective = min(thrust_ned_z / bz, -thr_min)
         # (bx, by, bz) is the body z axis (down); collective < 0, so the thrust vector points along -body z.
         return (bx * collective, by * collective, bz * collective)
 

@@ -2,8 +2,10 @@
 
 PX4's navigator module runs the AUTO modes (takeoff.cpp, loiter.cpp, land.cpp) and DO_REPOSITION, and its
 flight tasks turn them into `trajectory_setpoint`s; this module does both, simplified:
-* take-off climbs at MPC_TKO_SPEED to the take-off altitude (at least MIS_TAKEOFF_ALT, "Using minimum
-  takeoff altitude" otherwise), above where it started; complete within `takeoff_acceptance_m`;
+* take-off climbs to the take-off altitude (at least MIS_TAKEOFF_ALT, "Using minimum takeoff altitude"
+  otherwise) above where it started, as FlightTaskAuto's take-off does (`sim.autopilot.takeoff.TakeoffClimb`:
+  a vertical velocity that accelerates at MPC_TKO_SPEED / MPC_TKO_RAMP_T to MPC_TKO_SPEED and brakes
+  before the target); complete within NAV_MC_ALT_RAD of the target height, after which Hold climbs the rest;
 * Hold (AUTO_LOITER) and position mode brake at MPC_ACC_HOR and keep the point where the vehicle stops
   (clamped into the geofence); altitude mode keeps only the height;
 * land descends at MPC_Z_V_AUTO_DN, slowing to MPC_LAND_SPEED between MPC_LAND_ALT1 and MPC_LAND_ALT2,
@@ -25,6 +27,7 @@ from sim.autopilot.estimator import StateEstimator
 from sim.autopilot.mavlink_log import Severity, StatusLog
 from sim.autopilot.params import ParameterStore
 from sim.autopilot.setpoints import TrajectorySetpoint
+from sim.autopilot.takeoff import TakeoffClimb
 from sim.vehicle.quadrotor import VehicleConfig
 from sim.world.frames import mission_to_ned, ned_to_mission
 from sim.world.geofence import Geofence
@@ -65,6 +68,8 @@ class Navigator:
         """Estimated down-coordinate of the vehicle's CG when resting on the floor."""
         self.lowest_hover_m = vehicle_config.rest_height_m + vehicle_config.collision_radius_m
         """Lowest mission-frame height a reposition may go to (the vehicle clear of the floor)."""
+        self.climb = TakeoffClimb(params)
+        """The take-off's vertical velocity (FlightTaskAuto's take-off trajectory)."""
         self.reset(0.0)
 
     def reset(self, yaw_rad: float) -> None:
@@ -77,6 +82,7 @@ class Navigator:
         self.takeoff_xy = (0.0, 0.0)
         self.land_xy = (0.0, 0.0)
         self.reposition: Reposition | None = None
+        self.climb.hold()
 
     # ---------------------------------------------------------------------------------------------
     # Mode entry (the commander switched nav state)
@@ -132,10 +138,18 @@ class Navigator:
         pos = estimator.pos
         self.takeoff_target_z_m = -float(altitude_m)
         self.takeoff_xy = (pos[0], pos[1])
+        # A new flight task starts from the vehicle's velocity (FlightTaskAuto::activate); on the ground the
+        # Autopilot holds it at its start (`climb.hold`) until the take-off ramp begins.
+        self.climb.velocity_mps, self.climb.acceleration_mps2 = float(estimator.vel[2]), 0.0
+
+    def takeoff_wanted(self, estimator: StateEstimator) -> bool:
+        """The take-off target is far enough above to climb to (FlightTaskAuto's want_takeoff)."""
+        return self.climb.wants_takeoff(estimator.pos[2] - self.takeoff_target_z_m)
 
     def takeoff_reached(self, estimator: StateEstimator) -> bool:
-        """The estimate is within `takeoff_acceptance_m` of the take-off height."""
-        return abs(estimator.pos[2] - self.takeoff_target_z_m) < self.config.takeoff_acceptance_m
+        """The estimate is within NAV_MC_ALT_RAD of the take-off height (PX4's navigator: the take-off item is
+        reached, and Hold takes over at the take-off point)."""
+        return abs(estimator.pos[2] - self.takeoff_target_z_m) < self.params.get("NAV_MC_ALT_RAD")
 
     def hold_at_takeoff_point(self) -> None:
         """Hold at the take-off target (the take-off is complete)."""
@@ -210,15 +224,16 @@ class Navigator:
     # Setpoints
     # ---------------------------------------------------------------------------------------------
     def mode_setpoint(self, state: NavState, landed: bool, estimator: StateEstimator,
-                      dt_s: float) -> TrajectorySetpoint | None:
+                      dt_s: float, taken_off: bool = True) -> TrajectorySetpoint | None:
         """The setpoint of mode `state` for one outer-loop period `dt_s` (None: keep the motors idle).
 
         `landed`: the land detector says on the ground (Hold and land then keep the motors idle). None
-        for the modes the navigator does not fly (OFFBOARD and the unimplemented ones).
+        for the modes the navigator does not fly (OFFBOARD and the unimplemented ones). `taken_off`: the
+        take-off ramp has begun (`TakeoffHandling.taken_off`); before, the take-off's climb is held at its
+        start, as PX4's FlightModeManager re-activates the task until then.
         """
         if state == NavState.AUTO_TAKEOFF:
-            x, y = self.takeoff_xy
-            return TrajectorySetpoint(position_ned_m=(x, y, self.takeoff_target_z_m), yaw_rad=self.yaw_sp_rad)
+            return self._takeoff_setpoint(estimator, dt_s, taken_off)
         if state in (NavState.AUTO_LOITER, NavState.POSCTL, NavState.ALTCTL):
             if landed:
                 return None
@@ -234,6 +249,23 @@ class Navigator:
                 return None
             return self._land_setpoint(estimator)
         return None
+
+    def _takeoff_setpoint(self, estimator: StateEstimator, dt_s: float, taken_off: bool) -> TrajectorySetpoint:
+        """Hold the take-off point horizontally and climb at the take-off trajectory's velocity. The height
+        setpoint is the vehicle's own, as PX4 keeps its trajectory's height there: only the velocity acts. At
+        or above the target height (a take-off commanded in the air), a position setpoint at the target."""
+        x, y = self.takeoff_xy
+        to_go_m = estimator.pos[2] - self.takeoff_target_z_m
+        if taken_off and to_go_m <= 0.0:
+            return TrajectorySetpoint(position_ned_m=(x, y, self.takeoff_target_z_m), yaw_rad=self.yaw_sp_rad)
+        climb = self.climb
+        if taken_off:
+            climb.step(to_go_m, dt_s)
+        else:
+            climb.hold()
+        return TrajectorySetpoint(position_ned_m=(x, y, estimator.pos[2]),
+                                  velocity_ned_mps=(NAN, NAN, climb.velocity_mps),
+                                  acceleration_ned_mps2=(NAN, NAN, climb.acceleration_mps2), yaw_rad=self.yaw_sp_rad)
 
     def _land_setpoint(self, estimator: StateEstimator) -> TrajectorySetpoint:
         p = self.params

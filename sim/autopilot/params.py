@@ -63,22 +63,27 @@ _ATT = "mc_att_control/mc_att_control_params.yaml"
 _RATE = "mc_rate_control/mc_rate_control_params.yaml"
 _COM = "commander/commander_params.yaml"
 _NAV = "navigator/mission_params.c"
+_NAV_PARAMS = "navigator/navigator_params.c"
 _GF = "navigator/geofence_params.c"
 
 PARAM_SPECS: tuple[ParamSpec, ...] = (
     # --- commander / navigator ---------------------------------------------------------------------
     ParamSpec("MIS_TAKEOFF_ALT", _F, 2.5, 0.0, None, "m",
               f"Default take-off altitude above home [{_NAV}]"),
+    ParamSpec("NAV_MC_ALT_RAD", _F, 0.8, 0.05, 200.0, "m",
+              f"Altitude acceptance radius: a take-off is complete this close to its altitude [{_NAV_PARAMS}]"),
     ParamSpec("COM_OF_LOSS_T", _F, 1.0, 0.0, 60.0, "s",
               f"Offboard setpoint loss timeout before COM_OBL_RC_ACT [{_COM}]"),
-    ParamSpec("COM_OBL_RC_ACT", _I, 5, 0, 7, "",
+    ParamSpec("COM_OBL_RC_ACT", _I, 0, 0, 7, "",
               "Offboard loss action: 0 Position, 1 Altitude, 4 Land, 5 Hold, 6 Terminate, 7 Disarm "
-              f"(2 Stabilized, 3 Return not implemented). PX4 default 0; here 5 (Hold) [{_COM}]",
+              f"(2 Stabilized, 3 Return not implemented) [{_COM}]",
               allowed=(0, 1, 4, 5, 6, 7)),
     ParamSpec("COM_DISARM_LAND", _F, 2.0, None, None, "s",
               f"Auto-disarm this long after landing is detected; <= 0 disables [{_COM}]"),
     ParamSpec("COM_DISARM_PRFLT", _F, 10.0, None, None, "s",
               f"Auto-disarm if not taking off this long after arming; < 0 disables [{_COM}]"),
+    ParamSpec("COM_SPOOLUP_TIME", _F, 1.0, 0.0, 30.0, "s",
+              f"Motors stay at idle this long after arming before the position controller may lift off [{_COM}]"),
     ParamSpec("GF_ACTION", _I, 2, 0, 5, "",
               "Geofence (mission container) violation action: 0 None, 1 Warning, 2 Hold, 5 Land "
               f"(3 Return, 4 Terminate not implemented) [{_GF}]", allowed=(0, 1, 2, 5)),
@@ -102,6 +107,11 @@ PARAM_SPECS: tuple[ParamSpec, ...] = (
     ParamSpec("MPC_Z_V_AUTO_DN", _F, 1.5, 0.5, 4.0, "m/s", f"Descent velocity in auto modes [{_AUTO}]"),
     ParamSpec("MPC_YAWRAUTO_MAX", _F, 60.0, 5.0, 360.0, "deg/s", f"Maximum yaw rate in auto modes [{_AUTO}]"),
     ParamSpec("MPC_TKO_SPEED", _F, 1.5, 1.0, 5.0, "m/s", f"Take-off climb rate [{_TKO}]"),
+    ParamSpec("MPC_TKO_RAMP_T", _F, 3.0, 0.0, 5.0, "s",
+              "Take-off ramp: the upward velocity limit ramps from zero thrust to the climb rate in this time, "
+              f"and the climb accelerates at MPC_TKO_SPEED / MPC_TKO_RAMP_T; 0 disables the ramp [{_TKO}]"),
+    ParamSpec("MPC_JERK_AUTO", _F, 4.0, 1.0, 80.0, "m/s^3",
+              f"Jerk limit of the auto modes' trajectory (here: the take-off climb only) [{_AUTO}]"),
     ParamSpec("MPC_LAND_SPEED", _F, 0.7, 0.6, None, "m/s", f"Landing descent rate [{_TKO}]"),
     ParamSpec("MPC_LAND_ALT1", _F, 10.0, 0.0, 122.0, "m",
               f"Below this height the descent slows from MPC_Z_V_AUTO_DN towards MPC_LAND_SPEED [{_TKO}]"),

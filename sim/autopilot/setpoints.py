@@ -12,6 +12,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import NamedTuple
 
 from sim.validation import require_fields_positive
 
@@ -43,6 +44,18 @@ class AttitudeSetpoint:
     collective_thrust: float
     """Fraction of maximum total thrust, 0..1."""
     body_rates_frd_radps: Vec3 = (NAN, NAN, NAN)
+
+
+class PositionTarget(NamedTuple):
+    """What the position controller flies (PX4's vehicle_local_position_setpoint, which PX4 streams as
+    POSITION_TARGET_LOCAL_NED): the position setpoint, the velocity setpoint after the position loop and the
+    acceleration setpoint after the velocity loop (NED, NaN = not controlled), the yaw and yaw rate it holds."""
+
+    position_ned_m: Vec3
+    velocity_ned_mps: Vec3
+    acceleration_ned_mps2: Vec3
+    yaw_rad: float
+    yaw_rate_radps: float
 
 
 @dataclass(frozen=True)

@@ -10,6 +10,8 @@ The parts, each in its own module, as PX4 splits them:
   auto-disarm, disarm on a crash (PX4's commander);
 * `navigator` - take-off, hold, land, DO_REPOSITION and the setpoints of those modes (PX4's navigator and
   its flight tasks);
+* `takeoff` - spool-up after arming and the thrust ramp of a take-off (PX4's TakeoffHandling in its position
+  controller), and the take-off's climb (FlightTaskAuto's);
 * `offboard` - the typed offboard setpoints, their checks and freshness (what PX4's mavlink_receiver
   publishes and the commander watches); `sim.mavlink.setpoints` decodes the MAVLink messages into them;
 * `land_detector` - the landed state (PX4's land_detector);
@@ -20,13 +22,14 @@ The parts, each in its own module, as PX4 splits them:
 
 One physics step: vehicle, sensors, estimator, crash check; every `position_loop_divider` steps the
 commander cycle (failsafes, land detector, auto-disarm, take-off completion) and the outer loop (the
-mode's setpoint from the navigator or the offboard intake, then position control); then the inner loop
-(attitude and rate control, mixer) every step.
+mode's setpoint from the navigator or the offboard intake, the take-off handling, then position control);
+then the inner loop (attitude and rate control, mixer) every step.
 """
 
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -46,9 +49,10 @@ from sim.autopilot.estimator import EstimatorConfig, StateEstimator, VehicleEsti
 from sim.autopilot.land_detector import LandDetector, LandedState
 from sim.autopilot.mavlink_log import Severity, StatusListener, StatusLog
 from sim.autopilot.navigator import Navigator
-from sim.autopilot.offboard import OffboardIntake
+from sim.autopilot.offboard import OffboardIntake, wants_air
 from sim.autopilot.params import ParameterStore
-from sim.autopilot.setpoints import AttitudeSetpoint, SetpointLimits, TrajectorySetpoint
+from sim.autopilot.setpoints import AttitudeSetpoint, PositionTarget, SetpointLimits, TrajectorySetpoint
+from sim.autopilot.takeoff import TakeoffHandling, TakeoffState
 from sim.vehicle.quadrotor import QuadrotorVehicle, VehicleConfig, VehicleTruth
 from sim.vehicle.sensors import BatteryState, GpsSample, ImuSample, SensorConfig, SensorNoise, SensorSuite
 from sim.world.frames import GeodeticPoint, mission_to_ned, ned_to_mission
@@ -60,6 +64,8 @@ from sim.world.truth_log import TruthLogWriter
 __all__ = ["Autopilot", "AutopilotConfig", "CommandResult", "LandedState", "NavState", "Severity"]
 
 NAN = math.nan
+IDLE_ACCELERATION_NED_MPS2 = (0.0, 0.0, 100.0)
+"""The acceleration setpoint of PX4's "no thrust" setpoint (motors idle): 100 m/s^2 down."""
 
 
 class Autopilot:
@@ -103,6 +109,8 @@ class Autopilot:
         self.navigator = Navigator(cfg, self.params, self.geofence, self.vehicle.config, self.log)
         self.commander = Commander(cfg, self.params, self.geofence, self.log, self.navigator, self.land_detector,
                                    self.offboard, self._clock, self._on_armed, self._on_disarmed)
+        self.takeoff_handling = TakeoffHandling(self.params)
+        """Spool-up and take-off ramp (PX4's TakeoffHandling); its `state` is PX4's takeoff_status."""
         self._reset_flight()
 
     def _clock(self) -> float:
@@ -114,12 +122,14 @@ class Autopilot:
         self.land_detector.reset()
         self.offboard.reset()
         self.navigator.reset(self.vehicle.yaw_rad)
+        self.takeoff_handling.reset()
         self.crash_detector.reset(on_ground=True)
         self.log.clear()
         self._step_count = 0
         self._att_sp = AttitudeSetpoint((1.0, 0.0, 0.0, 0.0), 0.0)
         self._yaw_rate_ff = 0.0
         self._motors_idle = True
+        self._position_controlled = False  # the last outer loop ran the position controller
 
     def reset_airborne(self, position_ned_m: ArrayLike, yaw_rad: float, seed: int) -> None:
         """Start a new flight hovering at `position_ned_m`, heading `yaw_rad`: armed, in OFFBOARD, converged.
@@ -165,6 +175,7 @@ class Autopilot:
         hover = self.params.get("MPC_THR_HOVER")
         self.commander.start_airborne(now, self.estimator)
         self.land_detector.set_in_air()
+        self.takeoff_handling.set_flying()
         self.crash_detector.reset(on_ground=False)
         self._motors_idle = False
         self.navigator.yaw_sp_rad = float(yaw_rad)
@@ -237,6 +248,51 @@ class Autopilot:
         """A failsafe action is in force (PX4's vehicle_status.failsafe): set when the offboard-loss or
         geofence failsafe acts, cleared by the user's next mode command or by disarming."""
         return self.commander.failsafe
+
+    @property
+    def thrust_setpoint(self) -> float:
+        """The collective thrust the controllers command now, 0..1 of the rotors' maximum (PX4's
+        vehicle_thrust_setpoint; VFR_HUD.throttle): 0 while disarmed or with the motors at idle."""
+        if not self.commander.armed or self._motors_idle:
+            return 0.0
+        return float(self._att_sp.collective_thrust)
+
+    @property
+    def attitude_target(self) -> tuple[tuple[float, float, float, float], tuple[float, float, float], float]:
+        """What the attitude controller is given now (PX4's vehicle_attitude_setpoint and vehicle_rates_setpoint;
+        ATTITUDE_TARGET): the attitude setpoint (body FRD -> NED, w x y z), the body-rate setpoint (FRD, rad/s:
+        the setpoint's own, or what the attitude controller makes of the attitude now) and `thrust_setpoint`."""
+        sp = self._att_sp
+        rates = sp.body_rates_frd_radps
+        if not all(r == r for r in rates):
+            offboard_attitude = self.commander.nav_state == NavState.OFFBOARD and self.offboard.attitude_active
+            ff = 0.0 if offboard_attitude else self._yaw_rate_ff
+            rates = self._att_ctl.update(self.estimator.q, sp.quaternion_wxyz, ff)
+        q = sp.quaternion_wxyz
+        return ((float(q[0]), float(q[1]), float(q[2]), float(q[3])),
+                (float(rates[0]), float(rates[1]), float(rates[2])), self.thrust_setpoint)
+
+    @property
+    def position_target(self) -> PositionTarget | None:
+        """What the position controller flies now (PX4's vehicle_local_position_setpoint;
+        POSITION_TARGET_LOCAL_NED); None while an attitude setpoint flies (the position controller is off).
+
+        With the motors at idle (disarmed, spooling up, landed) it is PX4's "no thrust" setpoint: no position
+        or velocity, `IDLE_ACCELERATION_NED_MPS2`, the current heading.
+        """
+        if not self.commander.armed or self._motors_idle:
+            return PositionTarget((NAN, NAN, NAN), (NAN, NAN, NAN), IDLE_ACCELERATION_NED_MPS2,
+                                  float(self.estimator.euler()[2]), 0.0)
+        pc = self._pos_ctl
+        sp = pc.last_setpoint
+        if not self._position_controlled or sp is None:
+            return None
+        vel = tuple(NAN if free else float(v) for v, free in zip(pc.vel_sp, pc.free_axes, strict=True))
+        yaw = sp.yaw_rad if sp.yaw_rad == sp.yaw_rad else self.navigator.yaw_sp_rad
+        yaw_rate = sp.yaw_rate_radps if sp.yaw_rate_radps == sp.yaw_rate_radps else 0.0
+        pos = sp.position_ned_m
+        return PositionTarget((float(pos[0]), float(pos[1]), float(pos[2])), (vel[0], vel[1], vel[2]),
+                              pc.acc_sp, float(yaw), float(yaw_rate))
 
     @property
     def rejected_setpoints(self) -> int:
@@ -375,31 +431,60 @@ class Autopilot:
         if state == NavState.OFFBOARD:
             sp, nav.yaw_sp_rad = self.offboard.mode_setpoint(nav.yaw_sp_rad, dt_s, landed, self.estimator)
             return sp
-        return nav.mode_setpoint(state, landed, self.estimator, dt_s)
+        return nav.mode_setpoint(state, landed, self.estimator, dt_s, self.takeoff_handling.taken_off)
+
+    def _wants_takeoff(self, sp: TrajectorySetpoint) -> bool:
+        """The mode's setpoint asks to lift off: the take-off target above (AUTO_TAKEOFF), else a setpoint that
+        climbs (`sim.autopilot.offboard.wants_air`)."""
+        if self.commander.nav_state == NavState.AUTO_TAKEOFF:
+            return self.navigator.takeoff_wanted(self.estimator)
+        return wants_air(sp, self.estimator)
+
+    def _motors_to_idle(self) -> None:
+        self._motors_idle = True
+        self._pos_ctl.reset()
+        self._rate_ctl.reset()
 
     def _outer_loop(self, dt_s: float) -> None:
+        tko = self.takeoff_handling
         if not self.commander.armed:
+            tko.update_state(False, True, False, self.time_s)
             self._motors_idle = True
             return
         sp = self._mode_setpoint(dt_s)
-        if sp is None:
-            self._motors_idle = True
-            self._pos_ctl.reset()
-            self._rate_ctl.reset()
+        if isinstance(sp, AttitudeSetpoint):
+            # PX4's position controller does not run for attitude setpoints, and its take-off handling with it.
+            tko.set_flying()
+            if self._motors_idle:
+                self.land_detector.motors_spun_up()
+            self._motors_idle = False
+            self._position_controlled = False
+            self._att_sp = sp
+            return
+        want = sp is not None and tko.state <= TakeoffState.READY_FOR_TAKEOFF and self._wants_takeoff(sp)
+        tko.update_state(True, self.land_detector.state == LandedState.ON_GROUND, want, self.time_s)
+        if sp is None or not tko.taken_off:
+            self._motors_to_idle()  # spooling up, or nothing asks to lift off: idle, integrators held at zero
             return
         if self._motors_idle:
             self.land_detector.motors_spun_up()
         self._motors_idle = False
-        if isinstance(sp, AttitudeSetpoint):
-            self._att_sp = sp
-            return
         e = self.estimator
-        on_ground = self.land_detector.on_ground
-        tilt = math.radians(self.params.get("MPC_TILTMAX_LND")) if on_ground else None
-        takeoff = self.commander.nav_state == NavState.AUTO_TAKEOFF
-        vel_limit_up = self.params.get("MPC_TKO_SPEED") if takeoff else None
+        if tko.flying:
+            tilt, thrust_min = None, None
+            takeoff = self.commander.nav_state == NavState.AUTO_TAKEOFF
+            vel_limit_up = self.params.get("MPC_TKO_SPEED") if takeoff else None
+        else:  # the take-off ramp (PX4's rampup): tilt as on the ground, thrust from zero, ramped climb limit
+            tilt, thrust_min = math.radians(self.params.get("MPC_TILTMAX_LND")), 0.0
+            vel_limit_up = tko.update_ramp(dt_s, self.params.get("MPC_Z_VEL_MAX_UP"))
+            vz = sp.velocity_ned_mps[2]
+            if vz == vz and sp.acceleration_ned_mps2[2] == sp.acceleration_ned_mps2[2]:
+                # As PX4: the ramp is not amended by an acceleration feed-forward.
+                a = sp.acceleration_ned_mps2
+                sp = replace(sp, acceleration_ned_mps2=(a[0], a[1], NAN))
         thr = self._pos_ctl.update(sp, tuple(e.pos), tuple(e.vel), dt_s, tilt_max_rad=tilt,
-                                   integrate=not on_ground, vel_limit_up=vel_limit_up)
+                                   vel_limit_up=vel_limit_up, thrust_min=thrust_min)
+        self._position_controlled = True
         yaw = sp.yaw_rad if sp.yaw_rad == sp.yaw_rad else self.navigator.yaw_sp_rad
         q_sp, collective = thrust_to_attitude(thr, yaw)
         self._att_sp = AttitudeSetpoint(q_sp, collective)

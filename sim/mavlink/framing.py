@@ -3,8 +3,8 @@
 `FramePacker` builds the same unsigned frame bytes as pymavlink's `MAVLink_message.pack` (and PX4's generated
 `mavlink_finalize_message_chan`: payload, trailing-zero truncation, header, CRC-16/MCRF4XX with CRC_EXTRA) for
 one message type; `FieldValues` is a message given as those field values, which `MavlinkInstance.send` frames.
-The SITL sends ATTITUDE, HIGHRES_IMU, LOCAL_POSITION_NED and friends at 30-100 Hz, where pymavlink's object,
-header and bytearray per frame would cost a third of the endpoint's time.
+The SITL sends ATTITUDE, HIGHRES_IMU, LOCAL_POSITION_NED, ODOMETRY and friends at 10-100 Hz, where pymavlink's
+object, header and bytearray per frame would cost a third of the endpoint's time.
 """
 
 from __future__ import annotations
@@ -31,18 +31,23 @@ class FramePacker:
     The same bytes as pymavlink's `MAVLink_message.pack` (its payload struct, trailing-zero truncation,
     header, CRC with CRC_EXTRA; tests/test_fcu_kernels.py compares them), at about a quarter of the cost:
     pymavlink builds a message object, a header object and a bytearray per frame. For the streams sent
-    at 30-100 Hz; anything signed goes through pymavlink (`MavlinkInstance.send` decides).
+    at 10-100 Hz; anything signed goes through pymavlink (`MavlinkInstance.send` decides). Values are given
+    in the message's field order (as pymavlink's constructor takes them); where MAVLink's wire order (fields
+    sorted by size) differs, they are reordered for the payload.
     """
 
     def __init__(self, msg_cls: type[MAVMessage]) -> None:
-        if list(msg_cls.fieldnames) != list(msg_cls.ordered_fieldnames):
-            raise ValueError(f"{msg_cls.msgname}: its wire order differs from its field order; FramePacker "
-                             f"takes field values in wire order, use pymavlink's pack for this message")
         self.msg_cls = msg_cls
         self.msg_id = int(msg_cls.id)
         self._payload = msg_cls.unpacker
         self._crc_extra = bytes([msg_cls.crc_extra])
-        self._array_fields = tuple(i for i, n in enumerate(msg_cls.array_lengths) if n)
+        names, wire = list(msg_cls.fieldnames), list(msg_cls.ordered_fieldnames)
+        self._wire_order = None if names == wire else tuple(names.index(n) for n in wire)
+        """Field-order index of each wire-order field, None where the orders are the same."""
+        self._array_fields = tuple(i for i, n in enumerate(msg_cls.array_lengths) if n)  # wire positions
+        lengths = dict(zip(wire, msg_cls.array_lengths, strict=True))
+        self.field_array_lengths = tuple(lengths[n] for n in names)
+        """The array length of each field in field order (0: not an array)."""
         # The header bytes after the sequence number (system, component, 24-bit id) per sender.
         self._header_tails: dict[tuple[int, int], bytes] = {}
 
@@ -52,6 +57,9 @@ class FramePacker:
 
     def frame(self, values: Sequence[Any], seq: int, system_id: int, component_id: int) -> bytes:
         """The unsigned MAVLink 2 frame of these field values (in the message's field order)."""
+        order = self._wire_order
+        if order is not None:
+            values = [values[i] for i in order]
         if self._array_fields:
             flat: list[Any] = []
             for i, v in enumerate(values):
@@ -95,5 +103,7 @@ class FieldValues(NamedTuple):
 STREAM_PACKERS: Mapping[int, FramePacker] = {m.id: FramePacker(m) for m in (
     mavlink2.MAVLink_attitude_message, mavlink2.MAVLink_attitude_quaternion_message,
     mavlink2.MAVLink_highres_imu_message, mavlink2.MAVLink_global_position_int_message,
-    mavlink2.MAVLink_local_position_ned_message, mavlink2.MAVLink_timesync_message)}
-"""The packers of the messages the SITL streams at high rate, by message id."""
+    mavlink2.MAVLink_local_position_ned_message, mavlink2.MAVLink_timesync_message,
+    mavlink2.MAVLink_odometry_message, mavlink2.MAVLink_altitude_message, mavlink2.MAVLink_vfr_hud_message,
+    mavlink2.MAVLink_attitude_target_message, mavlink2.MAVLink_position_target_local_ned_message)}
+"""The packers of the messages the SITL streams at 10 Hz and more, by message id."""

@@ -1,9 +1,10 @@
 """What the vehicle publishes: one builder per telemetry message, from the Autopilot's estimate and status.
 
 Mirrors PX4's MAVLink streams (src/modules/mavlink/streams/*.hpp: HEARTBEAT, SYS_STATUS, ATTITUDE,
-LOCAL_POSITION_NED, GLOBAL_POSITION_INT, GPS_RAW_INT, ESTIMATOR_STATUS, ...): the same fields, units and
-"unknown" values, built from the Autopilot's *estimate* (never the ground truth) and stamped with simulated
-time. STATUSTEXT is chunked as MAVLink's STATUSTEXT chunking says. When each stream is sent is
+LOCAL_POSITION_NED, GLOBAL_POSITION_INT, GPS_RAW_INT, ESTIMATOR_STATUS, ALTITUDE, VFR_HUD, ODOMETRY, ...): the
+same fields, units, frames and "unknown" values as PX4 v1.16.1 sends them, built from the Autopilot's
+*estimate* (never the ground truth) and its controllers' setpoints (ATTITUDE_TARGET, POSITION_TARGET_LOCAL_NED),
+stamped with simulated time. STATUSTEXT is chunked as MAVLink's STATUSTEXT chunking says. When each stream is sent is
 `sim.mavlink.streams`'; which instance it goes out on, the endpoint's.
 """
 
@@ -18,7 +19,21 @@ from pymavlink.dialects.v20 import common as mavlink2
 from sim.mavlink.framing import STREAM_PACKERS, FieldValues, MAVMessage
 from sim.mavlink.identity import VehicleIdentity
 from sim.mavlink.instance import MavlinkInstance
-from sim.mavlink.px4 import px4_base_mode, px4_custom_mode
+from sim.mavlink.px4 import (
+    PT_IGNORE_AX,
+    PT_IGNORE_AY,
+    PT_IGNORE_AZ,
+    PT_IGNORE_VX,
+    PT_IGNORE_VY,
+    PT_IGNORE_VZ,
+    PT_IGNORE_X,
+    PT_IGNORE_Y,
+    PT_IGNORE_YAW,
+    PT_IGNORE_YAW_RATE,
+    PT_IGNORE_Z,
+    px4_base_mode,
+    px4_custom_mode,
+)
 from sim.world.frames import ned_to_geodetic
 
 if TYPE_CHECKING:  # only duck-typed here; importing it would load JSBSim
@@ -51,6 +66,17 @@ STATUSTEXT_CHUNK_CHARS = 50
 
 _NO_REPR_OFFSET_Q = (0.0, 0.0, 0.0, 0.0)
 """ATTITUDE_QUATERNION.repr_offset_q of a vehicle without a rotated estimator frame (pymavlink's default)."""
+
+# The covariance entries PX4's ODOMETRY stream fills (the diagonal of the row-major upper-right triangles);
+# every other entry is NaN, as PX4 sends it.
+_POSE_COV_DIAGONAL = (0, 6, 11, 15, 18, 20)
+"""pose_covariance: x, y, z, roll, pitch, yaw."""
+_VELOCITY_COV_DIAGONAL = (0, 6, 11)
+"""velocity_covariance: vx, vy, vz."""
+_NAN_COVARIANCE = (math.nan,) * 21
+_POSITION_TARGET_BITS = (PT_IGNORE_X, PT_IGNORE_Y, PT_IGNORE_Z, PT_IGNORE_VX, PT_IGNORE_VY, PT_IGNORE_VZ, PT_IGNORE_AX,
+                         PT_IGNORE_AY, PT_IGNORE_AZ, PT_IGNORE_YAW, PT_IGNORE_YAW_RATE)
+"""POSITION_TARGET_LOCAL_NED's ignore bits, in the order of x, y, z, vx, vy, vz, afx, afy, afz, yaw, yaw_rate."""
 
 
 def time_boot_ms(time_s: float) -> int:
@@ -100,6 +126,11 @@ class Telemetry:
             M.MAVLINK_MSG_ID_GPS_RAW_INT: self._build_gps_raw_int,
             M.MAVLINK_MSG_ID_BATTERY_STATUS: self._build_battery_status,
             M.MAVLINK_MSG_ID_ESTIMATOR_STATUS: self._build_estimator_status,
+            M.MAVLINK_MSG_ID_ALTITUDE: self._build_altitude,
+            M.MAVLINK_MSG_ID_VFR_HUD: self._build_vfr_hud,
+            M.MAVLINK_MSG_ID_ATTITUDE_TARGET: self._build_attitude_target,
+            M.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED: self._build_position_target_local_ned,
+            M.MAVLINK_MSG_ID_ODOMETRY: self._build_odometry,
             M.MAVLINK_MSG_ID_AUTOPILOT_VERSION: self.autopilot_version,
             M.MAVLINK_MSG_ID_TIMESYNC: self._build_timesync_request,
         }
@@ -311,6 +342,97 @@ class Telemetry:
         return link.encoder.estimator_status_encode(
             time_usec(est.time_s), flags, ratio("vel"), ratio("pos_h"), ratio("pos_v"), 0.0, math.nan, 0.0,
             float(est.eph_m), float(est.epv_m))
+
+    def _build_altitude(self, link: MavlinkInstance) -> FieldValues:
+        """ALTITUDE as PX4's stream fills it: the barometric altitude (AMSL, standard atmosphere), and from the
+        estimate its AMSL altitude, -z, and the height above home; no terrain or range finder (NaN). Before
+        the estimate is valid only the barometric altitude."""
+        ap = self.autopilot
+        est = self._estimate()
+        sensors = ap.sensors
+        monotonic = float(sensors.pressure_altitude_m) if sensors.pressure_hpa > 0.0 else math.nan
+        amsl = local = math.nan
+        if est.position_valid:
+            local = -float(est.position_ned_m[2])
+            amsl = ap.home.alt_m + local  # the estimate's geodetic altitude (PX4's projection keeps heights)
+        # altitude_relative: the height above home, which is the local frame's origin here (HOME_POSITION
+        # x = y = z = 0), so altitude_local.
+        return FieldValues(STREAM_PACKERS[M.MAVLINK_MSG_ID_ALTITUDE],
+                           (time_usec(ap.time_s), monotonic, amsl, local, local, math.nan, math.nan))
+
+    def _build_vfr_hud(self, link: MavlinkInstance) -> FieldValues:
+        """VFR_HUD as PX4 v1.16.1 sends it from a multicopter without an airspeed sensor: airspeed 0, ground
+        speed and climb rate of the estimate (climb 0 while the velocity is not valid), heading in whole
+        degrees (0..359, truncated), throttle in whole percent of the commanded collective thrust (0 when
+        disarmed), the estimate's AMSL altitude (the barometric one while the position is not valid)."""
+        ap = self.autopilot
+        est = self._estimate()
+        vn, ve, vd = est.velocity_ned_mps.tolist()
+        heading = int(math.degrees(float(est.euler_rad[2]) % (2.0 * math.pi))) % 360
+        throttle = _clamp_int(math.floor(100.0 * ap.thrust_setpoint), 0, 100)
+        if est.position_valid:
+            alt = ap.home.alt_m - float(est.position_ned_m[2])
+        else:
+            alt = float(ap.sensors.pressure_altitude_m)
+        climb = -vd if est.velocity_valid else 0.0
+        return FieldValues(STREAM_PACKERS[M.MAVLINK_MSG_ID_VFR_HUD],
+                           (0.0, math.hypot(vn, ve), heading, throttle, alt, climb))
+
+    def _build_attitude_target(self, link: MavlinkInstance) -> FieldValues:
+        """ATTITUDE_TARGET as PX4's stream fills it (type_mask 0): the attitude setpoint, the body-rate setpoint
+        and the collective thrust (`Autopilot.attitude_target`)."""
+        ap = self.autopilot
+        q, rates, thrust = ap.attitude_target
+        return FieldValues(STREAM_PACKERS[M.MAVLINK_MSG_ID_ATTITUDE_TARGET],
+                           (time_boot_ms(ap.time_s), 0, q, rates[0], rates[1], rates[2], thrust))
+
+    def _build_position_target_local_ned(self, link: MavlinkInstance) -> FieldValues | None:
+        """POSITION_TARGET_LOCAL_NED as PX4's stream fills it from the position controller's setpoint
+        (`Autopilot.position_target`): MAV_FRAME_LOCAL_NED, an ignore bit of the type mask for each NaN field.
+        Not sent while the position controller is off (an attitude setpoint flies), as PX4 publishes none."""
+        ap = self.autopilot
+        target = ap.position_target
+        if target is None:
+            return None
+        (x, y, z), (vx, vy, vz), (ax, ay, az) = (target.position_ned_m, target.velocity_ned_mps,
+                                                 target.acceleration_ned_mps2)
+        yaw, yaw_rate = target.yaw_rad, target.yaw_rate_radps
+        mask = 0
+        for bit, value in zip(_POSITION_TARGET_BITS, (x, y, z, vx, vy, vz, ax, ay, az, yaw, yaw_rate), strict=True):
+            if value != value:
+                mask |= bit
+        return FieldValues(STREAM_PACKERS[M.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED],
+                           (time_boot_ms(ap.time_s), M.MAV_FRAME_LOCAL_NED, mask, x, y, z, vx, vy, vz, ax, ay, az,
+                            yaw, yaw_rate))
+
+    def _build_odometry(self, link: MavlinkInstance) -> FieldValues | None:
+        """ODOMETRY as PX4 v1.16.1 sends EKF2's vehicle_odometry: pose in MAV_FRAME_LOCAL_NED, and the velocity
+        in the frame child_frame_id names, which is MAV_FRAME_LOCAL_NED too (EKF2's velocity frame is NED; the
+        velocity is not rotated into the body); quaternion body FRD -> NED; body rates FRD. The covariances
+        are NaN but for their diagonals: the estimate's position and velocity variance per axis (its 1-sigma
+        model squared) and the attitude error model's variance. estimator_type MAV_ESTIMATOR_TYPE_AUTOPILOT,
+        reset_counter the estimator's resets to GNSS, quality 0 (unknown), as PX4 sends them. None until
+        the position estimate is valid."""
+        ap = self.autopilot
+        est = self._estimate()
+        if not est.position_valid:
+            return None
+        p, v = est.position_ned_m.tolist(), est.velocity_ned_mps.tolist()
+        w = est.angular_velocity_frd_radps.tolist()
+        var_h, var_v = float(est.eph_m) ** 2, float(est.epv_m) ** 2
+        noise = ap.noise
+        att, heading = noise.attitude_error_std_rad ** 2, noise.heading_error_std_rad ** 2
+        pose = list(_NAN_COVARIANCE)
+        for i, value in zip(_POSE_COV_DIAGONAL, (var_h, var_h, var_v, att, att, heading), strict=True):
+            pose[i] = value
+        var_vel = ap.estimator.velocity_sigma_mps() ** 2
+        velocity = list(_NAN_COVARIANCE)
+        for i in _VELOCITY_COV_DIAGONAL:
+            velocity[i] = var_vel
+        return FieldValues(STREAM_PACKERS[M.MAVLINK_MSG_ID_ODOMETRY], (
+            time_usec(est.time_s), M.MAV_FRAME_LOCAL_NED, M.MAV_FRAME_LOCAL_NED, p[0], p[1], p[2],
+            est.quaternion_wxyz.tolist(), v[0], v[1], v[2], w[0], w[1], w[2], pose, velocity,
+            ap.estimator.resets & 0xFF, M.MAV_ESTIMATOR_TYPE_AUTOPILOT, 0))
 
     def _build_timesync_request(self, link: MavlinkInstance) -> FieldValues:
         return FieldValues(STREAM_PACKERS[M.MAVLINK_MSG_ID_TIMESYNC], (0, time_usec(self.autopilot.time_s) * 1000))

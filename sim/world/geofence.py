@@ -12,6 +12,7 @@ armed, taken off and flown. Coordinates are in the mission frame (metres, z up; 
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
@@ -53,6 +54,16 @@ class Geofence:
         """Distance from the point to the nearest fence face, negative outside (the floor is no face)."""
         x, y, z = (float(v) for v in point_m)  # type: ignore[union-attr]
         return min(x - self.x_min_m, self.x_max_m - x, y - self.y_min_m, self.y_max_m - y, self.z_max_m - z)
+
+    def predicted_stop_m(self, point_m: ArrayLike, velocity_mps: ArrayLike, braking_mps2: float) \
+            -> tuple[float, float, float]:
+        """Where a vehicle at `point_m` flying `velocity_mps` (mission frame) stops braking at `braking_mps2`
+        horizontally and climbing no further: the point PX4's predicted fence (GF_PREDICT) checks."""
+        x, y, z = (float(v) for v in point_m)  # type: ignore[union-attr]
+        vx, vy, vz = (float(v) for v in velocity_mps)  # type: ignore[union-attr]
+        t_stop_s = math.hypot(vx, vy) / (2.0 * braking_mps2)
+        vz_up = max(0.0, vz)
+        return x + vx * t_stop_s, y + vy * t_stop_s, z + vz_up * vz_up / (2.0 * braking_mps2)
 
     def clamp(self, point_m: ArrayLike) -> tuple[float, float, float]:
         """The nearest point inside the fence."""
