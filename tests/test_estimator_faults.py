@@ -340,8 +340,9 @@ trials: {count: 1, time_limit_s: 40.0}
 """
 
 
-FLIGHT_FAULT_AT_S = 9.0
-"""Simulated time of the flights' faults: the actor takes over at about 7 s and arrives at about 14 s."""
+FLIGHT_FAULT_AT_S = 13.0
+"""Simulated time of the flights' faults: the actor takes over at about 11.4 s (after PX4's take-off, with its
+spool-up and ramp, and the way to the start) and arrives at about 18.5 s."""
 
 
 @pytest.fixture(scope="module")
