@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import itertools
 import math
 
 import numpy as np
 import pytest
 
+from sim.autopilot.params import ParameterStore
 from sim.autopilot.setpoints import AttitudeSetpoint, TrajectorySetpoint
 from sim.autopilot.stack import Autopilot, CommandResult, LandedState, NavState, Severity
 from sim.autopilot.takeoff import TakeoffState
@@ -132,7 +134,7 @@ def _takeoff_times(params: dict[str, float] | None = None, seed: int = 5) -> tup
 
 def test_takeoff_spools_up_and_ramps_as_px4():
     """COM_SPOOLUP_TIME of idle motors after arming, then MPC_TKO_RAMP_T's ramp and the gentle climb of PX4's
-    take-off: PX4 v1.16.1 leaves 0.2 m 4.5-4.6 s after the command and reaches 90 % of 2.5 m after 8.4-9.0 s
+    take-off: PX4 v1.16.1 leaves 0.2 m 4.5-4.6 s after the command and reaches 90 % of 2.5 m after 8.3-9.0 s
     (docs/px4.md); without spool-up and ramp the vehicle is off the floor within a second."""
     ap, px4_like = _takeoff_times()
     assert px4_like["ramp_s"] == pytest.approx(ap.params.get("COM_SPOOLUP_TIME"), abs=0.03)
@@ -143,6 +145,47 @@ def test_takeoff_spools_up_and_ramps_as_px4():
     _, quick = _takeoff_times({"COM_SPOOLUP_TIME": 0.0, "MPC_TKO_RAMP_T": 0.0})
     assert quick["ramp_s"] <= 0.03 and quick["liftoff_s"] < 1.5, quick
     assert quick["rise_s"] < px4_like["rise_s"] - 2.0, (quick, px4_like)
+
+
+def test_hold_after_takeoff_climbs_the_rest_on_px4s_jerk_limited_trajectory():
+    """Take-off complete NAV_MC_ALT_RAD below its height: Hold flies the rest as PX4's FlightTaskAuto does, on a
+    jerk-limited trajectory from the take-off's state (velocity and acceleration feed-forward, MPC_JERK_AUTO,
+    ACC_UP_MAX_MPS2), slowing to the target without overshooting it; then an ordinary hold."""
+    from sim.autopilot.takeoff import ACC_UP_MAX_MPS2, HoldApproach
+
+    params = ParameterStore()
+    jerk, dt = params.get("MPC_JERK_AUTO"), 0.02
+    approach = HoldApproach(params, -1.7, -0.78, 0.1, -2.5)
+    z_prev, a_prev, steps = -1.7, 0.1, 0
+    while not approach.arrived and steps < 2000:
+        z, v, a = approach.step(dt)
+        assert z <= z_prev + 1e-12 and z >= -2.5 - 1e-9, (steps, z)  # climbs, never past the target
+        assert abs(a - a_prev) <= jerk * dt + 1e-9 and abs(a) <= ACC_UP_MAX_MPS2 + 1e-9
+        assert -params.get("MPC_Z_VEL_MAX_UP") <= v <= 1e-9
+        z_prev, a_prev, steps = z, a, steps + 1
+    assert approach.arrived and 3.0 < steps * dt < 15.0, steps * dt
+
+    ap = Autopilot(OPEN, seed=6)
+    ap.run_for(1.2)
+    assert ap.arm() == CommandResult.ACCEPTED and ap.takeoff() == CommandResult.ACCEPTED
+    while ap.nav_state == NavState.AUTO_TAKEOFF and ap.time_s < 12.0:
+        ap.step()
+    assert ap.nav_state == NavState.AUTO_LOITER and ap.navigator.approach is not None
+    target_z = ap.navigator.takeoff_target_z_m
+    peak, traj = 0.0, []
+    for _ in range(round(12.0 / ap.dt_s)):
+        ap.step()
+        peak = max(peak, -ap.truth.position_ned_m[2])
+        a = ap.navigator.approach
+        sp = ap.position_target
+        if a is not None and sp is not None:  # the setpoint flies the trajectory's height
+            traj.append((a.z_m, a.velocity_mps))
+            assert sp.position_ned_m[2] == a.z_m
+    assert ap.navigator.approach is None and ap.nav_state == NavState.AUTO_LOITER  # arrived: an ordinary hold
+    assert ap.position_target.position_ned_m[2] == target_z
+    assert traj[0][1] < -0.2 and all(-1.5 < v <= 0.0 for _, v in traj), traj[:5]  # climbs on, slowing
+    assert all(b[0] <= a[0] for a, b in itertools.pairwise(traj)) and traj[-1][0] >= target_z
+    assert peak < -target_z + 0.1 and -ap.truth.position_ned_m[2] == pytest.approx(-target_z, abs=0.1)
 
 
 def test_offboard_velocity_and_mavsdk_mask_track():

@@ -377,7 +377,7 @@ class Commander:
         if self.nav_state == NavState.AUTO_TAKEOFF and self.navigator.takeoff_reached(e):
             self.log.say(Severity.INFO, "Takeoff complete")
             self.enter(NavState.AUTO_LOITER, e)
-            self.navigator.hold_at_takeoff_point()
+            self.navigator.hold_at_takeoff_point(e)
 
     def predicted_inside_fence(self, estimator: StateEstimator) -> bool:
         """Whether the vehicle would stop inside the geofence if it braked now at MPC_ACC_HOR (GF_PREDICT)."""

@@ -5,7 +5,9 @@ flight tasks turn them into `trajectory_setpoint`s; this module does both, simpl
 * take-off climbs to the take-off altitude (at least MIS_TAKEOFF_ALT, "Using minimum takeoff altitude"
   otherwise) above where it started, as FlightTaskAuto's take-off does (`sim.autopilot.takeoff.TakeoffClimb`:
   a vertical velocity that accelerates at MPC_TKO_SPEED / MPC_TKO_RAMP_T to MPC_TKO_SPEED and brakes
-  before the target); complete within NAV_MC_ALT_RAD of the target height, after which Hold climbs the rest;
+  before the target); complete within NAV_MC_ALT_RAD of the target height, after which Hold climbs the rest
+  on the same jerk-limited trajectory, with Hold's limits (`sim.autopilot.takeoff.HoldApproach`), as PX4's
+  FlightTaskAuto goes on from the take-off into Hold;
 * Hold (AUTO_LOITER) and position mode brake at MPC_ACC_HOR and keep the point where the vehicle stops
   (clamped into the geofence); altitude mode keeps only the height;
 * land descends at MPC_Z_V_AUTO_DN, slowing to MPC_LAND_SPEED between MPC_LAND_ALT1 and MPC_LAND_ALT2,
@@ -27,7 +29,7 @@ from sim.autopilot.estimator import StateEstimator
 from sim.autopilot.mavlink_log import Severity, StatusLog
 from sim.autopilot.params import ParameterStore
 from sim.autopilot.setpoints import TrajectorySetpoint
-from sim.autopilot.takeoff import TakeoffClimb
+from sim.autopilot.takeoff import HoldApproach, TakeoffClimb
 from sim.vehicle.quadrotor import VehicleConfig
 from sim.world.frames import mission_to_ned, ned_to_mission
 from sim.world.geofence import Geofence
@@ -82,6 +84,8 @@ class Navigator:
         self.takeoff_xy = (0.0, 0.0)
         self.land_xy = (0.0, 0.0)
         self.reposition: Reposition | None = None
+        self.approach: HoldApproach | None = None
+        """Hold's climb to the take-off height after the take-off completed (None: an ordinary hold)."""
         self.climb.hold()
 
     # ---------------------------------------------------------------------------------------------
@@ -92,6 +96,7 @@ class Navigator:
         e = estimator
         pos = e.pos
         self.reposition = None
+        self.approach = None
         if state in (NavState.AUTO_LOITER, NavState.POSCTL):
             # Brake at MPC_ACC_HOR, then hold where the vehicle stops (PX4's loiter / position mode).
             acc = self.params.get("MPC_ACC_HOR")
@@ -151,9 +156,15 @@ class Navigator:
         reached, and Hold takes over at the take-off point)."""
         return abs(estimator.pos[2] - self.takeoff_target_z_m) < self.params.get("NAV_MC_ALT_RAD")
 
-    def hold_at_takeoff_point(self) -> None:
-        """Hold at the take-off target (the take-off is complete)."""
+    def hold_at_takeoff_point(self, estimator: StateEstimator | None = None) -> None:
+        """Hold at the take-off target (the take-off is complete). With `estimator`, Hold climbs the rest on
+        the take-off's jerk-limited trajectory, from its state now (`HoldApproach`), as PX4 does; without, it
+        holds the target at once."""
         self.hold_target = (self.takeoff_xy[0], self.takeoff_xy[1], self.takeoff_target_z_m)
+        self.approach = None
+        if estimator is not None:
+            self.approach = HoldApproach(self.params, float(estimator.pos[2]), self.climb.velocity_mps,
+                                         self.climb.acceleration_mps2, self.takeoff_target_z_m)
 
     # ---------------------------------------------------------------------------------------------
     # Reposition
@@ -181,6 +192,7 @@ class Navigator:
         cruise = speed_mps if speed_mps == speed_mps and speed_mps > 0.0 else self.config.reposition_speed_mps
         cruise = min(cruise, self.params.get("MPC_XY_VEL_MAX"))
         self.hold_target = (float(here[0]), float(here[1]), float(here[2]))
+        self.approach = None
         previous = self.reposition
         self.reposition = Reposition((target[0], target[1], target[2]), cruise)
         if previous is not None:  # a new target while gliding: keep the hold point's speed, no jerk to 0
@@ -240,6 +252,8 @@ class Navigator:
             assert self.hold_target is not None
             if self.reposition is not None and state == NavState.AUTO_LOITER:
                 return self._reposition_setpoint(dt_s)
+            if self.approach is not None and state == NavState.AUTO_LOITER:
+                return self._approach_setpoint(dt_s)
             if state == NavState.ALTCTL:
                 return TrajectorySetpoint(position_ned_m=(NAN, NAN, self.hold_target[2]),
                                           acceleration_ned_mps2=(0.0, 0.0, NAN), yaw_rad=self.yaw_sp_rad)
@@ -266,6 +280,19 @@ class Navigator:
         return TrajectorySetpoint(position_ned_m=(x, y, estimator.pos[2]),
                                   velocity_ned_mps=(NAN, NAN, climb.velocity_mps),
                                   acceleration_ned_mps2=(NAN, NAN, climb.acceleration_mps2), yaw_rad=self.yaw_sp_rad)
+
+    def _approach_setpoint(self, dt_s: float) -> TrajectorySetpoint:
+        """Hold after the take-off: the take-off point horizontally; vertically the jerk-limited trajectory's
+        height, velocity and acceleration, until it has arrived at the take-off height (then an ordinary hold)."""
+        approach = self.approach
+        assert approach is not None and self.hold_target is not None
+        z, vz, az = approach.step(dt_s)
+        if approach.arrived:
+            self.approach = None
+            return TrajectorySetpoint(position_ned_m=self.hold_target, yaw_rad=self.yaw_sp_rad)
+        x, y, _ = self.hold_target
+        return TrajectorySetpoint(position_ned_m=(x, y, z), velocity_ned_mps=(NAN, NAN, vz),
+                                  acceleration_ned_mps2=(NAN, NAN, az), yaw_rad=self.yaw_sp_rad)
 
     def _land_setpoint(self, estimator: StateEstimator) -> TrajectorySetpoint:
         p = self.params

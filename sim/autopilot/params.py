@@ -2,7 +2,10 @@
 
 Every entry names its PX4 source file (PX4-Autopilot, `src/modules/...`). Where snakefly's default
 differs from PX4's generic default, the entry says so and why (PX4 airframe files override the generic
-defaults the same way; the tuning of this vehicle is in docs/vehicle.md).
+defaults the same way; the tuning of this vehicle is in docs/vehicle.md). Where that difference is the
+vehicle's tuning, the entry also carries PX4's generic default (`ParamSpec.px4_default`): those entries are
+snakefly's airframe tuning (`airframe_tuning`), which snakefly also sets on real PX4 when it starts PX4 for
+this vehicle (`sim.px4.simulator.px4_vehicle_params`), so both autopilots fly the same gains from one source.
 
 `ParameterStore` is what the MAVLink parameter protocol reads and writes: a fixed order of names,
 typed values (MAVLink's MAV_PARAM_TYPE), range checks, and a revision counter so that the controller
@@ -24,6 +27,9 @@ class ParamSpec:
     """One parameter: PX4 name, MAVLink type, default, inclusive range (None: unbounded), unit, meaning.
 
     `allowed` (INT32 enums only) lists the values this simulator implements; others are refused.
+    `px4_default` is PX4's generic default where `default` is this vehicle's tuning and deliberately
+    differs from it (snakefly's airframe tuning, `airframe_tuning`); None where snakefly runs PX4's value or
+    where the difference is not a tuning.
     """
 
     name: str
@@ -34,6 +40,7 @@ class ParamSpec:
     unit: str
     description: str
     allowed: tuple[int, ...] | None = None
+    px4_default: float | None = None
 
     def check(self, value: float) -> str | None:
         """Why `value` is unacceptable, or None if it is fine."""
@@ -111,7 +118,8 @@ PARAM_SPECS: tuple[ParamSpec, ...] = (
               "Take-off ramp: the upward velocity limit ramps from zero thrust to the climb rate in this time, "
               f"and the climb accelerates at MPC_TKO_SPEED / MPC_TKO_RAMP_T; 0 disables the ramp [{_TKO}]"),
     ParamSpec("MPC_JERK_AUTO", _F, 4.0, 1.0, 80.0, "m/s^3",
-              f"Jerk limit of the auto modes' trajectory (here: the take-off climb only) [{_AUTO}]"),
+              "Jerk limit of the auto modes' trajectory (here: the take-off climb and Hold's climb to the "
+              f"take-off height after it) [{_AUTO}]"),
     ParamSpec("MPC_LAND_SPEED", _F, 0.7, 0.6, None, "m/s", f"Landing descent rate [{_TKO}]"),
     ParamSpec("MPC_LAND_ALT1", _F, 10.0, 0.0, 122.0, "m",
               f"Below this height the descent slows from MPC_Z_V_AUTO_DN towards MPC_LAND_SPEED [{_TKO}]"),
@@ -120,9 +128,11 @@ PARAM_SPECS: tuple[ParamSpec, ...] = (
     ParamSpec("MPC_XY_P", _F, 0.95, 0.0, 2.0, "1/s", f"Horizontal position P gain [{_POS_GAIN}]"),
     ParamSpec("MPC_Z_P", _F, 1.0, 0.1, 1.5, "1/s", f"Vertical position P gain [{_POS_GAIN}]"),
     ParamSpec("MPC_XY_VEL_P_ACC", _F, 2.5, 1.2, 5.0, "1/s",
-              f"Horizontal velocity P gain. PX4 default 1.8; tuned here for <= 10 % overshoot [{_POS_GAIN}]"),
+              f"Horizontal velocity P gain. PX4 default 1.8; tuned here for <= 10 % overshoot [{_POS_GAIN}]",
+              px4_default=1.8),
     ParamSpec("MPC_XY_VEL_I_ACC", _F, 0.3, 0.0, 60.0, "1/s^2",
-              f"Horizontal velocity I gain. PX4 default 0.4; tuned here with the P gain [{_POS_GAIN}]"),
+              f"Horizontal velocity I gain. PX4 default 0.4; tuned here with the P gain [{_POS_GAIN}]",
+              px4_default=0.4),
     ParamSpec("MPC_XY_VEL_D_ACC", _F, 0.2, 0.1, 2.0, "", f"Horizontal velocity D gain [{_POS_GAIN}]"),
     ParamSpec("MPC_Z_VEL_P_ACC", _F, 4.0, 2.0, 15.0, "1/s", f"Vertical velocity P gain [{_POS_GAIN}]"),
     ParamSpec("MPC_Z_VEL_I_ACC", _F, 2.0, 0.2, 3.0, "1/s^2", f"Vertical velocity I gain [{_POS_GAIN}]"),
@@ -155,6 +165,16 @@ PARAM_SPECS: tuple[ParamSpec, ...] = (
 )
 
 _SPEC_BY_NAME = {s.name: s for s in PARAM_SPECS}
+
+
+def airframe_tuning() -> dict[str, float]:
+    """snakefly's airframe tuning: name -> value of every parameter whose default here is this vehicle's
+    tuning and deliberately differs from PX4's generic default (`ParamSpec.px4_default`).
+
+    The built-in autopilot runs these as its defaults; snakefly sets them on real PX4 too, as a PX4
+    airframe file would (`sim.px4.simulator.px4_vehicle_params`), so that both fly the same gains.
+    """
+    return {s.name: float(s.default) for s in PARAM_SPECS if s.px4_default is not None}
 
 
 class ParameterStore:

@@ -19,7 +19,8 @@ Motor order: PX4's quad X (airframe none_iris, CA_ROTOR0..3) is front right, rea
 right, spinning CCW, CCW, CW, CW; snakefly's rotors are in the same order and spin (`ROTOR_X_SIGN`,
 `ROTOR_Y_SIGN`, `ROTOR_SPIN`), so controls[i] drives rotor i. The geometry differs (Iris arms, yaw moment
 ratio KM 0.05), so snakefly sets PX4's control allocation parameters to its own vehicle (`px4_vehicle_params`):
-PX4 then allocates for the vehicle it flies, as an integrator configures PX4 for a new frame.
+PX4 then allocates for the vehicle it flies, as an integrator configures PX4 for a new frame. The same
+function sets the vehicle's velocity-loop tuning (the built-in autopilot's defaults), as an airframe file would.
 
 Lockstep (as Gazebo's and jMAVSim's plugins do it): send the sensors of step k, wait for PX4's actuator
 controls answering step k, apply them, advance physics one step, repeat. Before PX4's first answer (it
@@ -78,8 +79,12 @@ def px4_vehicle_params(vehicle_config: Any | None = None) -> dict[str, float]:
     * MPC_THR_HOVER: the vehicle's hover thrust fraction (PX4's hover thrust estimator refines it in flight).
     * COM_RC_IN_MODE 4: no stick input (no RC-loss failsafe, no manual-control arming check), as snakefly's
       built-in autopilot, which has no RC either.
+    * snakefly's airframe tuning (`sim.autopilot.params.airframe_tuning`: MPC_XY_VEL_P_ACC 2.5 and
+      MPC_XY_VEL_I_ACC 0.3 instead of PX4's generic 1.8 and 0.4), the built-in autopilot's own defaults,
+      as an integrator's airframe file sets PX4's gains for a frame.
     """
     from sim._fcu_kernels import ROTOR_SPIN
+    from sim.autopilot.params import airframe_tuning
     from sim.vehicle.quadrotor import ROTOR_X_SIGN, ROTOR_Y_SIGN, VehicleConfig
 
     cfg = vehicle_config or VehicleConfig()
@@ -91,6 +96,7 @@ def px4_vehicle_params(vehicle_config: Any | None = None) -> dict[str, float]:
         params[f"CA_ROTOR{i}_KM"] = round(ROTOR_SPIN[i] * cfg.torque_to_thrust_m, 6)
     params["MPC_THR_HOVER"] = round(cfg.hover_thrust_fraction, 4)
     params["COM_RC_IN_MODE"] = 4
+    params.update(airframe_tuning())
     return params
 
 
