@@ -52,6 +52,9 @@ class RewardConfig:
     r_geofence_hold: float = -50.0
     """R_gf (not in the paper): reward when the geofence holds the vehicle, which ends the flight as a failure (as in
     the bridge); half R_c, so that beside a wall the fence still costs less than a crash."""
+    r_stall: float = -50.0
+    """R_stall (not in the paper, experimental): reward when the env's stall termination (EnvConfig.stall_window_s,
+    off by default) ends a hovering flight as a failure; -50 as R_gf, half R_c, so a hover costs less than a crash."""
     forward_per_m: float = 2.0
     """R_f forward weight: reward per metre of progress along the route (0.4 per step at 2 m/s, 10 Hz)."""
     deviation_per_m: float = 0.1
@@ -79,7 +82,7 @@ class RewardConfig:
         require_fields_positive(self, positive)
         for name in non_negative:  # the sign is built into the reward
             require_non_negative("RewardConfig", name, getattr(self, name))
-        for name in ("r_collision", "r_geofence_hold"):
+        for name in ("r_collision", "r_geofence_hold", "r_stall"):
             value = getattr(self, name)
             if not (is_finite_number(value) and value <= 0.0):
                 raise ValueError(f"RewardConfig.{name} = {value!r}: must be a finite number <= 0 "

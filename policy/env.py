@@ -24,7 +24,12 @@ Ends: terminated on a collision (`Autopilot.crashed`: obstacle, wall, floor), on
 within the route's goal_radius_m of the goal; a crash in the same step wins: `sim.world.trials.step_outcome`,
 the rule the full pipeline judges by too) or when the geofence switched the vehicle out of OFFBOARD (GF_ACTION
 hold, rewarded R_gf: the bridge's flight would end there too); truncated at the time limit or on leaving the
-container.
+container. Experimental, off by default: with `EnvConfig.stall_window_s` set, also terminated (rewarded R_stall,
+`RewardConfig.r_stall`) once the vehicle has moved less than `sim.world.trials.STALL_DISTANCE_M` (0.5 m) over
+that many seconds (`sim.world.trials.stalled`, the rule of the evaluation's stall window too). A hover costs
+almost nothing per step, and the time limit is a truncation the critic bootstraps through, so without it the
+critic can value hovering in front of an obstacle above a risky passage; with it a hover ends as the failure it
+is in evaluation. A training rule only: the deployment contract and what the actor observes do not change.
 
 Reward vectors: R_towards uses the horizontal (route-plane) way to the goal v_d and the horizontal true
 velocity v_vel -- the policy steers only horizontally, altitude is the controller's; R_smooth and R_f use
@@ -35,6 +40,7 @@ true centre of gravity to the nearest obstacle or wall surface.
 from __future__ import annotations
 
 import math
+from collections import deque
 from dataclasses import dataclass, field, fields, replace
 from typing import Any, ClassVar
 
@@ -58,7 +64,7 @@ from policy.observation import (
 from policy.rewards import step_reward
 from sim.autopilot.setpoints import TrajectorySetpoint
 from sim.autopilot.stack import Autopilot, NavState
-from sim.validation import require_positive, require_whole_number
+from sim.validation import require_non_negative, require_positive, require_whole_number
 from sim.vehicle.sensors import SensorNoise
 from sim.world.frames import mission_to_ned, ned_to_mission, yaw_mission_to_ned
 from sim.world.geometry import Scene
@@ -66,7 +72,7 @@ from sim.world.mission import Mission, load_mission
 from sim.world.render import CameraConfig, DepthRenderer
 from sim.world.route import RouteFrame
 from sim.world.scenegen import GENERATED_MISSION_NAME, SceneGenConfig, generate_mission
-from sim.world.trials import ARRIVED, draw_start, step_outcome
+from sim.world.trials import ARRIVED, draw_start, stalled, step_outcome
 
 TRAINING_CAMERA = CameraConfig(width_px=32, height_px=12, hfov_deg=120.0)
 """The env's (and so a training run's) depth camera. 120 deg: at 90 deg the actors collided with obstacles
@@ -98,6 +104,10 @@ class EnvConfig:
     """Sensor noise (and so estimation error) on; seeded per episode from the env's seed. Off: perfect sensors."""
     time_limit_s: float | None = None
     """Episode length in simulated seconds before truncation; None: the mission's trials.time_limit_s."""
+    stall_window_s: float = 0.0
+    """Experimental training rule: end the episode as terminated, with R_stall, once the vehicle moved under 0.5 m
+    (sim.world.trials.STALL_DISTANCE_M) in this many seconds; 0: off (a hover flies on to the time limit). A
+    training run's evaluation envs never use it (they end by train.eval_stall_s)."""
     start_jitter_m: tuple[float, float, float] | None = None
     """Uniform start jitter, +- metres per mission axis (x, y, z); None: the mission's trials.start_jitter_m."""
     velocity_bound_mps: float | None = None
@@ -118,6 +128,7 @@ class EnvConfig:
                 raise ValueError(f"EnvConfig.{name} = {getattr(self, name)!r}: must be a {cls.__name__}")
         require_positive("EnvConfig", "time_limit_s", self.time_limit_s, unit="seconds", allow_none=True,
                          none_means="the mission's")
+        require_non_negative("EnvConfig", "stall_window_s", self.stall_window_s, unit="seconds", zero_means="off")
         if self.start_jitter_m is not None:
             jitter = tuple(self.start_jitter_m)
             if len(jitter) != 3 or not all(_number(j) and j >= 0 for j in jitter):
@@ -176,9 +187,10 @@ class NavEnv(gym.Env[dict[str, NDArray[Any]], NDArray[np.float32]]):
     Observation: Dict(depth uint8 (k, H, W), velocity float32 (2,) m/s (4,: with the previous setpoint, for a
     stateful action pipeline), target float32 (2,) or (1,)), see policy.observation. Action: float32 (2,) in [-1, 1],
     route-frame (vx, vy) as a fraction of the speed limit. `info`: every reward term (`reward_margin`,
-    `reward_towards`, `reward_smooth`, `reward_goal`, `reward_collision`, `reward_geofence`, `reward_forward`,
-    `reward_total`),
-    `d_obs_m`, `progress_m`, `deviation_m`, `success`, `collided`, `geofence_hold`, `left_container`, `time_limit`,
+    `reward_towards`, `reward_smooth`, `reward_goal`, `reward_collision`, `reward_geofence`, `reward_stall`,
+    `reward_forward`, `reward_total`),
+    `d_obs_m`, `progress_m`, `deviation_m`, `success`, `collided`, `geofence_hold`, `stalled` (always False unless
+    `stall_window_s` is set), `left_container`, `time_limit`,
     `true_position_m` (mission frame), `true_velocity_mps`, `time_s` (since the episode's start); after a step also
     `setpoint_velocity_mps`, the velocity setpoint that step commanded (mission frame, m/s, (3,): the actor's
     horizontal velocity and the altitude hold's climb rate).
@@ -219,6 +231,10 @@ class NavEnv(gym.Env[dict[str, NDArray[Any]], NDArray[np.float32]]):
                              f"autopilot needs a whole number of steps per action; use a divisor such as 10, "
                              f"25 or 50 Hz")
         self._substeps = round(substeps)
+        # The stall window in policy steps (0: off) and the true positions of its last steps, oldest first.
+        self._stall_steps = (max(1, math.ceil(config.stall_window_s * config.policy_rate_hz - 1e-9))
+                             if config.stall_window_s > 0 else 0)
+        self._recent_m: deque[NDArray[np.float64]] = deque(maxlen=self._stall_steps + 1)
         loss_s = self.autopilot.params.get("COM_OF_LOSS_T")
         if 1.0 / config.policy_rate_hz >= loss_s:
             raise ValueError(f"EnvConfig.policy_rate_hz = {config.policy_rate_hz!r}: setpoints would arrive "
@@ -286,11 +302,14 @@ class NavEnv(gym.Env[dict[str, NDArray[Any]], NDArray[np.float32]]):
         self._done = False
         p = self._true_position_m()
         self._p_prev, self._p_now = p, p
+        self._recent_m.clear()
+        if self._stall_steps:
+            self._recent_m.append(p)
         self._stack.reset(self._render_frame())
         self._shaper.reset()
         info = self._base_info(p, self._true_velocity_m())
-        info.update(success=False, collided=False, geofence_hold=False, left_container=False, time_limit=False,
-                    start_m=start_m)
+        info.update(success=False, collided=False, geofence_hold=False, stalled=False, left_container=False,
+                    time_limit=False, start_m=start_m)
         return self._observation(), info
 
     def step(self, action: NDArray[np.float32]) \
@@ -320,15 +339,23 @@ class NavEnv(gym.Env[dict[str, NDArray[Any]], NDArray[np.float32]]):
         # The geofence's hold ends the mission as the bridge flies it (a failure), so it is an end with its own
         # penalty, not a truncation the critic would bootstrap through as if the flight went on.
         geofence_hold = not collided and not arrived and ap.nav_state != NavState.OFFBOARD
+        # The stall termination (off unless stall_window_s is set) likewise: a hover to the time limit would be a
+        # truncation, valued by the critic as if the flight went on, and in evaluation it is a failure.
+        stall = False
+        if self._stall_steps:
+            self._recent_m.append(p_next)
+            stall = (not (collided or arrived or geofence_hold) and len(self._recent_m) == self._recent_m.maxlen
+                     and stalled(self._recent_m))
+        reward_outcome = "geofence_hold" if geofence_hold else "stalled" if stall else outcome
         d_obs_m = self.scene.distance(p_next)
         to_goal_route = self.route.mission_to_route(self._goal_m - p_next)[:2]
         velocity_route = self.route.mission_to_route(v_next)[:2]
-        terms = step_reward(self.config.rewards, "geofence_hold" if geofence_hold else outcome, d_obs_m,
+        terms = step_reward(self.config.rewards, reward_outcome, d_obs_m,
                             to_goal_route, velocity_route,
                             self._p_prev, self._p_now, p_next, self.route.start_m, self.route.goal_m)
         left_container = bool(np.any(p_next < self._container_lo) or np.any(p_next > self._container_hi))
         time_limit = self._steps >= self._max_steps
-        terminated = collided or arrived or geofence_hold
+        terminated = collided or arrived or geofence_hold or stall
         truncated = not terminated and (time_limit or left_container)
         self._done = terminated or truncated
 
@@ -336,7 +363,7 @@ class NavEnv(gym.Env[dict[str, NDArray[Any]], NDArray[np.float32]]):
         self._stack.push(self._render_frame())
         info = self._base_info(p_next, v_next, d_obs_m)
         info.update(terms.as_info())
-        info.update(success=arrived, collided=collided, geofence_hold=geofence_hold,
+        info.update(success=arrived, collided=collided, geofence_hold=geofence_hold, stalled=stall,
                     left_container=left_container, time_limit=time_limit and not terminated)
         # What was commanded, not flown: the setpoint metrics (sim.world.metrics) measure the actor's chatter
         # from it, which the velocity loop filters out of true_velocity_mps.

@@ -37,7 +37,7 @@ from sim.world.metrics import FlightMetrics, MetricsSummary, Trajectory, compute
 from sim.world.mission import Mission, load_mission
 from sim.world.scenegen import GENERATED_MISSION_NAME
 from sim.world.setpoint_metrics import SETPOINT_METRICS, SetpointSequence
-from sim.world.trials import trial_seed
+from sim.world.trials import stalled, trial_seed
 
 
 class Policy(Protocol):
@@ -53,8 +53,9 @@ class TrialResult:
     mission: str
     seed: int
     outcome: str
-    """Why the episode ended: the env's arrived, collided, time_limit, left_container or geofence_hold, or
-    "stalled" (ended by run_trial's stall window)."""
+    """Why the episode ended: the env's arrived, collided, geofence_hold, stalled (the env's training-time stall
+    termination, `EnvConfig.stall_window_s`), time_limit or left_container, or "stalled" (ended by run_trial's
+    stall window)."""
     episode_return: float
     steps: int
     metrics: FlightMetrics
@@ -96,14 +97,10 @@ def _outcome(info: Mapping[str, Any]) -> str:
         return "collided"
     if info["success"]:
         return "arrived"
-    for reason in ("geofence_hold", "time_limit", "left_container"):
+    for reason in ("geofence_hold", "stalled", "time_limit", "left_container"):
         if info[reason]:
             return reason
     return "truncated"
-
-
-STALL_DISTANCE_M = 0.5
-"""A trial with a stall window stalls when the vehicle moved less than this over the whole window."""
 
 
 def run_trial(policy: Policy, env: NavEnv, seed: int, mission_label: str,
@@ -111,10 +108,11 @@ def run_trial(policy: Policy, env: NavEnv, seed: int, mission_label: str,
     """Fly one seeded episode without noise and measure its true trajectory.
 
     stall_window_s: end the trial early, as outcome "stalled", once the vehicle has moved less than
-    STALL_DISTANCE_M in this many seconds (None: fly to the env's own end). Training's periodic
-    evaluations use it: an actor hovering in front of a wall would otherwise fly to the mission's 90-150 s
-    time limit, a failure either way. Stalled and timed-out trials score the same (no success; the CAC of a
-    trial without collision is 100 %), unless an actor would have moved on after the window.
+    `sim.world.trials.STALL_DISTANCE_M` in this many seconds (`sim.world.trials.stalled`; None: fly to the env's
+    own end). Training's periodic evaluations use it: an actor hovering in front of a wall would otherwise fly
+    to the mission's 90-150 s time limit, a failure either way. Stalled and timed-out trials score the same (no
+    success; the CAC of a trial without collision is 100 %), unless an actor would have moved on after the window.
+    An env whose own stall termination is on (`EnvConfig.stall_window_s`) ends a trial as "stalled" too.
     """
     obs, info = env.reset(seed=seed)
     times = [info["time_s"]]
@@ -124,7 +122,7 @@ def run_trial(policy: Policy, env: NavEnv, seed: int, mission_label: str,
     episode_return = 0.0
     steps = 0
     window_start = 0  # index of the oldest sample inside the stall window
-    stalled = False
+    window_stalled = False
     while True:
         action = np.asarray(policy.act(obs), dtype=np.float32)
         setpoint_t.append(times[-1])
@@ -139,15 +137,14 @@ def run_trial(policy: Policy, env: NavEnv, seed: int, mission_label: str,
         if stall_window_s is not None and times[-1] - times[0] >= stall_window_s:
             while times[-1] - times[window_start + 1] >= stall_window_s:
                 window_start += 1
-            recent = np.asarray(positions[window_start:])
-            if float(np.max(np.linalg.norm(recent - recent[-1], axis=1))) < STALL_DISTANCE_M:
-                stalled = True
+            if stalled(positions[window_start:]):
+                window_stalled = True
                 break
     collision_time_s = times[-1] if info["collided"] else None
     trajectory = Trajectory(np.asarray(times), np.asarray(positions), collision_time_s)
     setpoints = SetpointSequence(np.asarray(setpoint_t), np.asarray(setpoint_v).reshape(-1, 3))
     metrics = compute_metrics(trajectory, env.mission, distance_fn=env.scene.distance, setpoints=setpoints)
-    return TrialResult(mission=mission_label, seed=seed, outcome="stalled" if stalled else _outcome(info),
+    return TrialResult(mission=mission_label, seed=seed, outcome="stalled" if window_stalled else _outcome(info),
                        episode_return=float(episode_return), steps=steps, metrics=metrics, trajectory=trajectory,
                        setpoints=setpoints)
 

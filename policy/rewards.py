@@ -1,12 +1,14 @@
 """The paper's reward terms (section II-B) as pure functions of floats and numpy vectors.
 
-    r_t = R_margin + R_towards + R_smooth + { R_g  if at destination
-                                            { R_c  if collision
-                                            { R_gf if the geofence held the vehicle (not in the paper)
-                                            { R_f  if normal flight
+    r_t = R_margin + R_towards + R_smooth + { R_g     if at destination
+                                            { R_c     if collision
+                                            { R_gf    if the geofence held the vehicle (not in the paper)
+                                            { R_stall if the vehicle stalled (not in the paper; off by default)
+                                            { R_f     if normal flight
 
 Positions and velocities may be 2-D (the route plane) or 3-D; every vector argument of one call must
-have the same length. The env decides arrival and collision; `step_reward` only combines the terms.
+have the same length. The env decides arrival, collision, a geofence hold and a stall; `step_reward` only
+combines the terms.
 Constants come from `policy.config.RewardConfig`; the paper gives none of their values.
 """
 
@@ -21,8 +23,8 @@ from numpy.typing import ArrayLike, NDArray
 
 from policy.config import RewardConfig
 
-Outcome = Literal["flying", "arrived", "collided", "geofence_hold"]
-OUTCOMES: tuple[Outcome, ...] = ("flying", "arrived", "collided", "geofence_hold")
+Outcome = Literal["flying", "arrived", "collided", "geofence_hold", "stalled"]
+OUTCOMES: tuple[Outcome, ...] = ("flying", "arrived", "collided", "geofence_hold", "stalled")
 
 
 def _vector(name: str, value: ArrayLike) -> NDArray[np.float64]:
@@ -145,7 +147,7 @@ def forward_reward(p_now: ArrayLike, p_next: ArrayLike, route_start: ArrayLike, 
 class RewardTerms:
     """One step's reward, term by term (for the env's `info`); terms not in play are 0.
 
-    Exactly one of goal / collision / geofence / forward is in play, by the step's outcome.
+    Exactly one of goal / collision / geofence / stall / forward is in play, by the step's outcome.
     """
 
     margin: float
@@ -160,13 +162,16 @@ class RewardTerms:
     """R_c if the vehicle collided this step, else 0."""
     geofence: float
     """R_gf if the geofence took the vehicle out of OFFBOARD this step, else 0."""
+    stall: float
+    """R_stall if the env's stall termination ended the episode this step, else 0."""
     forward: float
     """R_f if this was normal flight, else 0."""
 
     @property
     def total(self) -> float:
         """r_t, the sum of all terms."""
-        return self.margin + self.towards + self.smooth + self.goal + self.collision + self.geofence + self.forward
+        return (self.margin + self.towards + self.smooth + self.goal + self.collision + self.geofence + self.forward
+                + self.stall)
 
     def as_info(self) -> dict[str, float]:
         """The terms and the total, keyed `reward_<term>`, for a Gymnasium `info` dict."""
@@ -180,7 +185,8 @@ def step_reward(cfg: RewardConfig, outcome: Outcome, d_obs_m: float, to_target_m
                 route_start: ArrayLike, route_end: ArrayLike) -> RewardTerms:
     """r_t for the transition p_t -> p_{t+1}, every term on its own.
 
-    outcome: "arrived", "collided", "geofence_hold" or "flying" (the env decides; a time-out is "flying").
+    outcome: "arrived", "collided", "geofence_hold", "stalled" or "flying" (the env decides; a time-out is
+    "flying").
     d_obs_m: distance from p_{t+1} to the nearest obstacle surface, metres.
     to_target_m: destination minus p_{t+1} (its norm is d_t for the distance ablation).
     velocity_mps: the velocity at t+1. p_prev, p_now, p_next: p_{t-1}, p_t, p_{t+1} (at an episode's first
@@ -200,7 +206,8 @@ def step_reward(cfg: RewardConfig, outcome: Outcome, d_obs_m: float, to_target_m
     goal = cfg.r_goal if outcome == "arrived" else 0.0
     collision = cfg.r_collision if outcome == "collided" else 0.0
     geofence = cfg.r_geofence_hold if outcome == "geofence_hold" else 0.0
+    stall = cfg.r_stall if outcome == "stalled" else 0.0
     forward = forward_reward(p_now, p_next, route_start, route_end, cfg.forward_per_m, cfg.deviation_per_m) \
         if outcome == "flying" else 0.0
     return RewardTerms(margin=margin, towards=towards, smooth=smooth, goal=goal, collision=collision,
-                       geofence=geofence, forward=forward)
+                       geofence=geofence, stall=stall, forward=forward)

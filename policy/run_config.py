@@ -6,7 +6,8 @@
 The sections, by the name used in config files and in "section.field" keys:
 
     train    TrainConfig (this module)    the run: mission, variant, steps, budgets, seeds, evaluation, logging
-    env      policy.env.EnvConfig         the env's own settings: policy rate, stack size and stride, sensor noise
+    env      policy.env.EnvConfig         the env's own settings: policy rate, stack size and stride, sensor noise,
+                                          the experimental stall termination (training env only)
     camera   sim.world.render.CameraConfig   the depth camera (defaults: policy.env.TRAINING_CAMERA)
     action   policy.action.ActionConfig   the speed limit of a full-scale action and the action pipeline
     scenes   TrainingScenes (this module) the generated training scenes (train.mission = generated)
@@ -189,7 +190,8 @@ def _field_names(cls: type, skip: tuple[str, ...] = ()) -> tuple[str, ...]:
 
 SECTIONS: dict[str, Section] = {
     "train": Section(TrainConfig, TrainConfig(), _field_names(TrainConfig)),
-    "env": Section(EnvConfig, EnvConfig(), ("policy_rate_hz", "stack_size", "stack_stride", "sensor_noise")),
+    "env": Section(EnvConfig, EnvConfig(), ("policy_rate_hz", "stack_size", "stack_stride", "sensor_noise",
+                                            "stall_window_s")),
     "camera": Section(CameraConfig, TRAINING_CAMERA, _field_names(CameraConfig)),
     "action": Section(ActionConfig, ActionConfig(), ("speed_limit_mps", "pipeline", "max_setpoint_change_mps",
                                                       "setpoint_time_constant_s")),
@@ -420,10 +422,14 @@ class RunConfig:
         return cls.from_dict(sections, source)
 
     def env_config(self, mission: str | None = None) -> EnvConfig:
-        """The env of this run: on its training mission (and scenes), or on another mission for evaluation."""
+        """The env of this run: on its training mission (and scenes), or on a mission for evaluation.
+
+        An evaluation env flies the standard scenes and never the training-time stall termination
+        (`EnvConfig.stall_window_s`): its episodes end by `train.eval_stall_s` alone, as in runs without it.
+        """
         if mission is None:
             return self.env
-        return replace(self.env, mission=mission, scene_generator=None)  # evaluation: the standard scenes
+        return replace(self.env, mission=mission, scene_generator=None, stall_window_s=0.0)
 
 
 # ---- a run directory's config ----------------------------------------------------------------------

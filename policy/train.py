@@ -21,7 +21,9 @@ The run directory:
 
 Best = the highest mean evaluation success over `select_missions` (if empty, every evaluated mission:
 the training mission plus `eval_missions`), ties broken by mean CAC. Evaluation episodes that stall
-(`eval_stall_s`) end early as failures.
+(`eval_stall_s`) end early as failures. Training episodes end on a stall only with the experimental
+`env.stall_window_s` (off by default): terminated with R_stall, and not a success in `success_recent`;
+the evaluation envs never use it.
 
 Resume: networks, optimizers, counters, noise state, episode statistics and logs continue from
 checkpoints/latest.*; rows and TensorBoard events after that step are dropped. The replay buffer is

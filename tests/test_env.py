@@ -201,6 +201,52 @@ def test_time_limit_truncates() -> None:
     assert info["time_limit"] and info["time_s"] == pytest.approx(1.0)
 
 
+def test_a_stall_ends_the_episode_with_its_penalty() -> None:
+    """A zero action hovers at the start: with a 2 s stall window the env ends the episode there as a failure
+    (terminated, R_stall), not as a time-out to bootstrap through; until then it flies as the default env."""
+    env = NavEnv(mission="train", stall_window_s=2.0)
+    rollout = _rollout(env, 0, [HOVER] * 100)
+    _, reward, info = rollout[-1]
+    steps = len(rollout) - 1
+    assert 20 <= steps < 100, steps  # not before the window (20 steps at 10 Hz) has passed
+    assert info["stalled"] and not info["success"] and not info["collided"] and not info["geofence_hold"]
+    assert not info["time_limit"]
+    assert info["reward_stall"] == env.config.rewards.r_stall < 0.0
+    assert info["reward_forward"] == 0.0 and info["reward_collision"] == 0.0 and info["reward_geofence"] == 0.0
+    assert reward == pytest.approx(info["reward_total"])
+    positions = np.array([i["true_position_m"] for _, _, i in rollout[-21:]])
+    assert np.max(np.linalg.norm(positions - positions[-1], axis=1)) < 0.5
+    # The step it ended on says terminated, not truncated.
+    env.reset(seed=0)
+    ends = [env.step(HOVER)[2:4] for _ in range(steps)]
+    assert ends[-1] == (True, False) and not any(any(end) for end in ends[:-1])
+    # Every step before the stall is the default env's, bit for bit.
+    default = _rollout(NavEnv(mission="train"), 0, [HOVER] * (steps - 1))
+    assert _same_rollouts(rollout[:-1], default)
+    # A penalty of its own choosing.
+    env = NavEnv(mission="train", stall_window_s=2.0, rewards=RewardConfig(r_stall=-3.0))
+    assert _rollout(env, 0, [HOVER] * 100)[-1][2]["reward_stall"] == -3.0
+
+
+def test_without_a_stall_window_a_hover_never_stalls() -> None:
+    env = NavEnv(mission="train", time_limit_s=5.0)
+    assert env.config.stall_window_s == 0.0  # off by default
+    _, info = env.reset(seed=0)
+    assert not info["stalled"]
+    for step in range(1, 51):
+        _, _, terminated, truncated, info = env.step(HOVER)
+        assert not terminated and not info["stalled"] and info["reward_stall"] == 0.0
+        assert truncated == (step == 50)
+    assert info["time_limit"]
+
+
+def test_a_moving_vehicle_does_not_stall() -> None:
+    env = NavEnv(mission="train", stall_window_s=2.0)
+    rollout = _rollout(env, 0, [FORWARD] * 100)
+    info = rollout[-1][2]
+    assert info["collided"] and not info["stalled"] and info["reward_stall"] == 0.0
+
+
 def test_observations_are_in_their_spaces_and_follow_the_estimate(train_env: NavEnv) -> None:
     obs, _ = train_env.reset(seed=4)
     space = train_env.observation_space
@@ -302,3 +348,5 @@ def test_env_config_rejects_bad_values_with_their_names() -> None:
         EnvConfig(start_jitter_m=(0.0, -1.0, 0.0))
     with pytest.raises(ValueError, match="time_limit_s"):
         EnvConfig(time_limit_s=math.nan)
+    with pytest.raises(ValueError, match="stall_window_s"):
+        EnvConfig(stall_window_s=-1.0)

@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 
 from policy.bundle import ActorBundle
+from policy.config import RewardConfig
 from policy.env import EnvConfig, NavEnv
 from policy.evaluate import env_config_for_bundle, evaluate, evaluation_env, load_missions, summarize_trials
 from policy.export import make_untrained_bundle
@@ -115,6 +116,16 @@ def test_a_stall_window_ends_a_hovering_trial_early_and_never_a_moving_one() -> 
     # A vehicle that keeps moving is never ended by the window.
     (straight,) = evaluate(Straight(), mission, trials=1, seed=0, env_config=EnvConfig(), stall_window_s=3.0)
     assert straight.outcome == "arrived"
+
+
+def test_the_envs_stall_termination_is_the_outcome_stalled_and_no_success() -> None:
+    mission = parse_mission(EMPTY_MISSION, "empty.yaml")
+    (hover,) = evaluate(Hover(), mission, trials=1, seed=0, env_config=EnvConfig(stall_window_s=3.0))
+    assert hover.outcome == "stalled" and not hover.metrics.success and not hover.metrics.collided
+    assert 30 <= hover.steps < 100, hover.steps
+    assert hover.episode_return < RewardConfig().r_stall / 2  # the penalty is in the return
+    assert summarize_trials([hover])["outcomes"] == {"stalled": 1}
+    assert summarize_trials([hover])["success_rate"] == 0.0
 
 
 @pytest.fixture(scope="module")

@@ -159,10 +159,27 @@ def test_step_reward_combines_the_terms_by_outcome() -> None:
 
     info = flying.as_info()
     assert set(info) == {"reward_margin", "reward_towards", "reward_smooth", "reward_goal", "reward_collision",
-                         "reward_geofence", "reward_forward", "reward_total"}
+                         "reward_geofence", "reward_stall", "reward_forward", "reward_total"}
     assert info["reward_total"] == pytest.approx(flying.total)
     with pytest.raises(ValueError, match="outcome"):
         _step(cfg, "crashed")
+
+
+def test_a_stall_scores_its_penalty_instead_of_normal_flight() -> None:
+    cfg = RewardConfig()
+    stalled = _step(cfg, "stalled")
+    flying = _step(cfg, "flying")
+    assert stalled.stall == cfg.r_stall < 0.0
+    assert stalled.forward == 0.0 and stalled.goal == 0.0 and stalled.collision == 0.0 and stalled.geofence == 0.0
+    # The shaping terms still count, as for the other ends.
+    assert (stalled.margin, stalled.towards, stalled.smooth) == (flying.margin, flying.towards, flying.smooth)
+    assert stalled.total == pytest.approx(stalled.margin + stalled.towards + stalled.smooth + cfg.r_stall)
+    assert stalled.as_info()["reward_stall"] == cfg.r_stall
+    for outcome in ("flying", "arrived", "collided", "geofence_hold"):
+        assert _step(cfg, outcome).stall == 0.0, outcome
+    assert _step(RewardConfig(r_stall=-7.0), "stalled").stall == -7.0
+    with pytest.raises(ValueError, match="r_stall"):
+        RewardConfig(r_stall=1.0)
 
 
 def test_ablation_switches() -> None:

@@ -22,7 +22,7 @@ from policy.action import ActionConfig
 from policy.bundle import ActorBundle
 from policy.config import PAPER_VARIANTS
 from policy.ddpg import DDPGAgent
-from policy.env import EnvConfig, NavEnv
+from policy.env import EnvConfig, NavEnv, env_deployment
 from policy.run_config import (
     MOVED_KEYS,
     RUN_FORMAT_VERSION,
@@ -77,7 +77,7 @@ def test_smoke_run_writes_logs_checkpoints_config_curve_and_bundle(smoke_run: Pa
     assert config["env"]["camera"]["width_px"] == 32 and isinstance(config["command"], list)
     assert config["version"] == RUN_FORMAT_VERSION and config["sections"]["camera"]["width_px"] == 32
     assert config["sections"]["env"] == {"policy_rate_hz": 10.0, "stack_size": 4, "stack_stride": 1,
-                                         "sensor_noise": True}
+                                         "sensor_noise": True, "stall_window_s": 0.0}
     assert (smoke_run / "curve.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert DDPGAgent.load(smoke_run / "checkpoints" / "latest.pt").env_steps == 300
 
@@ -279,6 +279,21 @@ def test_train_help_lists_the_dataclass_fields_with_their_docs(capsys: pytest.Ca
     text = " ".join(capsys.readouterr().out.split())
     assert "--actor-lr" in text and "Adam learning rate of the actor" in text
     assert "--c1-margin-soft" in text and "--eval-missions" in text and "--no-use-smoothness" in text
+    assert "--stall-window-s FLOAT Experimental training rule" in text and "(default: 0.0)" in text
+    assert "--r-stall FLOAT R_stall" in text and "(default: -50.0)" in text
+
+
+def test_the_stall_termination_is_set_for_the_training_env_only() -> None:
+    run = RunConfig.build({"env.stall_window_s": 10.0, "rewards.r_stall": -20.0})
+    assert run.env_config().stall_window_s == 10.0 and run.rewards.r_stall == -20.0
+    # The evaluation envs end by train.eval_stall_s alone; the contract is the default run's.
+    assert run.env_config("ts1").stall_window_s == 0.0 and run.env_config("ts1").rewards.r_stall == -20.0
+    assert env_deployment(run.env_config()) == env_deployment(RunConfig.build({}).env_config())
+    assert RunConfig.build({}).env_config().stall_window_s == 0.0
+    with pytest.raises(UserInputError, match="stall_window_s"):
+        RunConfig.build({"env.stall_window_s": -1.0})
+    with pytest.raises(UserInputError, match="r_stall"):
+        RunConfig.build({"rewards.r_stall": 5.0})
 
 
 # ---- the run's sections, old keys and version-1 runs ----------------------------------------------

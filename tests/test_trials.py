@@ -2,7 +2,8 @@
 
 The start: deterministic under a seed, inside the mission's jitter box, one draw of three from the generator,
 and the same point in `NavEnv.reset(seed=s)` and in the full pipeline's trial spec. The arrival rule on the
-truth: exactly on the goal radius is arrived, a crash in the same step (or at the same instant) wins.
+truth: exactly on the goal radius is arrived, a crash in the same step (or at the same instant) wins. The stall
+rule: a window whose samples all lie within 0.5 m of the newest, the one rule of the env and the evaluation.
 """
 
 from __future__ import annotations
@@ -20,9 +21,11 @@ from sim.world.trials import (
     ARRIVED,
     COLLIDED,
     FLYING,
+    STALL_DISTANCE_M,
     arrived_before_collision,
     draw_start,
     in_goal_ball,
+    stalled,
     step_outcome,
     trial_seed,
     trial_start,
@@ -118,3 +121,29 @@ def test_a_crash_in_the_same_step_wins() -> None:
 def test_arrival_on_a_trajectory_counts_only_before_the_collision(arrival_s: float | None,
                                                                   collision_s: float | None, counts: bool) -> None:
     assert arrived_before_collision(arrival_s, collision_s) is counts
+
+
+# --- the stall rule ----------------------------------------------------------------------------------
+
+
+def test_a_stall_is_a_window_within_half_a_metre_of_its_newest_sample() -> None:
+    assert STALL_DISTANCE_M == 0.5
+    hover = [(5.0, 0.0, 5.0), (5.2, 0.1, 5.0), (4.9, -0.2, 5.1), (5.0, 0.0, 5.0)]
+    assert stalled(hover)
+    assert stalled(np.asarray(hover)[:, :2])  # route-plane positions too
+    # Measured from the newest sample; exactly 0.5 m away is movement.
+    assert not stalled([(4.5, 0.0, 5.0), (5.0, 0.0, 5.0)])
+    assert stalled([(np.nextafter(4.5, 5.0), 0.0, 5.0), (5.0, 0.0, 5.0)])
+    # Slow but steady flight over the window is no stall; neither is an empty window.
+    assert not stalled([(x, 0.0, 5.0) for x in np.linspace(0.0, 0.6, 31)])
+    assert not stalled(np.empty((0, 3)))
+    assert stalled([(0.0, 0.0, 5.0), (0.7, 0.0, 5.0), (0.1, 0.0, 5.0)], distance_m=1.0)
+    with pytest.raises(ValueError, match="shape"):
+        stalled([1.0, 2.0, 3.0])
+
+
+def test_the_env_and_the_evaluation_share_the_stall_rule() -> None:
+    import policy.env
+    import policy.evaluate
+
+    assert policy.env.stalled is stalled and policy.evaluate.stalled is stalled

@@ -1,4 +1,4 @@
-"""The trial rules, written once: where a trial starts, and when it has reached the goal.
+"""The trial rules, written once: where a trial starts, when it has reached the goal, and when it has stalled.
 
 The env (`policy.env.NavEnv`), the full pipeline (`lab.evaluate_full`, `lab.truth`) and the bridge
 (`bridge.step.GoalAcceptance`) all call these functions, so that "trial i starts here" and "the vehicle
@@ -27,8 +27,18 @@ straight lines (`sim.world.metrics.arrival_time_s`); it counts only strictly bef
 t_col (`arrived_before_collision`).
 
 The companion computer has only its estimate; its rule, `bridge.step.GoalAcceptance`, is the estimate-side
-counterpart (a smaller acceptance radius, and "passed the goal") built on `within_radius`. Pure functions of
-numpy arrays; nothing here imports more than numpy, so the companion install can use it.
+counterpart (a smaller acceptance radius, and "passed the goal") built on `within_radius`.
+
+Stall, on the truth. A vehicle has stalled over a window of samples when every sample lies within
+STALL_DISTANCE_M of the newest one (`stalled`):
+
+    stalled  <=>  max_i |p_i - p_n| < d_stall      (i over the window's samples, p_n the newest; d_stall = 0.5 m)
+
+Which samples make the window is the caller's: the evaluation's stall window (`policy.evaluate.run_trial`,
+the newest sample at least the window's seconds old onwards) and the env's training-time stall termination
+(`policy.env.EnvConfig.stall_window_s`, the last window's worth of policy steps).
+
+Pure functions of numpy arrays; nothing here imports more than numpy, so the companion install can use it.
 """
 
 from __future__ import annotations
@@ -41,8 +51,8 @@ from numpy.typing import ArrayLike, NDArray
 if TYPE_CHECKING:
     from sim.world.mission import Mission
 
-__all__ = ["ARRIVED", "COLLIDED", "FLYING", "TruthOutcome", "arrived_before_collision", "draw_start",
-           "in_goal_ball", "step_outcome", "trial_seed", "trial_start", "within_radius"]
+__all__ = ["ARRIVED", "COLLIDED", "FLYING", "STALL_DISTANCE_M", "TruthOutcome", "arrived_before_collision",
+           "draw_start", "in_goal_ball", "stalled", "step_outcome", "trial_seed", "trial_start", "within_radius"]
 
 TruthOutcome = Literal["flying", "arrived", "collided"]
 """What the truth says of one step: still flying, at the destination, or a collision."""
@@ -113,3 +123,23 @@ def arrived_before_collision(arrival_time_s: float | None, collision_time_s: flo
     collision. A collision at the very moment of arrival wins, as in a step; one after arrival does not undo it.
     """
     return arrival_time_s is not None and (collision_time_s is None or collision_time_s > arrival_time_s)
+
+
+# --- when a trial has stalled -----------------------------------------------------------------------
+
+STALL_DISTANCE_M = 0.5
+"""A vehicle has stalled over a window when it moved less than this (metres) in it: `stalled`."""
+
+
+def stalled(positions_m: ArrayLike, distance_m: float = STALL_DISTANCE_M) -> bool:
+    """Whether a window of positions shows a stall: every one lies less than `distance_m` from the newest.
+
+    `positions_m` is the window's samples, oldest first, shape (n, 2 or 3), metres in any one frame; the
+    caller chooses the window (its length in seconds or steps). An empty window is no stall.
+    """
+    recent = np.asarray(positions_m, dtype=np.float64)
+    if recent.size == 0:
+        return False
+    if recent.ndim != 2:
+        raise ValueError(f"stalled: positions_m has shape {recent.shape}; give (n, 2) or (n, 3) positions")
+    return float(np.max(np.linalg.norm(recent - recent[-1], axis=1))) < distance_m
