@@ -62,6 +62,10 @@ SITL_LOCKSTEP_PERIOD_S = 0.04
 DEPTH_TOLERANCE_M = 0.25
 """Depth difference (m) above which a pixel counts as different: well above the codes (5 m / 255 each) that
 the few centimetres of position error shift every pixel by, below an obstacle edge's jump."""
+LIMITER_TOLERANCE_MPS = 1e-6
+"""Setpoint difference (m/s) above which the bridge's limiter counts as having changed a step's setpoint. A
+stateful action pipeline is rebuilt here from the previous setpoint as the actor observed it, in float32, so
+its recomputed setpoint carries rounding of about 1e-8 m/s."""
 
 
 @dataclass(frozen=True)
@@ -214,7 +218,7 @@ def trial_gap(log_dir: str | Path, bundle: ActorBundle | None = None) -> TrialGa
             raw = runtime.setpoint(action, s["ekf"]["position_ned_m"]).velocity_ned_mps
             d = float(np.linalg.norm(np.asarray(s["setpoint"]["velocity_ned_mps"]) - raw))
             change.append(d)
-            clamped.append(d > 1e-9)
+            clamped.append(d > LIMITER_TOLERANCE_MPS)
     target_deg = _angle_deg(np.array(tgt_logged), np.array(tgt_true)) if spec.target_dim == 2 \
         else np.abs(np.array(tgt_logged) - np.array(tgt_true))[:, 0]
 

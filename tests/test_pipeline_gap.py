@@ -80,7 +80,8 @@ def test_gap_figures_of_a_full_pipeline_trial(tmp_path: Path) -> None:
     assert gap.depth_replay_max_code == 0
     assert gap.stack_consistent
     # Nothing between the actor and the link changes its setpoints (the env sends them unchanged).
-    assert gap.clamped_fraction == 0.0 and gap.limiter_change_mean_mps == 0.0
+    # (A stateful pipeline is rebuilt from the float32 previous setpoint the actor observed: rounding only.)
+    assert gap.clamped_fraction == 0.0 and gap.limiter_change_mean_mps < pipeline_gap.LIMITER_TOLERANCE_MPS
     # The state the actor sees is the truth to within the estimate's error (env: 0.06 m, 0.03 m/s).
     assert gap.ekf_position_error_mean_m < 0.3 and gap.ekf_velocity_error_mean_mps < 0.15
     assert gap.velocity_input_error_mean_mps < 0.15 and gap.target_input_error_mean_deg < 5.0
