@@ -155,8 +155,8 @@ def test_bundle_records_the_contract_and_env_and_runtime_agree(rate_limited_bund
 
 
 def test_format_1_bundles_load_as_the_direct_pipeline() -> None:
-    bundle = ActorBundle.load(resolve_actor("w_smooth"))
-    assert bundle.manifest["format_version"] == 1  # the shipped actors predate the whole contract
+    bundle = ActorBundle.load(resolve_actor("w_smooth_s7"))
+    assert bundle.manifest["format_version"] == 1  # the older shipped actors predate the whole contract
     contract = bundle.deployment
     assert contract.action == ActionConfig(speed_limit_mps=contract.speed_limit_mps)
     assert contract.distance_bound_m is None and contract.velocity_bound_mps is None
