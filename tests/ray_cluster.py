@@ -36,10 +36,14 @@ def _start_time(pid: int) -> str:
         return ""
 
 
-def _free_tcp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
+def _free_tcp_ports(count: int) -> list[int]:
+    """`count` distinct free ports: every socket stays bound until all are chosen, so the OS cannot hand the
+    same port out twice (Ray refuses to start when two of its components are given one port)."""
+    with contextlib.ExitStack() as stack:
+        sockets = [stack.enter_context(socket.socket(socket.AF_INET, socket.SOCK_STREAM)) for _ in range(count)]
+        for s in sockets:
+            s.bind(("127.0.0.1", 0))
+        return [int(s.getsockname()[1]) for s in sockets]
 
 
 @dataclass
@@ -99,14 +103,14 @@ def local_ray_cluster(directory: Path, cpus: int = 2) -> Iterator[LocalRayCluste
     directory = Path(directory).resolve()
     directory.mkdir(parents=True, exist_ok=True)
     token = secrets.token_hex(32)
-    port = _free_tcp_port()
+    port, client, agent_http, agent_grpc, metrics, runtime_env, dashboard = _free_tcp_ports(7)
     ray_cli = Path(sys.executable).with_name("ray")
     args = [str(ray_cli), "start", "--head", "--block", f"--port={port}", f"--num-cpus={cpus}", "--num-gpus=0",
             "--node-ip-address=127.0.0.1", f"--temp-dir={directory}", "--include-dashboard=false",
-            "--disable-usage-stats", f"--ray-client-server-port={_free_tcp_port()}",
-            f"--dashboard-agent-listen-port={_free_tcp_port()}", f"--dashboard-agent-grpc-port={_free_tcp_port()}",
-            f"--metrics-export-port={_free_tcp_port()}", f"--runtime-env-agent-port={_free_tcp_port()}",
-            f"--dashboard-port={_free_tcp_port()}"]
+            "--disable-usage-stats", f"--ray-client-server-port={client}",
+            f"--dashboard-agent-listen-port={agent_http}", f"--dashboard-agent-grpc-port={agent_grpc}",
+            f"--metrics-export-port={metrics}", f"--runtime-env-agent-port={runtime_env}",
+            f"--dashboard-port={dashboard}"]
     env = {k: v for k, v in os.environ.items() if k != "RAY_ADDRESS"}
     env["RAY_AUTH_TOKEN"] = token
     previous = {k: os.environ.get(k) for k in ("RAY_AUTH_TOKEN", "RAY_ADDRESS")}
